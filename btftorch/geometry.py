@@ -1,0 +1,110 @@
+"""Directions and configurations: conversions, direction sets and configuration distances.
+
+All angles are radians here (degrees only on disk and in configs). A configuration is a row
+(theta_l, phi_l, theta_v, phi_v); batches are (N, 4) tensors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .conventions import angles, direction, ubo81_degrees
+
+TWO_PI = 2 * math.pi
+
+
+def ubo81(dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """The 81 UBO2003 directions as (81, 2) [theta, phi] in radians."""
+    return torch.deg2rad(ubo81_degrees()).to(dtype)
+
+
+def config_directions(configs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit light and view directions (N, 3) each, of configurations (N, 4) in radians."""
+    return direction(configs[:, 0], configs[:, 1]), direction(configs[:, 2], configs[:, 3])
+
+
+def configs_from_directions(omega_l: torch.Tensor, omega_v: torch.Tensor) -> torch.Tensor:
+    """Configurations (N, 4) in radians from light and view vectors (N, 3) (any length)."""
+    tl, pl = angles(omega_l)
+    tv, pv = angles(omega_v)
+    return torch.stack((tl, pl, tv, pv), dim=-1)
+
+
+def all_pairs(lights: torch.Tensor, views: torch.Tensor) -> torch.Tensor:
+    """Every (light, view) pair of direction sets (L, 2) and (V, 2): configurations (V * L, 4).
+
+    View-major: row v * L + l holds light l under view v, as a Bonn BTF is stored.
+    """
+    v = views.repeat_interleave(lights.shape[0], dim=0)
+    l = lights.repeat(views.shape[0], 1)
+    return torch.cat((l, v), dim=1)
+
+
+def rotate_configs(configs: torch.Tensor, r: torch.Tensor | float) -> torch.Tensor:
+    """Configurations rotated by r (radians, broadcast over rows) about the normal."""
+    out = configs.clone()
+    r = torch.as_tensor(r, dtype=configs.dtype)
+    out[..., 1] = torch.remainder(configs[..., 1] + r, TWO_PI)
+    out[..., 3] = torch.remainder(configs[..., 3] + r, TWO_PI)
+    return out
+
+
+def mirror_configs(configs: torch.Tensor) -> torch.Tensor:
+    """Configurations mirrored in the x-z plane (phi -> -phi for light and view)."""
+    out = configs.clone()
+    out[..., 1] = torch.remainder(-configs[..., 1], TWO_PI)
+    out[..., 3] = torch.remainder(-configs[..., 3], TWO_PI)
+    return out
+
+
+def config_distance(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0,
+                    weight_view: float = 1.0) -> torch.Tensor:
+    """Plain 4D distance between every row of c1 (N, 4) and c2 (M, 4): (N, M).
+
+    d^2 = w_l |omega_l1 - omega_l2|^2 + w_v |omega_v1 - omega_v2|^2 (chordal distances of the
+    unit directions): the distance for anisotropic materials, where azimuth is absolute.
+    """
+    l1, v1 = config_directions(c1)
+    l2, v2 = config_directions(c2)
+    d2 = weight_light * torch.cdist(l1, l2).square() + weight_view * torch.cdist(v1, v2).square()
+    return d2.clamp_min(0).sqrt()
+
+
+def dist_iso(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0,
+             weight_view: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The paper's isotropic distance, eq. (1): min over r of dist(C1, C2(r)), dist(mirror C1, C2(r)).
+
+    C2(r) is C2 rotated by r about the normal; the inner distance is :func:`config_distance`.
+    Returns (distance (N, M), r (N, M) in [0, 2 pi), mirrored (N, M) bool): rotating sample
+    C2 by r, and then mirroring it when the flag is set, gives the configuration nearest C1.
+
+    The minimum over r is closed-form: with s = sin(theta), c = cos(theta) per direction,
+    d^2(r) = sum_k w_k (2 - 2 c1k c2k) - 2 Re(exp(-i r) Z), Z = sum_k w_k s1k s2k exp(i (phi1k - phi2k)),
+    smallest at r = arg Z.
+
+    >>> c = torch.tensor([[0.5, 0.3, 0.2, 1.0]], dtype=torch.float64)
+    >>> d, r, m = dist_iso(c, rotate_configs(c, 1.0))
+    >>> round(d.item(), 9), round((TWO_PI - r.item()), 6)
+    (0.0, 1.0)
+    """
+    best_d, best_r = _min_over_rotation(c1, c2, weight_light, weight_view)
+    mir_d, mir_r = _min_over_rotation(mirror_configs(c1), c2, weight_light, weight_view)
+    mirrored = mir_d < best_d - 1e-12
+    distance = torch.where(mirrored, mir_d, best_d)
+    rotation = torch.where(mirrored, mir_r, best_r)
+    return distance, rotation, mirrored
+
+
+def _min_over_rotation(c1, c2, weight_light, weight_view):
+    t1l, p1l, t1v, p1v = c1[:, None, :].unbind(-1)
+    t2l, p2l, t2v, p2v = c2[None, :, :].unbind(-1)
+    const = (weight_light * (2 - 2 * torch.cos(t1l) * torch.cos(t2l))
+             + weight_view * (2 - 2 * torch.cos(t1v) * torch.cos(t2v)))
+    a = weight_light * torch.sin(t1l) * torch.sin(t2l)
+    b = weight_view * torch.sin(t1v) * torch.sin(t2v)
+    zx = a * torch.cos(p1l - p2l) + b * torch.cos(p1v - p2v)
+    zy = a * torch.sin(p1l - p2l) + b * torch.sin(p1v - p2v)
+    d2 = (const - 2 * torch.hypot(zx, zy)).clamp_min(0)
+    return d2.sqrt(), torch.remainder(torch.atan2(zy, zx), TWO_PI)

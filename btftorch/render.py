@@ -1,0 +1,530 @@
+"""Heightfield renderer: rectified images of a height map with occlusion, cast shadows and a BRDF.
+
+Geometry. A height map (H, W) holds heights (texel units) at texel centres; between centres
+the surface is bilinear. Grid coordinates are (u, v) = (column, row), so the surface frame of
+CONVENTIONS.md is x = u, y = -v. Pixel (r, c) of a rectified image shows what the view ray
+through the reference-plane point (u, v, z) = (c, r, 0) hits first.
+
+Rays. Every ray is P(t) = O + t D with a horizontal direction of unit length, so t is the
+horizontal distance travelled and D_z the slope. View rays start above the highest point and
+descend; shadow rays leave the hit point toward the light and rise until they clear the
+highest point.
+
+Acceleration. The maximum mipmap (Tevs et al. 2008; the paper's level-of-detail maps):
+level 0 holds, per bilinear cell, the max of its four corners; level k the max of 2 x 2 cells
+of level k - 1 (ceil pooling: a map that is not 2^n wide behaves as padded with -inf). A ray
+that stays above a cell's max over the interval it spends in the cell skips the cell and
+climbs one level; otherwise it descends, and at level 0 the first intersection with the
+bilinear patch is solved exactly (a quadratic in t). The first level tested follows the
+length of the interval the ray has to cover. A plain fixed-step marcher over the same
+surface is kept as the reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from .conventions import BOUNDARIES
+from .geometry import config_directions
+
+#: A ray counts as having left a cell this far (texels) past the computed exit.
+_ADVANCE = 1e-4
+#: Shadow rays start this high (texels) above their hit point, against self-shadowing.
+_SHADOW_BIAS = 2e-3
+#: Pixels rendered together; bounds the working memory (about 150 bytes a pixel).
+DEFAULT_CHUNK = 1 << 19
+
+
+@dataclass(frozen=True)
+class Brdf:
+    """Lambert plus an isotropic GGX lobe (Smith shadowing, no Fresnel).
+
+    value = cos(theta_i) * (albedo + specular * pi * D * G / (4 cos(theta_i) cos(theta_o))),
+    so a white Lambertian texel facing the light is 1.0 and `specular` is on the same scale.
+    """
+
+    specular: float = 0.0
+    roughness: float = 0.3
+
+
+class RenderResult(NamedTuple):
+    """What :func:`render` returns, for N configurations of an (H, W) map.
+
+    images: (N, C, H, W) linear radiance. hit: (N, 3, H, W) the first hit of each pixel's view
+    ray as (column, row, height) in texels (columns and rows unwrapped, may leave [0, W)).
+    shadow: (N, H, W) bool, the hit point is in cast shadow (attached shadow is shading, not
+    listed here). steps: traversal steps taken by the slowest ray batch (diagnostics).
+    """
+
+    images: torch.Tensor
+    hit: torch.Tensor
+    shadow: torch.Tensor
+    steps: int
+
+
+class MaxMipmap(NamedTuple):
+    """Max pyramid of a (periodic) height map, every level flattened into one tensor.
+
+    flat: all levels, level 0 first, row-major. offsets, widths, rows: (levels,) int64.
+    corners: (H * W, 4) heights of each bilinear cell's corners (h00, h01, h10, h11).
+    size: (H, W) of the wrapped domain (cells == texels).
+    """
+
+    flat: torch.Tensor
+    offsets: torch.Tensor
+    widths: torch.Tensor
+    rows: torch.Tensor
+    corners: torch.Tensor
+    size: tuple[int, int]
+
+
+def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
+    """Max pyramid of a periodic (H, W) height map, down to one cell holding the global max."""
+    h = height.to(torch.float32)
+    right = torch.roll(h, -1, dims=1)
+    down = torch.roll(h, -1, dims=0)
+    diag = torch.roll(down, -1, dims=1)
+    corners = torch.stack((h, right, down, diag), dim=-1)
+    level = corners.amax(dim=-1)
+    levels = [level]
+    while max(level.shape) > 1:
+        level = F.max_pool2d(level[None, None], 2, stride=2, ceil_mode=True)[0, 0]
+        levels.append(level)
+    sizes = torch.tensor([lv.numel() for lv in levels])
+    offsets = torch.cumsum(sizes, 0) - sizes
+    return MaxMipmap(
+        flat=torch.cat([lv.reshape(-1) for lv in levels]),
+        offsets=offsets,
+        widths=torch.tensor([lv.shape[1] for lv in levels]),
+        rows=torch.tensor([lv.shape[0] for lv in levels]),
+        corners=corners.reshape(-1, 4).contiguous(),
+        size=(h.shape[0], h.shape[1]),
+    )
+
+
+class _Rays(NamedTuple):
+    """A batch of R rays: origin (ou, ov, oz), direction (du, dv, dz), length t_max; all (R,)."""
+
+    ou: torch.Tensor
+    ov: torch.Tensor
+    oz: torch.Tensor
+    du: torch.Tensor
+    dv: torch.Tensor
+    dz: torch.Tensor
+    t_max: torch.Tensor
+
+
+def _first_root(corners, a0, b0, du, dv, z0, dz, span):
+    """First s in [0, span] where the bilinear patch rises to the ray; inf where none.
+
+    Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
+    a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
+    """
+    h00, h01, h10, h11 = corners.unbind(-1)
+    e1 = h01 - h00
+    e2 = h10 - h00
+    e3 = h00 - h01 - h10 + h11
+    a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
+    b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
+    c_coef = e3 * du * dv
+    inf = torch.full_like(a0, math.inf)
+    disc = b_coef * b_coef - 4 * c_coef * a_coef
+    sq = torch.sqrt(disc.clamp_min(0))
+    # Stable quadratic roots: q = -(B + sign(B) sqrt(disc)) / 2, roots q / C and A / q.
+    q = -0.5 * (b_coef + torch.where(b_coef >= 0, sq, -sq))
+    r1 = torch.where(c_coef != 0, q / c_coef, inf)
+    r2 = torch.where(q != 0, a_coef / q, inf)
+    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= span), r1, inf)
+    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= span), r2, inf)
+    root = torch.minimum(r1, r2)
+    return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
+
+
+def _wrap(x: torch.Tensor, period: float) -> torch.Tensor:
+    """x modulo period in [0, period); a tiny negative x would otherwise round to period."""
+    xw = x - torch.floor(x / period) * period
+    return torch.where(xw >= period, xw - period, xw)
+
+
+def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
+    """Wrapped coordinate and index of the cell (of `size` texels) a ray moving by d enters at x.
+
+    A point on a cell border belongs to the cell ahead of the ray, so the distance to the exit
+    is never zero and a ray never stalls on a border.
+    """
+    xw = _wrap(x, period)
+    backward = d < 0
+    xw = torch.where(backward & (xw == 0), torch.full_like(xw, period), xw)
+    index = torch.where(backward, torch.ceil(xw / size) - 1, torch.floor(xw / size))
+    return xw, index
+
+
+def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int,
+                 top: int):
+    """One traversal step of every ray; returns the new state.
+
+    rays (9, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|. state (3, R): t, level,
+    t_hit. Written without data-dependent shapes so that torch.compile fuses it into one loop.
+    """
+    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv = rays.unbind(0)
+    t, level_f, t_hit = state.unbind(0)
+    level = level_f.to(torch.int64)
+    size = torch.exp2(level_f)
+    u, cu = _cell(ou + t * du, du, size, cols_w)
+    v, cv = _cell(ov + t * dv, dv, size, rows_h)
+    # inv_du is +inf for a ray that never crosses a u border.
+    exit_u = torch.where(du > 0, torch.clamp_max(cu * size + size, cols_w) - u, u - cu * size)
+    exit_v = torch.where(dv > 0, torch.clamp_max(cv * size + size, rows_h) - v, v - cv * size)
+    exit_u = torch.where(du == 0, inv_du, exit_u * inv_du)
+    exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
+    t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
+    z_t = oz + dz * t
+    z_low = torch.where(dz < 0, oz + dz * t_exit, z_t)
+    width = widths[level]
+    cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
+    cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
+    cell_max = flat[offsets[level] + cv_i * width + cu_i]
+    may_hit = (z_low <= cell_max) & (t < t_max)
+    finest = may_hit & (level == 0)
+    cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
+    s = _first_root(corners[cell0], u - cu, v - cv, du, dv, z_t, dz, t_exit - t)
+    found = finest & torch.isfinite(s)
+    t_hit = torch.where(found, t + s, t_hit)
+    advance = ~may_hit | (finest & ~found)
+    # Climb one level only when the border crossed is also a border of the parent cell
+    # (Tevs et al.); a sibling cell inside the same parent is tested at the same level.
+    across_u = exit_u <= exit_v
+    border = torch.where(across_u, torch.where(du > 0, cu + 1, cu), torch.where(dv > 0, cv + 1, cv))
+    leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
+    climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
+    level_f = torch.where(may_hit & (level > 0), level_f - 1, torch.where(advance, climbed, level_f))
+    # A ray that found its hit is parked past t_max, which retires it.
+    t = torch.where(found, t_max + 1, torch.where(advance, t_exit + _ADVANCE, t))
+    return torch.stack((t, level_f, t_hit))
+
+
+def _bilinear(corners, u, v, rows_h: int, cols_w: int):
+    uw, vw = _wrap(u, cols_w), _wrap(v, rows_h)
+    cu, cv = torch.floor(uw), torch.floor(vw)
+    cell = cv.to(torch.int64).clamp_max(rows_h - 1) * cols_w + cu.to(torch.int64).clamp_max(cols_w - 1)
+    h00, h01, h10, h11 = corners[cell].unbind(-1)
+    a, b = uw - cu, vw - cv
+    return torch.lerp(torch.lerp(h00, h01, a), torch.lerp(h10, h11, a), b)
+
+
+def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
+    """One fixed step of every ray: sample at t, record a hit, move on (or park past t_max).
+
+    rays (7, R): ou, ov, oz, du, dv, dz, t_max. state (2, R): t, t_hit.
+    """
+    ou, ov, oz, du, dv, dz, t_max = rays.unbind(0)
+    t, t_hit = state.unbind(0)
+    below = (_bilinear(corners, ou + t * du, ov + t * dv, rows_h, cols_w) >= oz + t * dz) & (t <= t_max)
+    t_hit = torch.where(below, t, t_hit)
+    t = torch.where(below | (t >= t_max), t_max + 1, torch.clamp_max(t + step, t_max))
+    return torch.stack((t, t_hit))
+
+
+def _bisect(rays, lo, hi, corners, iterations: int, rows_h: int, cols_w: int):
+    """Refine hits bracketed in [lo, hi] (R,) of rays (7, R) by bisection."""
+    ou, ov, oz, du, dv, dz, _ = rays.unbind(0)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        below = _bilinear(corners, ou + mid * du, ov + mid * dv, rows_h, cols_w) >= oz + mid * dz
+        hi = torch.where(below, mid, hi)
+        lo = torch.where(below, lo, mid)
+    return hi
+
+
+_COMPILED: dict[str, object] = {}
+
+
+def _kernel(name: str, compiled: bool):
+    """The step function `name`, fused by torch.compile when asked (compiled once a process)."""
+    fn = {"maxmip": _maxmip_step, "fixed": _fixed_step, "bisect": _bisect}[name]
+    if not compiled:
+        return fn
+    if name not in _COMPILED:
+        _COMPILED[name] = torch.compile(fn, dynamic=True)
+    return _COMPILED[name]
+
+
+def _run(step, rays: torch.Tensor, state: torch.Tensor, consts: tuple, *, compact_every: int,
+         max_steps: int) -> tuple[torch.Tensor, int]:
+    """Drive `step` until every ray is past t_max (row 6 of rays); returns t_hit (R,), steps.
+
+    rays (F, R) per-ray constants; state (S, R) with t first and t_hit last. Finished rays
+    are dropped once they are a quarter of the batch, which keeps the batch small and in
+    cache without paying for a compaction every step.
+    """
+    out = torch.full((rays.shape[1],), math.inf)
+    ids = torch.arange(rays.shape[1])
+    steps = 0
+    while ids.numel():
+        if steps >= max_steps:
+            raise RuntimeError(f"{ids.numel()} rays still marching after {steps} steps")
+        for _ in range(compact_every):
+            state = step(rays, state, *consts)
+        steps += compact_every
+        done = state[0] > rays[6]
+        n_done = int(done.sum())
+        if n_done * 4 >= ids.numel() or n_done == ids.numel():
+            gone = done.nonzero().squeeze(1)
+            out[ids[gone]] = state[-1, gone]
+            keep = (~done).nonzero().squeeze(1)
+            ids = ids[keep]
+            rays = rays[:, keep]
+            state = state[:, keep]
+    return out, steps
+
+
+def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False, compact_every: int = 4,
+                 max_steps: int = 100_000) -> tuple[torch.Tensor, int]:
+    """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps."""
+    rows_h, cols_w = pyr.size
+    top = pyr.offsets.numel() - 1
+    n = rays.ou.shape[0]
+    packed = torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs()))
+    level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
+    state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
+    consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
+    return _run(_kernel("maxmip", compiled), packed, state, consts, compact_every=compact_every,
+                max_steps=max_steps)
+
+
+def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int = 10,
+                compiled: bool = False, compact_every: int = 8) -> tuple[torch.Tensor, int]:
+    """Reference marcher: samples every `step` texels, then bisects the bracketing step."""
+    rows_h, cols_w = pyr.size
+    n = rays.ou.shape[0]
+    packed = torch.stack(tuple(rays))
+    state = torch.stack((torch.zeros(n), torch.full((n,), math.inf)))
+    t_hit, steps = _run(_kernel("fixed", compiled), packed, state, (pyr.corners, step, rows_h, cols_w),
+                        compact_every=compact_every, max_steps=10**9)
+    hit = (torch.isfinite(t_hit) & (t_hit > 0)).nonzero().squeeze(1)
+    if hit.numel():
+        hi = t_hit[hit]
+        t_hit[hit] = _kernel("bisect", compiled)(packed[:, hit], (hi - step).clamp_min(0), hi,
+                                                 pyr.corners, refine, rows_h, cols_w)
+    return t_hit, steps
+
+
+def _bilinear_height(pyr: MaxMipmap, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return _bilinear(pyr.corners, u, v, *pyr.size)
+
+
+def _pad_for_clamp(height: torch.Tensor, margin: int) -> torch.Tensor:
+    return F.pad(height[None, None], (margin, margin, margin, margin), mode="replicate")[0, 0]
+
+
+def _texel_field(height: torch.Tensor, albedo: torch.Tensor) -> torch.Tensor:
+    """Per-texel shading data (H, W, 2 + C): surface-frame slopes dh/dx, dh/dy, then albedo.
+
+    Slopes are central differences on the periodic grid; y is up, so dh/dy = -dh/drow.
+    """
+    dh_dx = 0.5 * (torch.roll(height, -1, 1) - torch.roll(height, 1, 1))
+    dh_dy = -0.5 * (torch.roll(height, -1, 0) - torch.roll(height, 1, 0))
+    return torch.cat((dh_dx[None], dh_dy[None], albedo), 0).permute(1, 2, 0).contiguous()
+
+
+def _sample_field(field: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Bilinear, periodic sample of an (H, W, K) field at grid points (R,): (R, K)."""
+    rows_h, cols_w = field.shape[:2]
+    uw, vw = _wrap(u, cols_w), _wrap(v, rows_h)
+    cu, cv = torch.floor(uw), torch.floor(vw)
+    a, b = (uw - cu)[:, None], (vw - cv)[:, None]
+    c0 = cu.to(torch.int64).clamp_max(cols_w - 1)
+    r0 = cv.to(torch.int64).clamp_max(rows_h - 1)
+    c1 = (c0 + 1) % cols_w
+    r1 = (r0 + 1) % rows_h
+    flat = field.reshape(rows_h * cols_w, -1)
+    top = torch.lerp(flat[r0 * cols_w + c0], flat[r0 * cols_w + c1], a)
+    bottom = torch.lerp(flat[r1 * cols_w + c0], flat[r1 * cols_w + c1], a)
+    return torch.lerp(top, bottom, b)
+
+
+def shade(normal: torch.Tensor, albedo: torch.Tensor, omega_l: torch.Tensor, omega_v: torch.Tensor,
+          brdf: Brdf) -> torch.Tensor:
+    """Radiance (R, C) of texels with unit normals (R, 3) and albedo (R, C) for directions (R, 3)."""
+    cos_i = (normal * omega_l).sum(-1)
+    lit = cos_i.clamp_min(0)
+    value = albedo * lit[:, None]
+    if brdf.specular > 0:
+        cos_o = (normal * omega_v).sum(-1).clamp_min(1e-6)
+        half = F.normalize(omega_l + omega_v, dim=-1)
+        cos_h = (normal * half).sum(-1).clamp_min(0)
+        alpha2 = max(brdf.roughness, 1e-3) ** 2
+        d = alpha2 / (math.pi * (cos_h.square() * (alpha2 - 1) + 1).square())
+
+        def smith(c):
+            c = c.clamp_min(1e-6)
+            return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
+
+        g = smith(cos_i) * smith(cos_o)
+        spec = brdf.specular * math.pi * d * g / (4 * cos_o)
+        value = value + torch.where(cos_i > 0, spec, torch.zeros_like(spec))[:, None]
+    return value
+
+
+def _check_inputs(height, albedo, configs, light_intensity, boundary):
+    if height.ndim != 2:
+        raise ValueError(f"height must be (H, W), got shape {tuple(height.shape)}")
+    if albedo.ndim != 3 or albedo.shape[1:] != height.shape:
+        raise ValueError(f"albedo must be (C, {height.shape[0]}, {height.shape[1]}), got {tuple(albedo.shape)}")
+    if configs.ndim != 2 or configs.shape[1] != 4:
+        raise ValueError(f"configs must be (N, 4) radians, got {tuple(configs.shape)}")
+    if not (torch.isfinite(height).all() and torch.isfinite(configs).all()):
+        raise ValueError("height and configs must be finite")
+    thetas = configs[:, [0, 2]]
+    if (thetas < 0).any() or (thetas >= math.pi / 2).any():
+        raise ValueError("theta_l and theta_v must lie in [0, pi/2)")
+    if light_intensity is not None and light_intensity.shape != (configs.shape[0], albedo.shape[0]):
+        raise ValueError(f"light_intensity must be (N, C) = ({configs.shape[0]}, {albedo.shape[0]})")
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+
+
+def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
+           brdf: Brdf = Brdf(), light_intensity: torch.Tensor | None = None,
+           boundary: str = "periodic", shadows: bool = True, method: str = "maxmip",
+           step: float = 0.1, compiled: bool = False, chunk: int = DEFAULT_CHUNK) -> RenderResult:
+    """Rectified images of a height map under N (light, view) configurations.
+
+    height (H, W) in texels; albedo (C, H, W); configs (N, 4) radians
+    (theta_l, phi_l, theta_v, phi_v); light_intensity (N, C) or None for white unit light.
+    boundary: "periodic" (the sample tiles) or "clamp" (edges extend outward).
+    method: "maxmip" (maximum-mipmap traversal) or "fixed" (reference, `step` texels).
+    Returns a :class:`RenderResult`; images (N, C, H, W).
+
+    >>> h = torch.zeros(8, 8); rho = torch.full((1, 8, 8), 0.5)
+    >>> c = torch.tensor([[math.pi / 3, 0.0, 0.0, 0.0]])
+    >>> round(render(h, rho, c).images[0, 0, 3, 3].item(), 6)
+    0.25
+    """
+    _check_inputs(height, albedo, configs, light_intensity, boundary)
+    if method not in ("maxmip", "fixed"):
+        raise ValueError(f"method must be 'maxmip' or 'fixed', got {method!r}")
+    rows_h, cols_w = height.shape
+    height = height.to(torch.float32)
+    albedo = albedo.to(torch.float32)
+    margin = 0
+    if boundary == "clamp":
+        reach = float(height.max() - height.min()) * math.tan(float(configs[:, [0, 2]].max()))
+        margin = min(int(math.ceil(reach)) + 2, 2 * max(rows_h, cols_w))
+        height = _pad_for_clamp(height, margin)
+        albedo = F.pad(albedo[None], (margin,) * 4, mode="replicate")[0]
+    pyr = build_max_mipmap(height)
+    field = _texel_field(height, albedo)
+    z_top = float(height.max()) + 1e-3
+    z_bottom = float(height.min()) - 1e-3
+    if method == "maxmip":
+        march = lambda p, r: march_maxmip(p, r, compiled=compiled)  # noqa: E731
+    else:
+        march = lambda p, r: march_fixed(p, r, step=step, compiled=compiled)  # noqa: E731
+
+    n_cfg = configs.shape[0]
+    n_chan = albedo.shape[0]
+    omega_l, omega_v = (w.to(torch.float32) for w in config_directions(configs.to(torch.float64)))
+    rr, cc = torch.meshgrid(torch.arange(rows_h, dtype=torch.float32) + margin,
+                            torch.arange(cols_w, dtype=torch.float32) + margin, indexing="ij")
+    rr, cc = rr.reshape(-1), cc.reshape(-1)
+    pixels = rr.numel()
+    images = torch.empty(n_cfg, n_chan, pixels)
+    hits = torch.empty(n_cfg, 3, pixels)
+    shadow_out = torch.zeros(n_cfg, pixels, dtype=torch.bool)
+    per_chunk = max(1, chunk // pixels)
+    max_steps = 0
+    for first in range(0, n_cfg, per_chunk):
+        idx = torch.arange(first, min(first + per_chunk, n_cfg))
+        wl, wv = omega_l[idx], omega_v[idx]
+        hit_u, hit_v, hit_z, steps = _view_hits(pyr, march, wv, cc, rr, z_top, z_bottom)
+        max_steps = max(max_steps, steps)
+        in_shadow = torch.zeros_like(hit_u, dtype=torch.bool)
+        if shadows:
+            in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top)
+            max_steps = max(max_steps, steps)
+        data = _sample_field(field, hit_u.reshape(-1), hit_v.reshape(-1))
+        normal = F.normalize(torch.cat((-data[:, :2], torch.ones_like(data[:, :1])), 1), dim=1)
+        k = idx.numel()
+        rep = lambda w: w.repeat_interleave(pixels, 0)  # noqa: E731 - one direction per pixel
+        value = shade(normal, data[:, 2:], rep(wl), rep(wv), brdf).reshape(k, pixels, n_chan)
+        value = value * (~in_shadow)[..., None]
+        if light_intensity is not None:
+            value = value * light_intensity[idx].to(torch.float32)[:, None, :]
+        images[idx] = value.permute(0, 2, 1)
+        hits[idx] = torch.stack((hit_u - margin, hit_v - margin, hit_z), 1)
+        shadow_out[idx] = in_shadow
+    return RenderResult(
+        images=images.reshape(n_cfg, n_chan, rows_h, cols_w),
+        hit=hits.reshape(n_cfg, 3, rows_h, cols_w),
+        shadow=shadow_out.reshape(n_cfg, rows_h, cols_w),
+        steps=max_steps,
+    )
+
+
+def _snap(d: torch.Tensor) -> torch.Tensor:
+    """Direction components that are zero up to rounding (phi = 90 degrees), made exactly zero."""
+    return torch.where(d.abs() < 1e-6, torch.zeros_like(d), d)
+
+
+def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
+    """First hits (K, P) of the view rays of K view directions through P reference-plane points."""
+    k, p = omega_v.shape[0], cc.numel()
+    sin_v = torch.hypot(omega_v[:, 0], omega_v[:, 1])
+    tan_v = sin_v / omega_v[:, 2]
+    oblique = sin_v > 1e-7
+    # Horizontal travel toward -omega_v, in grid axes (u = x, v = -y).
+    du = _snap(torch.where(oblique, -omega_v[:, 0] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
+    dv = _snap(torch.where(oblique, omega_v[:, 1] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
+    start = z_top * tan_v
+    ou = cc[None] - du[:, None] * start[:, None]
+    ov = rr[None] - dv[:, None] * start[:, None]
+    hit_u = cc.expand(k, p).clone()
+    hit_v = rr.expand(k, p).clone()
+    steps = 0
+    if oblique.any():
+        sel = oblique.nonzero().squeeze(1)
+        m = sel.numel()
+        ex = lambda x: x[sel, None].expand(m, p).reshape(-1)  # noqa: E731 - per-direction to per-ray
+        rays = _Rays(ou[sel].reshape(-1), ov[sel].reshape(-1), torch.full((m * p,), z_top),
+                     ex(du), ex(dv), ex(-1 / tan_v), ex((z_top - z_bottom) * tan_v))
+        t, steps = march(pyr, rays)
+        # A view ray always meets the surface before z_bottom; inf only from rounding.
+        t = torch.where(torch.isfinite(t), t, rays.t_max)
+        hit_u[sel] = (rays.ou + t * rays.du).reshape(m, p)
+        hit_v[sel] = (rays.ov + t * rays.dv).reshape(m, p)
+    hit_z = _bilinear_height(pyr, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p)
+    return hit_u, hit_v, hit_z, steps
+
+
+def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top):
+    """Cast-shadow flags (K, P) of hit points for K light directions."""
+    k, p = hit_u.shape
+    sin_l = torch.hypot(omega_l[:, 0], omega_l[:, 1])
+    tan_l = sin_l / omega_l[:, 2]
+    du = _snap(omega_l[:, 0] / sin_l.clamp_min(1e-12))
+    dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(1e-12))
+    oz = hit_z + _SHADOW_BIAS
+    t_max = (z_top - oz).clamp_min(0) * tan_l[:, None]
+    in_shadow = torch.zeros(k, p, dtype=torch.bool)
+    candidate = (t_max > 0) & (sin_l[:, None] > 1e-7)
+    if not candidate.any():
+        return in_shadow, 0
+    sel = candidate.reshape(-1).nonzero().squeeze(1)
+    ex = lambda x: x[:, None].expand(k, p).reshape(-1)[sel]  # noqa: E731 - per-direction to per-ray
+    rays = _Rays(hit_u.reshape(-1)[sel], hit_v.reshape(-1)[sel], oz.reshape(-1)[sel],
+                 ex(du), ex(dv), ex(1 / tan_l), t_max.reshape(-1)[sel])
+    t, steps = march(pyr, rays)
+    in_shadow.view(-1)[sel] = torch.isfinite(t)
+    return in_shadow, steps
+
+
+def render_template(height: torch.Tensor, configs: torch.Tensor, *, brdf: Brdf = Brdf(),
+                    **kwargs) -> RenderResult:
+    """Gray template: :func:`render` with a uniform white albedo; images (N, 1, H, W)."""
+    return render(height, torch.ones(1, *height.shape), configs, brdf=brdf, **kwargs)
