@@ -1,0 +1,26 @@
+# btftorch's main config. Packaged with the library (works from a wheel); user and
+# experiment configs go in ./conf of the working folder, which the command adds to the
+# search path (e.g. conf/experiment/NAME.yaml, used as +experiment=NAME).
+defaults:
+  - btftorch_schema
+  - dataset: synthetic
+  - render: default
+  - output: default
+  - _self_
+
+# Configurations of every dense set a stage makes (ground-truth BTF, synthesized BTF):
+# ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of
+# theta_l, phi_l, theta_v, phi_v rows in degrees.
+configs: ubo81:41
+stages: [dataset]
+# torch threads; 0 keeps torch's default.
+threads: 0
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${btf_pid:}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

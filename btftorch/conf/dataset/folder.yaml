@@ -1,0 +1,7 @@
+# Captured samples: a folder in any form of CONVENTIONS.md (manifest.json, angle-named
+# files, or RTI images with a .lp file). Example: btftorch dataset=folder dataset.path=DIR
+defaults:
+  - folder_schema
+  - _self_
+path: ???
+mask: null

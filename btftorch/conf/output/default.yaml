@@ -1,0 +1,4 @@
+defaults:
+  - output_schema
+  - _self_
+sample_ext: exr

@@ -1,0 +1,5 @@
+defaults:
+  - render_schema
+  - _self_
+method: maxmip
+compile: auto

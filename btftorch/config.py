@@ -1,0 +1,96 @@
+"""Structured-config schemas of the Hydra application.
+
+The YAML files in btftorch/conf fill these in; Hydra checks every key and type against them,
+so a mistyped key or a wrong type fails at start-up with a message naming the key. They are
+plain dataclasses: the pipeline takes them from any caller, Hydra or not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from omegaconf import MISSING
+
+
+@dataclass
+class BrdfConfig:
+    specular: float = 0.0
+    roughness: float = 0.3
+
+
+@dataclass
+class SamplingConfig:
+    """The sparse capture: `count` configurations of a `kind` (random, rti, ubo81)."""
+
+    kind: str = "random"
+    count: int = 24
+    seed: int = 0
+    max_theta_l: float = 75.0
+    max_theta_v: float = 60.0
+
+
+@dataclass
+class SyntheticDataset:
+    kind: str = "synthetic"
+    family: str = "stones"
+    size: List[int] = field(default_factory=lambda: [128, 128])
+    seed: int = 0
+    albedo: str = "per_feature"
+    height_params: Dict[str, Any] = field(default_factory=dict)
+    albedo_params: Dict[str, Any] = field(default_factory=dict)
+    brdf: BrdfConfig = field(default_factory=BrdfConfig)
+    noise: float = 0.0
+    boundary: str = "periodic"
+    isotropic: bool = True
+    samples: SamplingConfig = field(default_factory=SamplingConfig)
+
+
+@dataclass
+class HeightmapDataset:
+    kind: str = "heightmap"
+    height: str = MISSING
+    albedo: Optional[str] = None
+    seed: int = 0
+    brdf: BrdfConfig = field(default_factory=BrdfConfig)
+    noise: float = 0.0
+    boundary: str = "periodic"
+    isotropic: bool = True
+    samples: SamplingConfig = field(default_factory=SamplingConfig)
+
+
+@dataclass
+class FolderDataset:
+    kind: str = "folder"
+    path: str = MISSING
+    mask: Optional[str] = None
+    isotropic: bool = True
+
+
+@dataclass
+class RenderConfig:
+    """method: maxmip | fixed; compile: auto | true | false (torch.compile the marchers)."""
+
+    method: str = "maxmip"
+    step: float = 0.1
+    compile: str = "auto"
+    chunk: int = 1 << 19
+
+
+@dataclass
+class OutputConfig:
+    sample_ext: str = "exr"
+    bits: int = 16
+    ground_truth: bool = True
+    contact_sheet: bool = True
+    contact_max: int = 48
+
+
+@dataclass
+class Config:
+    dataset: Any = MISSING
+    render: RenderConfig = field(default_factory=RenderConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    configs: str = "ubo81:41"
+    stages: List[str] = field(default_factory=lambda: ["dataset"])
+    threads: int = 0

@@ -1,0 +1,215 @@
+"""Datasets: where samples come from, with ground truth when it is known.
+
+Three kinds, one result (:class:`Dataset`): a synthetic material (a procedural height map
+with albedo and BRDF, rendered), a height map given as a file (rendered the same way), and a
+folder of captured samples (no ground truth). The same ``configs`` specification names the
+configurations wherever a stage needs a set of them: a direction-set name or a file.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from . import procedural
+from .conventions import CONFIG_KEYS, check_config_degrees, ubo81_degrees
+from .errors import BtfInputError
+from .geometry import all_pairs
+from .io import SampleSet, read_albedo, read_height, read_sampleset
+from .render import Brdf, render
+
+
+@dataclass
+class GroundTruth:
+    """What a synthetic dataset knows exactly: height (H, W) texels, albedo (C, H, W), BRDF."""
+
+    height: torch.Tensor
+    albedo: torch.Tensor
+    brdf: Brdf
+    boundary: str = "periodic"
+
+
+@dataclass
+class Dataset:
+    """Samples to work from, and the ground truth when the data is synthetic."""
+
+    samples: SampleSet
+    truth: GroundTruth | None = None
+    isotropic: bool = True
+    meta: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- configurations
+
+
+def ubo81_configs() -> torch.Tensor:
+    """The full UBO2003 set: 81 views x 81 lights, (6561, 4) degrees, view-major."""
+    d = ubo81_degrees()
+    return all_pairs(d, d)
+
+
+def parse_configs(spec: str, *, key: str = "configs") -> torch.Tensor:
+    """Configurations (N, 4) in degrees named by `spec`.
+
+    - ``ubo81``: all 81 x 81 UBO2003 configurations (view-major);
+    - ``ubo81:K``: every K-th of those (a thinned, still regular subset);
+    - a path to a JSON file (a list of rows, or of objects with theta_l, phi_l, theta_v,
+      phi_v) or a CSV file (a header naming those columns, or four bare columns).
+    Errors name `key` (the config key the spec came from) and what is wrong.
+
+    >>> parse_configs("ubo81:81").shape
+    torch.Size([81, 4])
+    """
+    spec = str(spec).strip()
+    name, _, arg = spec.partition(":")
+    if name == "ubo81":
+        configs = ubo81_configs()
+        if arg:
+            try:
+                stride = int(arg)
+            except ValueError:
+                stride = 0
+            if stride < 1:
+                raise BtfInputError(f"{key}: '{spec}': the stride after 'ubo81:' must be a positive integer")
+            configs = configs[::stride]
+        return configs
+    path = Path(spec)
+    if not path.suffix:
+        raise BtfInputError(f"{key}: '{spec}' is neither a direction set (ubo81, ubo81:K) nor a .json/.csv file")
+    if not path.is_file():
+        raise BtfInputError(f"{key}: configuration file '{spec}' does not exist")
+    rows = _read_config_rows(path, key)
+    configs = torch.tensor(rows, dtype=torch.float64)
+    try:
+        check_config_degrees(configs, f"{key}: {path}")
+    except ValueError as err:
+        raise BtfInputError(str(err)) from None
+    return configs
+
+
+def _read_config_rows(path: Path, key: str) -> list[list[float]]:
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(path.read_text())
+            if isinstance(data, dict):
+                data = data.get("configs", data.get("samples"))
+            if not isinstance(data, list) or not data:
+                raise ValueError("expected a non-empty list of configurations")
+            rows = [[float(r[k]) for k in CONFIG_KEYS] if isinstance(r, dict) else [float(x) for x in r]
+                    for r in data]
+        elif path.suffix.lower() == ".csv":
+            with path.open(newline="") as f:
+                lines = [row for row in csv.reader(f) if row and not row[0].lstrip().startswith("#")]
+            if lines and all(k in [c.strip() for c in lines[0]] for k in CONFIG_KEYS):
+                header = [c.strip() for c in lines[0]]
+                rows = [[float(row[header.index(k)]) for k in CONFIG_KEYS] for row in lines[1:]]
+            else:
+                rows = [[float(x) for x in row] for row in lines]
+        else:
+            raise ValueError("configuration files are .json or .csv")
+    except (ValueError, KeyError, TypeError, IndexError) as err:
+        raise BtfInputError(f"{key}: cannot read configurations from '{path}': {err}") from None
+    if not rows or any(len(r) != 4 for r in rows):
+        raise BtfInputError(f"{key}: '{path}' must hold rows of theta_l, phi_l, theta_v, phi_v (degrees)")
+    return rows
+
+
+def random_configs(count: int, *, seed: int, max_theta_l: float = 75.0, max_theta_v: float = 60.0,
+                   fixed_view: bool = False) -> torch.Tensor:
+    """`count` configurations (degrees), directions uniform on the hemisphere's cap.
+
+    Uniform in solid angle up to the given elevations (degrees); with `fixed_view` every view
+    is theta_v = 0 (an RTI-like capture).
+    """
+    gen = torch.Generator().manual_seed(seed)
+
+    def cap(n, max_theta):
+        cos_min = math.cos(math.radians(max_theta))
+        cos_t = 1 - torch.rand(n, generator=gen, dtype=torch.float64) * (1 - cos_min)
+        return torch.rad2deg(torch.acos(cos_t)), torch.rand(n, generator=gen, dtype=torch.float64) * 360
+
+    tl, pl = cap(count, max_theta_l)
+    tv, pv = cap(count, max_theta_v)
+    if fixed_view:
+        tv, pv = torch.zeros_like(tv), torch.zeros_like(pv)
+    return torch.stack((tl, pl, tv, pv), dim=1)
+
+
+def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_theta_v: float,
+                   key: str = "dataset.samples") -> torch.Tensor:
+    """The sparse capture configurations (count, 4) in degrees of a sampling `kind`.
+
+    random: uniform directions; rti: lights uniform, view fixed at the normal; ubo81: a
+    seeded random subset of the 81 x 81 UBO2003 configurations within the elevation limits.
+    """
+    if count < 1:
+        raise BtfInputError(f"{key}.count must be at least 1, got {count}")
+    if kind in ("random", "rti"):
+        return random_configs(count, seed=seed, max_theta_l=max_theta_l, max_theta_v=max_theta_v,
+                              fixed_view=kind == "rti")
+    if kind == "ubo81":
+        full = ubo81_configs()
+        full = full[(full[:, 0] <= max_theta_l) & (full[:, 2] <= max_theta_v)]
+        if count > len(full):
+            raise BtfInputError(f"{key}.count={count} exceeds the {len(full)} ubo81 configurations in range")
+        pick = torch.randperm(len(full), generator=torch.Generator().manual_seed(seed))[:count]
+        return full[pick.sort().values]
+    raise BtfInputError(f"{key}.kind must be one of random, rti, ubo81; got '{kind}'")
+
+
+# ----------------------------------------------------------------------------- datasets
+
+
+def render_samples(truth: GroundTruth, configs_deg: torch.Tensor, *, noise: float = 0.0, seed: int = 0,
+                   compiled: bool = False) -> SampleSet:
+    """Rectified images of a known material at configurations (N, 4) in degrees, as a SampleSet."""
+    images = render(truth.height, truth.albedo, torch.deg2rad(configs_deg), brdf=truth.brdf,
+                    boundary=truth.boundary, compiled=compiled).images
+    if noise > 0:
+        images = procedural.add_noise(images, sigma=noise, seed=seed)
+    return SampleSet(images=images, configs=torch.deg2rad(configs_deg))
+
+
+def synthetic_truth(family: str, size: tuple[int, int], *, seed: int, albedo: str = "per_feature",
+                    height_params: dict | None = None, albedo_params: dict | None = None,
+                    brdf: Brdf = Brdf()) -> GroundTruth:
+    """A procedural material: height map of a family, albedo of a kind, and a BRDF."""
+    params = dict(height_params or {})
+    labels = None
+    if albedo == "per_feature" and family in ("stones", "cracks"):
+        height, labels = procedural.make_height(family, size, seed=seed, return_labels=True, **params)
+    else:
+        height = procedural.make_height(family, size, seed=seed, **params)
+    albedo_map = procedural.make_albedo(albedo, height, seed=seed + 1, labels=labels, **(albedo_params or {}))
+    return GroundTruth(height=height, albedo=albedo_map, brdf=brdf)
+
+
+def heightmap_truth(height_path: str, albedo_path: str | None = None, *, brdf: Brdf = Brdf(),
+                    boundary: str = "periodic", color=(0.6, 0.5, 0.4)) -> GroundTruth:
+    """A material from a height file (height.exr, texels) and optional albedo.exr (uniform otherwise).
+
+    The height is made zero-mean (the reference plane is the mean surface).
+    """
+    height = read_height(height_path)
+    if not torch.isfinite(height).all():
+        raise BtfInputError(f"{height_path}: height map holds NaN or Inf values")
+    height = height - height.mean()
+    if albedo_path:
+        albedo = read_albedo(albedo_path)
+        if albedo.shape[1:] != height.shape:
+            raise BtfInputError(f"{albedo_path}: albedo is {tuple(albedo.shape[1:])} but the height map "
+                                f"{height_path} is {tuple(height.shape)}")
+    else:
+        albedo = procedural.albedo_uniform(tuple(height.shape), color=color)
+    return GroundTruth(height=height, albedo=albedo, brdf=brdf, boundary=boundary)
+
+
+def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True) -> Dataset:
+    """Captured samples from a folder (any form of CONVENTIONS.md); no ground truth."""
+    samples = read_sampleset(path, mask=mask)
+    return Dataset(samples=samples, truth=None, isotropic=isotropic, meta={"source": str(path)})

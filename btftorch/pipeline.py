@@ -1,0 +1,148 @@
+"""The pipeline: runs the stages a job asks for and writes their outputs into a run folder.
+
+It takes the plain dataclass configs of :mod:`btftorch.config` (Hydra builds them, but any
+caller can) and calls the stage functions; nothing here depends on Hydra.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+import torch
+
+from . import __version__
+from .config import Config
+from .datasets import (
+    Dataset,
+    folder_dataset,
+    heightmap_truth,
+    parse_configs,
+    render_samples,
+    sample_configs,
+    synthetic_truth,
+)
+from .errors import BtfInputError
+from .io import SampleSet, atomic_write, write_albedo, write_height, write_sampleset
+from .render import Brdf
+from .viz import contact_sheet
+
+log = logging.getLogger(__name__)
+
+#: Rendering more pixels than this in one job pays for compiling the marchers (about 30 s).
+COMPILE_PIXELS = 10_000_000
+
+
+def machine_info() -> dict:
+    """What the figures of a run depend on: cores, threads, versions."""
+    return {
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "btftorch": __version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def use_compile(setting: str, pixels: int) -> bool:
+    """Whether to torch.compile the marchers: 'true', 'false' or 'auto' (large jobs only)."""
+    setting = str(setting).lower()
+    if setting not in ("auto", "true", "false"):
+        raise BtfInputError(f"render.compile must be auto, true or false; got '{setting}'")
+    return setting == "true" or (setting == "auto" and pixels > COMPILE_PIXELS)
+
+
+def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, compile_setting: str = "auto") -> Dataset:
+    """The Dataset a dataset config describes (synthetic, heightmap or folder)."""
+    if ds.kind == "folder":
+        return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic)
+    brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
+    if ds.kind == "synthetic":
+        if len(ds.size) != 2 or min(ds.size) < 8:
+            raise BtfInputError(f"dataset.size must be [H, W] with both at least 8, got {list(ds.size)}")
+        truth = synthetic_truth(ds.family, tuple(ds.size), seed=ds.seed, albedo=ds.albedo,
+                                height_params=dict(ds.height_params), albedo_params=dict(ds.albedo_params),
+                                brdf=brdf)
+        truth.boundary = ds.boundary
+    elif ds.kind == "heightmap":
+        truth = heightmap_truth(ds.height, ds.albedo, brdf=brdf, boundary=ds.boundary)
+    else:
+        raise BtfInputError(f"dataset.kind must be synthetic, heightmap or folder; got '{ds.kind}'")
+    s = ds.samples
+    sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l,
+                                max_theta_v=s.max_theta_v)
+    pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
+    samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2,
+                             compiled=use_compile(compile_setting, pixels))
+    samples.meta = {"synthetic": ds.kind == "synthetic", "noise": ds.noise}
+    return Dataset(samples=samples, truth=truth, isotropic=ds.isotropic)
+
+
+def _plain(cfg) -> dict:
+    return asdict(cfg) if is_dataclass(cfg) else dict(cfg)
+
+
+def run_dataset_stage(cfg: Config, out: Path) -> dict:
+    """Make or read the samples; write them, the ground truth and a contact sheet into `out`."""
+    ds = cfg.dataset
+    configs_deg = parse_configs(cfg.configs) if ds.kind != "folder" and cfg.output.ground_truth else None
+    t0 = time.perf_counter()
+    data = build_dataset(ds, configs_deg=configs_deg, compile_setting=cfg.render.compile)
+    figures: dict = {"samples": len(data.samples), "image_size": list(data.samples.images.shape[-2:]),
+                     "time_samples_s": time.perf_counter() - t0}
+    provenance = {"btftorch": __version__, "dataset": _plain(ds)}
+    if ds.kind != "folder":
+        write_sampleset(out / "samples", data.samples, ext=cfg.output.sample_ext, bits=cfg.output.bits,
+                        meta={"provenance": provenance})
+    if data.truth is not None and configs_deg is not None:
+        t1 = time.perf_counter()
+        truth = data.truth
+        pixels = truth.height.numel() * len(configs_deg)
+        btf = render_samples(truth, configs_deg, compiled=use_compile(cfg.render.compile, pixels))
+        figures["time_ground_truth_s"] = time.perf_counter() - t1
+        figures["ground_truth_configs"] = len(configs_deg)
+        gt = out / "ground_truth"
+        write_height(gt / "height.exr", truth.height)
+        write_albedo(gt / "albedo.exr", truth.albedo)
+        write_sampleset(gt / "btf", btf, ext="exr", meta={"provenance": provenance, "configs": cfg.configs})
+        with atomic_write(gt / "material.json") as tmp:
+            Path(tmp).write_text(json.dumps({"brdf": asdict(truth.brdf), "boundary": truth.boundary,
+                                             "isotropic": data.isotropic}, indent=2))
+    if cfg.output.contact_sheet:
+        s: SampleSet = data.samples
+        contact_sheet(out / "contact_sheet.png", s.images, s.configs_degrees(),
+                      title=f"{len(s)} samples ({ds.kind}{': ' + ds.family if ds.kind == 'synthetic' else ''})",
+                      max_images=cfg.output.contact_max)
+    return figures
+
+
+STAGES = {"dataset": run_dataset_stage}
+
+
+def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
+    """Run the stages `cfg.stages` in order into `out_dir`; returns and writes metrics.json."""
+    out = Path(out_dir)
+    unknown = [s for s in cfg.stages if s not in STAGES]
+    if unknown:
+        raise BtfInputError(f"stages: unknown stage(s) {unknown}; known: {list(STAGES)}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    metrics: dict = {"machine": machine_info(), "stages": {}}
+    start = time.perf_counter()
+    for stage in cfg.stages:
+        t0 = time.perf_counter()
+        log.info("stage %s", stage)
+        figures = STAGES[stage](cfg, out)
+        figures["time_s"] = time.perf_counter() - t0
+        metrics["stages"][stage] = figures
+        log.info("stage %s done in %.2f s", stage, figures["time_s"])
+    metrics["time_total_s"] = time.perf_counter() - start
+    with atomic_write(out / "metrics.json") as tmp:
+        Path(tmp).write_text(json.dumps(metrics, indent=2))
+    return metrics

@@ -1,0 +1,46 @@
+"""Pictures for people: contact sheets of sample sets (matplotlib, written atomically)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from .io import atomic_write, linear_to_srgb  # noqa: E402
+
+
+def display(image: torch.Tensor) -> torch.Tensor:
+    """An image (C, H, W), linear, as sRGB (H, W, 3) in [0, 1] for showing."""
+    if image.shape[0] == 1:
+        image = image.expand(3, -1, -1)
+    return linear_to_srgb(image[:3].clamp(0, 1)).permute(1, 2, 0)
+
+
+def contact_sheet(path: str | os.PathLike, images: torch.Tensor, configs_deg: torch.Tensor, *,
+                  title: str = "", max_images: int = 48, columns: int | None = None) -> None:
+    """A PNG grid of images (N, C, H, W) labelled with their angles (N, 4 degrees).
+
+    At most `max_images` are shown, evenly spread over the set.
+    """
+    n = images.shape[0]
+    pick = torch.linspace(0, n - 1, min(n, max_images)).round().long().unique()
+    columns = columns or min(8, len(pick))
+    rows = math.ceil(len(pick) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(1.7 * columns, 1.95 * rows + 0.4), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, i in zip(axes.flat, pick.tolist()):
+        tl, pl, tv, pv = configs_deg[i].tolist()
+        ax.imshow(display(images[i]).numpy(), interpolation="nearest")
+        ax.set_title(f"l {tl:.0f}/{pl:.0f}  v {tv:.0f}/{pv:.0f}", fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

@@ -1,0 +1,146 @@
+"""The Hydra application: config composition, schemas, the CLI's errors and run folders."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from btftorch import app, config, pipeline
+from btftorch.io import SampleSet, read_sampleset, write_height, write_sampleset
+
+TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _registered():
+    app.register_configs()
+
+
+def _compose(overrides=()):
+    with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def test_default_config_is_the_embedded_synthetic_material():
+    cfg = app.to_config(_compose())
+    assert isinstance(cfg, config.Config)
+    assert isinstance(cfg.dataset, config.SyntheticDataset)
+    assert cfg.stages == ["dataset"] and cfg.dataset.family == "stones"
+
+
+@pytest.mark.parametrize("group", ["synthetic", "heightmap", "folder"])
+def test_every_dataset_config_composes_with_its_schema(group):
+    cfg = _compose([f"dataset={group}"])
+    schema = {"synthetic": config.SyntheticDataset, "heightmap": config.HeightmapDataset,
+              "folder": config.FolderDataset}[group]
+    assert OmegaConf.get_type(cfg.dataset) is schema
+
+
+def test_mistyped_key_and_wrong_type_fail_at_composition():
+    with pytest.raises(ConfigCompositionException, match="famly"):
+        _compose(["dataset.famly=stones"])
+    with pytest.raises(ConfigCompositionException, match="count"):
+        _compose(["dataset.samples.count=many"])
+
+
+def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
+    cfg = app.to_config(_compose(TINY))
+    metrics = pipeline.run(cfg, tmp_path)
+    samples = read_sampleset(tmp_path / "samples")
+    assert len(samples) == 5 and samples.images.shape[-2:] == (32, 32)
+    btf = read_sampleset(tmp_path / "ground_truth" / "btf")
+    assert len(btf) == 9
+    assert (tmp_path / "ground_truth" / "height.exr").is_file()
+    assert (tmp_path / "contact_sheet.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["stages"]["dataset"]["samples"] == metrics["stages"]["dataset"]["samples"] == 5
+    assert saved["machine"]["cpu_count"] == os.cpu_count()
+
+
+def test_same_config_gives_the_same_samples(tmp_path):
+    cfg = app.to_config(_compose(TINY + ["output.ground_truth=false", "output.contact_sheet=false"]))
+    pipeline.run(cfg, tmp_path / "a")
+    pipeline.run(cfg, tmp_path / "b")
+    a, b = read_sampleset(tmp_path / "a" / "samples"), read_sampleset(tmp_path / "b" / "samples")
+    assert torch.equal(a.images, b.images) and torch.equal(a.configs, b.configs)
+
+
+def test_heightmap_dataset_renders_a_users_surface(tmp_path):
+    h = torch.zeros(24, 40)
+    h[8:16, 10:20] = 3.0
+    write_height(tmp_path / "height.exr", h)
+    cfg = app.to_config(_compose(["dataset=heightmap", f"dataset.height={tmp_path / 'height.exr'}",
+                                  "dataset.samples.count=4", "configs=ubo81:729"]))
+    pipeline.run(cfg, tmp_path / "run")
+    samples = read_sampleset(tmp_path / "run" / "samples")
+    assert samples.images.shape[-2:] == (24, 40)
+    assert read_sampleset(tmp_path / "run" / "ground_truth" / "btf").images.shape[0] == 9
+
+
+def test_folder_dataset_reads_captures(tmp_path):
+    images = torch.rand(3, 3, 16, 16)
+    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]],
+                                         dtype=torch.float64))
+    write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=configs))
+    cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}"]))
+    metrics = pipeline.run(cfg, tmp_path / "run")
+    assert metrics["stages"]["dataset"]["samples"] == 3
+    assert (tmp_path / "run" / "contact_sheet.png").is_file()
+
+
+def _cli(args, cwd):
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
+    return subprocess.run([sys.executable, "-m", "btftorch", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
+    res = _cli(["dataset=folder", f"dataset.path={tmp_path / 'missing'}", f"hydra.run.dir={tmp_path / 'r'}"],
+               tmp_path)
+    assert res.returncode == 2
+    out = res.stdout + res.stderr
+    assert "Traceback" not in out
+    assert str(tmp_path / "missing") in out and "does not exist" in out
+
+
+def test_cli_mistyped_key_fails_without_traceback(tmp_path):
+    res = _cli(["dataset.famly=x"], tmp_path)
+    assert res.returncode != 0
+    out = res.stdout + res.stderr
+    assert "famly" in out and "Traceback" not in out
+
+
+def test_runs_started_together_get_their_own_folders(tmp_path):
+    args = TINY + ["output.ground_truth=false", "output.contact_sheet=false"]
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    procs = [subprocess.Popen([sys.executable, "-m", "btftorch", *args], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
+    assert all(p.wait(timeout=120) == 0 for p in procs)
+    runs = list((tmp_path / "outputs").glob("*/*"))
+    assert len(runs) == 2
+    assert all((r / "samples" / "manifest.json").is_file() for r in runs)
+
+
+def test_user_conf_folder_joins_the_search_path(tmp_path):
+    exp = tmp_path / "conf" / "experiment"
+    exp.mkdir(parents=True)
+    (exp / "tiny.yaml").write_text("# @package _global_\ndataset:\n  size: [16, 16]\n  samples:\n"
+                                   "    count: 3\noutput:\n  ground_truth: false\n  contact_sheet: false\n")
+    res = _cli(["+experiment=tiny", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert read_sampleset(tmp_path / "r" / "samples").images.shape == (3, 3, 16, 16)
+
+
+def test_log_lines_appear_once(tmp_path):
+    res = _cli(TINY + ["output.ground_truth=false", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+    assert res.returncode == 0
+    out = res.stdout + res.stderr
+    assert out.count("stage dataset done") == 1
+    assert Path(tmp_path / "r" / "app.log").read_text().count("stage dataset done") == 1

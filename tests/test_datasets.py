@@ -1,0 +1,88 @@
+"""Datasets: configuration specs, synthetic ground truth, user height maps."""
+
+import json
+
+import pytest
+import torch
+
+from btftorch.datasets import (
+    heightmap_truth,
+    parse_configs,
+    render_samples,
+    sample_configs,
+    synthetic_truth,
+)
+from btftorch.errors import BtfInputError
+from btftorch.io import write_height
+from btftorch.render import render
+
+
+def test_ubo81_spec_is_the_full_81_by_81_set():
+    c = parse_configs("ubo81")
+    assert c.shape == (6561, 4)
+    assert len(torch.unique(c[:, 2:], dim=0)) == 81 and len(torch.unique(c[:, :2], dim=0)) == 81
+    assert torch.equal(parse_configs("ubo81:10"), c[::10])
+
+
+def test_json_and_csv_config_files(tmp_path):
+    rows = [[30.0, 0.0, 15.0, 90.0], [45.0, 180.0, 0.0, 0.0]]
+    (tmp_path / "a.json").write_text(json.dumps(rows))
+    (tmp_path / "b.json").write_text(json.dumps([dict(zip(["theta_l", "phi_l", "theta_v", "phi_v"], r))
+                                                 for r in rows]))
+    (tmp_path / "c.csv").write_text("phi_v,theta_v,phi_l,theta_l\n" + "\n".join(
+        f"{r[3]},{r[2]},{r[1]},{r[0]}" for r in rows))
+    (tmp_path / "d.csv").write_text("\n".join(",".join(map(str, r)) for r in rows))
+    for name in ("a.json", "b.json", "c.csv", "d.csv"):
+        assert parse_configs(str(tmp_path / name)).tolist() == rows, name
+
+
+@pytest.mark.parametrize("spec, content, match", [
+    ("ubo81:0", None, "stride"),
+    ("sphere42", None, "neither a direction set"),
+    ("missing.json", None, "does not exist"),
+    ("bad.json", "{not json", "cannot read"),
+    ("steep.csv", "95,0,0,0", "theta"),
+    ("short.csv", "10,0,0", "rows of theta_l"),
+])
+def test_bad_config_specs_name_the_key_and_the_problem(tmp_path, spec, content, match):
+    if content is not None:
+        (tmp_path / spec).write_text(content)
+    path = str(tmp_path / spec) if content is not None or spec.endswith("json") else spec
+    with pytest.raises(BtfInputError, match=match) as err:
+        parse_configs(path, key="configs")
+    assert "configs" in str(err.value)
+
+
+@pytest.mark.parametrize("kind", ["random", "rti", "ubo81"])
+def test_sample_configs_are_seeded_and_within_limits(kind):
+    a = sample_configs(kind, 20, seed=3, max_theta_l=70, max_theta_v=45)
+    b = sample_configs(kind, 20, seed=3, max_theta_l=70, max_theta_v=45)
+    c = sample_configs(kind, 20, seed=4, max_theta_l=70, max_theta_v=45)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert a.shape == (20, 4) and (a[:, 0] <= 70).all() and (a[:, 2] <= 45).all()
+    if kind == "rti":
+        assert (a[:, 2] == 0).all()
+
+
+def test_synthetic_samples_equal_a_direct_render_plus_noise_is_seeded():
+    truth = synthetic_truth("bumps", (32, 32), seed=1, albedo="height")
+    cfg = torch.tensor([[40.0, 10.0, 20.0, 100.0], [60.0, 250.0, 0.0, 0.0]], dtype=torch.float64)
+    s = render_samples(truth, cfg)
+    direct = render(truth.height, truth.albedo, torch.deg2rad(cfg), brdf=truth.brdf).images
+    assert torch.equal(s.images, direct)
+    n1, n2 = render_samples(truth, cfg, noise=0.01, seed=5), render_samples(truth, cfg, noise=0.01, seed=5)
+    assert torch.equal(n1.images, n2.images)
+    assert 0.005 < (n1.images - direct).std() < 0.02
+
+
+def test_heightmap_truth_is_zero_mean_and_rejects_nan(tmp_path):
+    h = torch.full((10, 12), 5.0)
+    h[2:4, 3:6] = 8.0
+    write_height(tmp_path / "h.exr", h)
+    truth = heightmap_truth(str(tmp_path / "h.exr"))
+    assert abs(truth.height.mean().item()) < 1e-6
+    assert truth.albedo.shape == (3, 10, 12)
+    h[0, 0] = float("nan")
+    write_height(tmp_path / "nan.exr", h)
+    with pytest.raises(BtfInputError, match="NaN"):
+        heightmap_truth(str(tmp_path / "nan.exr"))

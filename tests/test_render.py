@@ -1,0 +1,490 @@
+"""Known-answer tests of the heightfield renderer (btftorch.render).
+
+Frames (CONVENTIONS.md): x = image right (+column), y = image up (-row), z = normal; phi from
++x toward +y; one texel = one unit of height. Rectified images: pixel (r, c) shows what the
+view ray through the reference-plane point (c, r, 0) hits first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from btftorch.procedural import bumps
+from btftorch.render import Brdf, build_max_mipmap, render, render_template
+
+
+def cfg(*rows):
+    """Configurations (N, 4) in radians from rows of degrees (theta_l, phi_l, theta_v, phi_v)."""
+    return torch.deg2rad(torch.tensor(rows, dtype=torch.float64)).to(torch.float32)
+
+
+def box_map(shape, rows, cols, h):
+    """Flat ground (0) with a box of height h on texels rows[0]..rows[1], cols[0]..cols[1]."""
+    height = torch.zeros(shape)
+    height[rows[0]:rows[1] + 1, cols[0]:cols[1] + 1] = h
+    return height
+
+
+def gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+# ----------------------------------------------------------------------------- 1. flat plane
+
+
+def test_flat_plane_is_albedo_times_cos_theta_l():
+    H, W = 32, 40
+    height = torch.zeros(H, W)
+    albedo = torch.rand(3, H, W, generator=gen(0)) * 0.9 + 0.05
+    configs = cfg([0, 0, 0, 0], [30, 45, 0, 0], [60, 200, 0, 0], [80, 10, 0, 0],
+                  [45, 90, 75, 0], [80, 270, 75, 123], [20, 300, 40, 181], [0, 0, 75, 250],
+                  [80, 135, 60, 90])
+    res = render(height, albedo, configs)
+    assert res.images.shape == (configs.shape[0], 3, H, W)
+    assert res.hit.shape == (configs.shape[0], 3, H, W)
+    assert res.shadow.shape == (configs.shape[0], H, W)
+    cos_l = torch.cos(configs[:, 0].double()).float()
+    expected = albedo[None] * cos_l[:, None, None, None]
+    torch.testing.assert_close(res.images, expected, atol=1e-5, rtol=0)
+    assert not res.shadow.any()
+    # Rectified: every pixel sees its own texel on the plane, at any view.
+    rr, cc = torch.meshgrid(torch.arange(H, dtype=torch.float32),
+                            torch.arange(W, dtype=torch.float32), indexing="ij")
+    torch.testing.assert_close(res.hit[:, 0], cc.expand(len(configs), H, W), atol=1e-3, rtol=0)
+    torch.testing.assert_close(res.hit[:, 1], rr.expand(len(configs), H, W), atol=1e-3, rtol=0)
+    # At theta_v = 0 exactly (c, r, 0).
+    normal = configs[:, 2] == 0
+    assert torch.equal(res.hit[normal, 0], cc.expand(int(normal.sum()), H, W))
+    assert torch.equal(res.hit[normal, 1], rr.expand(int(normal.sum()), H, W))
+    assert torch.equal(res.hit[normal, 2], torch.zeros(int(normal.sum()), H, W))
+
+
+def test_flat_plane_offset_height_same_answer():
+    """A constant offset of the plane changes nothing in a rectified image."""
+    H, W = 32, 32
+    albedo = torch.rand(3, H, W, generator=gen(1))
+    configs = cfg([40, 10, 60, 200], [70, 100, 30, 300])
+    a = render(torch.zeros(H, W), albedo, configs)
+    b = render(torch.full((H, W), 2.5), albedo, configs)
+    torch.testing.assert_close(a.images, b.images, atol=1e-5, rtol=0)
+    assert not b.shadow.any()
+
+
+# ----------------------------------------------------------------------------- 2./3. box shadow
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "clamp"])
+@pytest.mark.parametrize("theta_l", [45.0, 60.0])
+def test_box_shadow_from_plus_x_falls_left(theta_l, boundary):
+    H, W, h = 32, 64, 6.0
+    r0, r1, c0, c1 = 12, 19, 40, 47
+    height = box_map((H, W), (r0, r1), (c0, c1), h)
+    albedo = torch.full((1, H, W), 0.5)
+    res = render(height, albedo, cfg([theta_l, 0, 0, 0]), boundary=boundary)
+    shadow = res.shadow[0]
+    # Only rows of the box, only ground left of the box (columns < c0; c0 - 1 is the foot of
+    # the bilinear ramp, the box's bottom edge).
+    rows, cols = shadow.nonzero(as_tuple=True)
+    assert rows.numel() > 0
+    assert rows.min() >= r0 and rows.max() <= r1
+    assert cols.max() <= c0 - 1
+    # The shadow is the same in every row of the box, contiguous from the box's foot.
+    for r in range(r0, r1 + 1):
+        shadowed = shadow[r].nonzero().squeeze(1)
+        assert shadowed.max() == c0 - 1
+        assert torch.equal(shadowed, torch.arange(int(shadowed.min()), c0))
+        # A ray from ground column c rises 1 / tan(theta_l) per texel and clears the box top
+        # (height h, reached at column c0) iff c0 - c > h tan(theta_l): the tip lies h tan
+        # theta_l left of the ramp top, so h tan theta_l - 1 left of the bottom edge c0 - 1.
+        tip = int(shadowed.min())
+        length_from_bottom_edge = (c0 - 1) - tip + 1  # shadowed ground texels, foot included
+        assert abs(length_from_bottom_edge - h * math.tan(math.radians(theta_l))) <= 1.0
+    # Shadowed pixels are black, the rest of the ground is lit Lambert.
+    img = res.images[0, 0]
+    assert torch.all(img[shadow] == 0)
+    ground = (height == 0) & ~shadow
+    torch.testing.assert_close(img[ground], torch.full_like(img[ground], 0.5 * math.cos(math.radians(theta_l))),
+                               atol=1e-5, rtol=0)
+    # No shadow on the lit (+x) side of the box.
+    assert not shadow[:, c1 + 1:].any()
+
+
+def test_box_shadow_from_image_top_falls_toward_higher_rows():
+    H, W, h, theta_l = 64, 32, 6.0, 60.0
+    r0, r1, c0, c1 = 12, 19, 10, 17
+    height = box_map((H, W), (r0, r1), (c0, c1), h)
+    res = render(height, torch.ones(1, H, W), cfg([theta_l, 90, 0, 0]))
+    shadow = res.shadow[0]
+    rows, cols = shadow.nonzero(as_tuple=True)
+    assert rows.numel() > 0
+    assert cols.min() >= c0 and cols.max() <= c1
+    assert rows.min() >= r1 + 1  # below the box in the image (image bottom = -y)
+    for c in range(c0, c1 + 1):
+        shadowed = shadow[:, c].nonzero().squeeze(1)
+        assert shadowed.min() == r1 + 1
+        assert torch.equal(shadowed, torch.arange(r1 + 1, int(shadowed.max()) + 1))
+        length = int(shadowed.max()) - (r1 + 1) + 1
+        assert abs(length - h * math.tan(math.radians(theta_l))) <= 1.0
+    # And from phi_l = 270 (image bottom) it falls toward lower rows.
+    res = render(height, torch.ones(1, H, W), cfg([theta_l, 270, 0, 0]))
+    rows, _ = res.shadow[0].nonzero(as_tuple=True)
+    assert rows.numel() > 0 and rows.max() <= r0 - 1
+
+
+def test_box_shadow_from_minus_x_falls_right():
+    H, W, h, theta_l = 32, 64, 6.0, 45.0
+    r0, r1, c0, c1 = 12, 19, 10, 17
+    height = box_map((H, W), (r0, r1), (c0, c1), h)
+    res = render(height, torch.ones(1, H, W), cfg([theta_l, 180, 0, 0]))
+    rows, cols = res.shadow[0].nonzero(as_tuple=True)
+    assert rows.numel() > 0
+    assert rows.min() >= r0 and rows.max() <= r1
+    assert cols.min() == c1 + 1
+    assert abs((cols.max() - c1) - h * math.tan(math.radians(theta_l))) <= 1.0
+
+
+# ----------------------------------------------------------------------------- 4. sinusoids
+
+
+def _lambert(normal, light):
+    return (normal * light[:, None, None]).sum(0).clamp_min(0)
+
+
+def _unit(*comps):
+    n = torch.stack(comps).double()
+    return n / n.norm(dim=0, keepdim=True)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_sinusoid_shading_matches_analytic_normal(axis):
+    H = W = 64
+    P, A = 32, 1.5
+    k = 2 * math.pi / P
+    idx = torch.arange(W, dtype=torch.float64)
+    wave = A * torch.sin(k * idx)
+    slope_true = A * k * torch.cos(k * idx)           # d/dcolumn (or d/drow) of the sine
+    slope_cd = A * math.sin(k) * torch.cos(k * idx)   # central difference = true * sinc(k)
+    if axis == "x":
+        height = wave[None, :].expand(H, W)
+        zeros = torch.zeros(H, W, dtype=torch.float64)
+        # n ∝ (-dh/dx, -dh/dy, 1), dh/dx = d/dcolumn.
+        n_true = _unit(-slope_true[None, :].expand(H, W), zeros, torch.ones(H, W))
+        n_cd = _unit(-slope_cd[None, :].expand(H, W), zeros, torch.ones(H, W))
+        lights = [(45, 0), (60, 180), (30, 45), (70, 0), (70, 180)]
+    else:
+        height = wave[:, None].expand(H, W)
+        zeros = torch.zeros(H, W, dtype=torch.float64)
+        # y = up = -row: dh/dy = -dh/drow, so n ∝ (0, +dh/drow, 1).
+        n_true = _unit(zeros, slope_true[:, None].expand(H, W), torch.ones(H, W))
+        n_cd = _unit(zeros, slope_cd[:, None].expand(H, W), torch.ones(H, W))
+        lights = [(45, 90), (60, 270), (30, 135), (70, 90), (70, 270)]
+    height = height.float().contiguous()
+    albedo = torch.rand(3, H, W, generator=gen(2)) * 0.8 + 0.2
+    configs = cfg(*[(t, p, 0, 0) for t, p in lights])
+    # Bilinear slopes are below A k = 0.29 < 1 / tan(70 deg): no cast shadow can occur.
+    res = render(height, albedo, configs, shadows=True)
+    assert not res.shadow.any()
+    # A grazing light (80 deg) has attached shadow (n . l < 0) somewhere: rendered without
+    # cast shadows, the clamp max(0, n . l) must appear.
+    res80 = render(height, albedo, cfg((80, lights[0][1], 0, 0)), shadows=False)
+    images = torch.cat((res.images, res80.images)).double()
+    all_lights = lights + [(80, lights[0][1])]
+    # Tolerance: the renderer's slope is the central difference A sin(k) cos(kx) = sinc(k) times
+    # the analytic one; |slope error| <= A k (1 - sin k / k), and n . l moves at most that much
+    # (|d n / d slope| = 1 / (1 + s^2) <= 1; albedo <= 1; max(0, .) is 1-Lipschitz).
+    tol = A * k * (1 - math.sin(k) / k) + 1e-5
+    for i, (t, p) in enumerate(all_lights):
+        light = torch.tensor([math.sin(math.radians(t)) * math.cos(math.radians(p)),
+                              math.sin(math.radians(t)) * math.sin(math.radians(p)),
+                              math.cos(math.radians(t))], dtype=torch.float64)
+        exp_true = albedo.double() * _lambert(n_true, light)
+        exp_cd = albedo.double() * _lambert(n_cd, light)
+        assert (images[i] - exp_true).abs().max() <= tol, (t, p)
+        # And exactly the central-difference normal.
+        assert (images[i] - exp_cd).abs().max() <= 1e-5, (t, p)
+    assert (images[-1] == 0).any() and (images[-1] > 0).any()
+    # The wrong sign of the slope would be visibly off: a sanity check that the test bites.
+    wrong = albedo.double() * _lambert(n_true * torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)[:, None, None],
+                                       torch.tensor([math.sin(math.radians(45)) * math.cos(math.radians(lights[0][1])),
+                                                     math.sin(math.radians(45)) * math.sin(math.radians(lights[0][1])),
+                                                     math.cos(math.radians(45))], dtype=torch.float64))
+    assert (images[0] - wrong).abs().max() > 10 * tol
+
+
+# ----------------------------------------------------------------------------- 5./7. maxmip vs fixed
+
+
+AGREE_CONFIGS = ([45, 0, 0, 0], [75, 30, 75, 200], [60, 90, 45, 10], [30, 10, 75, 0],
+                 [75, 135, 60, 300], [70, 250, 30, 45])
+
+
+def _agreement(height, configs):
+    albedo = torch.ones(1, *height.shape)
+    a = render(height, albedo, configs, method="maxmip")
+    b = render(height, albedo, configs, method="fixed", step=0.05)
+    shadow_agree = (a.shadow == b.shadow).float().mean((1, 2))
+    hit_close = ((a.hit - b.hit).abs().amax(1) <= 0.05).float().mean((1, 2))
+    return a, shadow_agree, hit_close
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_maxmip_agrees_with_fixed_step(seed):
+    # Band-limited periodic noise, Gaussian filter of std 1.5 texels, 4 texels peak to peak.
+    height = bumps((64, 64), seed=seed, amplitude=4.0, feature_size=6.0)
+    configs = cfg(*AGREE_CONFIGS)
+    res, shadow_agree, hit_close = _agreement(height, configs)
+    assert res.shadow.float().mean() > 0.05  # the test sees shadows at all
+    assert (shadow_agree >= 0.995).all(), shadow_agree.tolist()
+    assert (hit_close >= 0.99).all(), hit_close.tolist()
+    # Hits lie on the surface.
+    rows_h, cols_w = height.shape
+    hu, hv, hz = res.hit.unbind(1)
+    surf = _bilinear_periodic(height, hu, hv)
+    assert (surf - hz).abs().max() < 1e-4
+    # View rays of rectified pixels pass through (c, r, 0): the hit is on that line.
+    rr, cc = torch.meshgrid(torch.arange(rows_h, dtype=torch.float32),
+                            torch.arange(cols_w, dtype=torch.float32), indexing="ij")
+    for i, (_, _, tv, pv) in enumerate(AGREE_CONFIGS):
+        tv, pv = math.radians(tv), math.radians(pv)
+        # point = (c, r, 0) - s * (omega_v in grid axes), going back up toward the camera:
+        # hit = (c, r, 0) + z (tan tv) (cos pv, -sin pv) in (column, row).
+        exp_u = cc + hz[i] * math.tan(tv) * math.cos(pv)
+        exp_v = rr - hz[i] * math.tan(tv) * math.sin(pv)
+        assert (hu[i] - exp_u).abs().max() < 2e-3
+        assert (hv[i] - exp_v).abs().max() < 2e-3
+
+
+def _bilinear_periodic(height, u, v):
+    H, W = height.shape
+    cu, cv = torch.floor(u), torch.floor(v)
+    a, b = u - cu, v - cv
+    c0, r0 = cu.long() % W, cv.long() % H
+    c1, r1 = (c0 + 1) % W, (r0 + 1) % H
+    top = torch.lerp(height[r0, c0], height[r0, c1], a)
+    bot = torch.lerp(height[r1, c0], height[r1, c1], a)
+    return torch.lerp(top, bot, b)
+
+
+def test_non_power_of_two_map():
+    height = bumps((48, 80), seed=3, amplitude=4.0, feature_size=6.0)
+    configs = cfg(*AGREE_CONFIGS)
+    res, shadow_agree, hit_close = _agreement(height, configs)
+    assert res.images.shape == (len(AGREE_CONFIGS), 1, 48, 80)
+    assert torch.isfinite(res.images).all()
+    assert (shadow_agree >= 0.995).all(), shadow_agree.tolist()
+    assert (hit_close >= 0.99).all(), hit_close.tolist()
+    pyr = build_max_mipmap(height)
+    assert pyr.flat[pyr.offsets[-1]] == pytest.approx(float(height.max()))
+    assert int(pyr.widths[-1]) == 1 and int(pyr.rows[-1]) == 1
+    # Level 0 is the max of each bilinear cell's four corners (periodic).
+    lvl0 = pyr.flat[:48 * 80].reshape(48, 80)
+    exp = torch.stack((height, height.roll(-1, 1), height.roll(-1, 0), height.roll((-1, -1), (0, 1)))).amax(0)
+    assert torch.equal(lvl0, exp)
+    # Every level k bounds the cells it covers (ceil pooling).
+    for k in range(1, pyr.offsets.numel()):
+        w, r = int(pyr.widths[k]), int(pyr.rows[k])
+        assert w == math.ceil(int(pyr.widths[k - 1]) / 2) and r == math.ceil(int(pyr.rows[k - 1]) / 2)
+
+
+# ----------------------------------------------------------------------------- 6. grazing view
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "clamp"])
+def test_grazing_view_box_occludes_ground_behind_it(boundary):
+    H, W, h = 32, 96, 6.0
+    r0, r1, c0, c1 = 12, 19, 60, 67
+    height = box_map((H, W), (r0, r1), (c0, c1), h)
+    albedo = torch.full((1, H, W), 0.5)
+    albedo[:, height > 0] = 0.9
+    res = render(height, albedo, cfg([0, 0, 75, 0]), boundary=boundary)
+    hu, hv, hz = res.hit[0]
+    reach = h * math.tan(math.radians(75))  # 22.4 texels
+    cols = torch.arange(W)
+    for r in range(r0, r1 + 1):
+        # The ray through (c, r, 0) came down from the +x side (toward the camera) at slope
+        # 1 / tan 75; it passes over the box top edge (column c0) at height (c0 - c) / tan 75.
+        occluded = (cols <= c0 - 1) & ((c0 - cols) < reach - 1)
+        visible = (cols <= c0 - 1) & ((c0 - cols) > reach + 1)
+        assert occluded.sum() >= 20 and visible.sum() >= 30
+        assert (hz[r, occluded] > 1e-3).all()
+        assert ((hu[r, occluded] >= c0 - 1) & (hu[r, occluded] <= c1 + 1)).all()
+        torch.testing.assert_close(hv[r, occluded], torch.full_like(hv[r, occluded], float(r)))
+        torch.testing.assert_close(hz[r, visible], torch.zeros_like(hz[r, visible]), atol=1e-4, rtol=0)
+        torch.testing.assert_close(hu[r, visible], cols[visible].float(), atol=1e-3, rtol=0)
+        # The camera side sees the ground in front of the box.
+        front = cols >= c1 + 2
+        torch.testing.assert_close(hz[r, front], torch.zeros_like(hz[r, front]), atol=1e-4, rtol=0)
+        torch.testing.assert_close(hu[r, front], cols[front].float(), atol=1e-3, rtol=0)
+        # Seeing the box shows the box's albedo (its top is lit at theta_l = 0).
+        top = occluded & (hz[r] > h - 1e-3)
+        torch.testing.assert_close(res.images[0, 0, r, top], torch.full_like(res.images[0, 0, r, top], 0.9))
+    # The shadow of view shows up in the image: box albedo seen at ground texels.
+    assert (res.images[0, 0, r0:r1 + 1, c0 - 15:c0 - 1] == 0.9).all()
+    # Rows away from the box see themselves.
+    away = torch.ones(H, dtype=torch.bool)
+    away[r0 - 1:r1 + 2] = False
+    torch.testing.assert_close(hz[away], torch.zeros_like(hz[away]), atol=1e-4, rtol=0)
+
+
+# ----------------------------------------------------------------------------- 8. boundary
+
+
+def test_periodic_shadow_wraps_across_border_clamp_does_not():
+    H, W, h, theta_l = 32, 64, 6.0, 45.0
+    r0, r1 = 10, 17
+    height = box_map((H, W), (r0, r1), (0, 5), h)  # touches the left border
+    configs = cfg([theta_l, 0, 0, 0])  # light from +x: shadow toward -x, across the border
+    per = render(height, torch.ones(1, H, W), configs, boundary="periodic").shadow[0]
+    rows, cols = per.nonzero(as_tuple=True)
+    assert rows.numel() > 0
+    assert rows.min() >= r0 and rows.max() <= r1
+    assert cols.min() >= W - 8 and cols.max() == W - 1
+    for r in range(r0, r1 + 1):
+        length = int(per[r].sum())
+        assert abs(length - h * math.tan(math.radians(theta_l))) <= 1.0
+    clamp = render(height, torch.ones(1, H, W), configs, boundary="clamp").shadow[0]
+    assert not clamp.any()
+    # A box on the right border with light from -x: wraps onto the left columns.
+    height = box_map((H, W), (r0, r1), (W - 6, W - 1), h)
+    configs = cfg([theta_l, 180, 0, 0])
+    per = render(height, torch.ones(1, H, W), configs, boundary="periodic").shadow[0]
+    rows, cols = per.nonzero(as_tuple=True)
+    assert rows.numel() > 0 and cols.min() == 0 and cols.max() <= 7
+    assert not render(height, torch.ones(1, H, W), configs, boundary="clamp").shadow.any()
+
+
+def test_clamp_boundary_view_does_not_wrap():
+    """A grazing view near the border sees the wrapped box only with periodic boundaries."""
+    H, W, h = 32, 64, 6.0
+    height = box_map((H, W), (10, 17), (0, 5), h)
+    configs = cfg([0, 0, 75, 0])  # camera toward +x: rays come from +x, cross the right border
+    per = render(height, torch.ones(1, H, W), configs, boundary="periodic")
+    clamp = render(height, torch.ones(1, H, W), configs, boundary="clamp")
+    right = slice(W - 10, W)
+    assert (per.hit[0, 2, 10:18, right] > 1e-3).all()   # sees the box across the border
+    assert (per.hit[0, 0, 10:18, right] >= W - 1).all()  # unwrapped column
+    torch.testing.assert_close(clamp.hit[0, 2, 10:18, right], torch.zeros(8, 10), atol=1e-4, rtol=0)
+
+
+# ----------------------------------------------------------------------------- 9. template
+
+
+def test_template_is_render_with_uniform_albedo():
+    height = bumps((32, 48), seed=4, amplitude=4.0, feature_size=8.0)
+    configs = cfg([30, 20, 0, 0], [60, 100, 45, 270], [75, 200, 60, 10])
+    t = render_template(height, configs)
+    r = render(height, torch.ones(1, *height.shape), configs)
+    assert t.images.shape == (3, 1, 32, 48)
+    assert torch.equal(t.images, r.images)
+    assert torch.equal(t.shadow, r.shadow)
+    b = Brdf(specular=0.3, roughness=0.25)
+    t = render_template(height, configs, brdf=b, boundary="clamp")
+    r = render(height, torch.ones(1, *height.shape), configs, brdf=b, boundary="clamp")
+    assert torch.equal(t.images, r.images)
+
+
+# ----------------------------------------------------------------------------- 10. glossy
+
+
+def test_glossy_lobe_peaks_at_mirror_configuration():
+    H = W = 32
+    height = torch.zeros(H, W)
+    albedo = torch.full((3, H, W), 0.5)
+    brdf = Brdf(specular=0.5, roughness=0.2)
+    configs = cfg([30, 0, 30, 180], [50, 120, 50, 300],   # mirror
+                  [60, 0, 60, 0], [60, 90, 70, 80], [30, 0, 0, 0])  # far from it
+    lam = render(height, albedo, configs).images
+    gl = render(height, albedo, configs, brdf=brdf).images
+    diff = gl - lam
+    assert torch.isfinite(gl).all()
+    assert (diff >= -1e-6).all()
+    assert (diff[:2] > 1.0).all()          # strong highlight at the mirror configuration
+    assert (diff[2:] < 0.05).all()         # small far from it
+    # Same on all texels and channels of a flat plane.
+    assert (diff[:2].amax((1, 2, 3)) - diff[:2].amin((1, 2, 3))).abs().max() < 1e-5
+
+
+def test_glossy_lobe_energy_is_bounded():
+    """(1 / (pi cos theta_i)) * integral of the specular value * cos theta_o over the view
+    hemisphere = the lobe's directional albedo: positive and at most `specular`."""
+    height = torch.zeros(2, 2)
+    albedo = torch.zeros(1, 2, 2)
+    spec = 0.5
+    brdf = Brdf(specular=spec, roughness=0.2)
+    n_t, n_p = 90, 120
+    dt, dp = (math.pi / 2) / n_t, 2 * math.pi / n_p
+    tv = (torch.arange(n_t, dtype=torch.float64) + 0.5) * dt
+    pv = (torch.arange(n_p, dtype=torch.float64) + 0.5) * dp
+    tt, pp = torch.meshgrid(tv, pv, indexing="ij")
+    for theta_i in (0.0, 30.0, 60.0):
+        ti = math.radians(theta_i)
+        configs = torch.stack((torch.full_like(tt, ti), torch.full_like(tt, math.pi), tt, pp), -1).reshape(-1, 4)
+        value = render(height, albedo, configs.float(), brdf=brdf).images[:, 0, 0, 0].double()
+        assert torch.isfinite(value).all() and (value >= 0).all()
+        weight = (torch.cos(tt) * torch.sin(tt)).reshape(-1) * dt * dp
+        e = float((value * weight).sum()) / (math.pi * math.cos(ti))
+        assert 0.5 * spec < e <= spec * 1.02, (theta_i, e)
+
+
+# ----------------------------------------------------------------------------- 11. intensity
+
+
+def test_light_intensity_scales_channels():
+    height = bumps((32, 32), seed=5, amplitude=3.0, feature_size=8.0)
+    albedo = torch.rand(3, 32, 32, generator=gen(6))
+    configs = cfg([30, 0, 0, 0], [60, 100, 45, 270])
+    intensity = torch.tensor([[1.0, 0.5, 2.0], [0.25, 3.0, 0.0]])
+    a = render(height, albedo, configs)
+    b = render(height, albedo, configs, light_intensity=intensity)
+    torch.testing.assert_close(b.images, a.images * intensity[:, :, None, None], atol=1e-6, rtol=1e-6)
+    assert torch.equal(a.shadow, b.shadow)
+
+
+# ----------------------------------------------------------------------------- 12. bad arguments
+
+
+@pytest.mark.parametrize("kwargs, configs, albedo_shape", [
+    ({}, [[math.pi / 2, 0, 0, 0]], (1, 16, 16)),
+    ({}, [[0, 0, math.pi / 2, 0]], (1, 16, 16)),
+    ({}, [[0, 0, 1.6, 0]], (1, 16, 16)),
+    ({}, [[-0.1, 0, 0, 0]], (1, 16, 16)),
+    ({}, [[0, 0, 0, 0]], (1, 16, 15)),
+    ({}, [[0, 0, 0, 0]], (1, 15, 16)),
+    ({}, [[0, 0, 0]], (1, 16, 16)),
+    ({}, [0, 0, 0, 0], (1, 16, 16)),
+    ({}, [[[0, 0, 0, 0]]], (1, 16, 16)),
+    ({}, [[float("nan"), 0, 0, 0]], (1, 16, 16)),
+    ({"boundary": "wrap"}, [[0, 0, 0, 0]], (1, 16, 16)),
+    ({"method": "dda"}, [[0, 0, 0, 0]], (1, 16, 16)),
+    ({"light_intensity": torch.ones(2, 1)}, [[0, 0, 0, 0]], (1, 16, 16)),
+    ({"light_intensity": torch.ones(1, 3)}, [[0, 0, 0, 0]], (1, 16, 16)),
+])
+def test_bad_arguments_raise_value_error(kwargs, configs, albedo_shape):
+    with pytest.raises(ValueError):
+        render(torch.zeros(16, 16), torch.ones(albedo_shape), torch.tensor(configs, dtype=torch.float64), **kwargs)
+
+
+def test_bad_albedo_rank_and_height_rank():
+    with pytest.raises(ValueError):
+        render(torch.zeros(16, 16), torch.ones(16, 16), cfg([0, 0, 0, 0]))
+    with pytest.raises(ValueError):
+        render(torch.zeros(1, 16, 16), torch.ones(1, 16, 16), cfg([0, 0, 0, 0]))
+    with pytest.raises(ValueError):
+        render_template(torch.zeros(16, 16), cfg([90, 0, 0, 0]))
+
+
+# ----------------------------------------------------------------------------- 13. compiled
+
+
+@pytest.mark.slow
+def test_compiled_matches_eager():
+    height = bumps((32, 32), seed=7, amplitude=4.0, feature_size=8.0)
+    albedo = torch.rand(3, 32, 32, generator=gen(8))
+    configs = cfg([45, 30, 0, 0], [70, 200, 60, 10], [30, 100, 75, 250])
+    eager = render(height, albedo, configs, method="maxmip")
+    comp = render(height, albedo, configs, method="maxmip", compiled=True)
+    torch.testing.assert_close(comp.images, eager.images, atol=1e-5, rtol=0)
+    assert (comp.shadow != eager.shadow).float().mean() < 1e-3
