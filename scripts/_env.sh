@@ -1,0 +1,15 @@
+# Sourced by scripts/run and scripts/test: make .venv with btftorch and its dev extras.
+# Re-installs only when pyproject.toml changed since the last install.
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+stamp=.venv/.btftorch-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -e ".[dev]"
+  touch "$stamp"
+fi
+# torch's idle OpenMP workers must sleep, not spin: spinning makes small ops 10-100x slower
+# on machines with few cores.
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
