@@ -169,7 +169,7 @@ def render_samples(truth: GroundTruth, configs_deg: torch.Tensor, *, noise: floa
                    compiled: bool = False) -> SampleSet:
     """Rectified images of a known material at configurations (N, 4) in degrees, as a SampleSet."""
     images = render(truth.height, truth.albedo, torch.deg2rad(configs_deg), brdf=truth.brdf,
-                    boundary=truth.boundary, compiled=compiled).images
+                    boundary=truth.boundary, compiled=compiled, progress=True).images
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
     return SampleSet(images=images, configs=torch.deg2rad(configs_deg))

@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from .conventions import BOUNDARIES
 from .geometry import config_directions
@@ -139,8 +140,11 @@ def _first_root(corners, a0, b0, du, dv, z0, dz, span):
     q = -0.5 * (b_coef + torch.where(b_coef >= 0, sq, -sq))
     r1 = torch.where(c_coef != 0, q / c_coef, inf)
     r2 = torch.where(q != 0, a_coef / q, inf)
-    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= span), r1, inf)
-    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= span), r2, inf)
+    # Roots up to _ADVANCE past the exit count here: the next cell starts that far on, and a
+    # hit exactly on a border (rounding puts it either side) must not be missed.
+    reach = span + _ADVANCE
+    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= reach), r1, inf)
+    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= reach), r2, inf)
     root = torch.minimum(r1, r2)
     return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
 
@@ -184,7 +188,9 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
     t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
     z_t = oz + dz * t
-    z_low = torch.where(dz < 0, oz + dz * t_exit, z_t)
+    # The lowest point of the ray in the cell, reaching _ADVANCE past the exit like the root
+    # search, so a hit exactly on the border is not lost to rounding.
+    z_low = torch.where(dz < 0, oz + dz * (t_exit + _ADVANCE), z_t)
     width = widths[level]
     cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
     cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
@@ -245,12 +251,22 @@ _COMPILED: dict[str, object] = {}
 
 
 def _kernel(name: str, compiled: bool):
-    """The step function `name`, fused by torch.compile when asked (compiled once a process)."""
-    fn = {"maxmip": _maxmip_step, "fixed": _fixed_step, "bisect": _bisect}[name]
+    """The step function `name`, fused by torch.compile when asked (compiled once a process).
+
+    Calls with a size-1 dimension run eagerly: torch.compile specialises sizes 0 and 1, so
+    they would cost a second compile (tens of seconds) for a trivial batch.
+    """
+    fn = {"maxmip": _maxmip_step, "fixed": _fixed_step, "bisect": _bisect, "shade": _shade_hits}[name]
     if not compiled:
         return fn
     if name not in _COMPILED:
-        _COMPILED[name] = torch.compile(fn, dynamic=True)
+        fused = torch.compile(fn, dynamic=True)
+
+        def call(*args):
+            tiny = any(isinstance(a, torch.Tensor) and 1 in a.shape for a in args)
+            return (fn if tiny else fused)(*args)
+
+        _COMPILED[name] = call
     return _COMPILED[name]
 
 
@@ -350,25 +366,39 @@ def _sample_field(field: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torc
 
 def shade(normal: torch.Tensor, albedo: torch.Tensor, omega_l: torch.Tensor, omega_v: torch.Tensor,
           brdf: Brdf) -> torch.Tensor:
-    """Radiance (R, C) of texels with unit normals (R, 3) and albedo (R, C) for directions (R, 3)."""
+    """Radiance (..., C) of texels with unit normals (..., 3) and albedo (..., C).
+
+    omega_l, omega_v (..., 3) broadcast against the normals: unit light and view directions.
+    """
+    return _shade(normal, albedo, omega_l, omega_v, brdf.specular, brdf.roughness)
+
+
+def _shade(normal, albedo, omega_l, omega_v, specular: float, roughness: float):
     cos_i = (normal * omega_l).sum(-1)
-    lit = cos_i.clamp_min(0)
-    value = albedo * lit[:, None]
-    if brdf.specular > 0:
+    value = albedo * cos_i.clamp_min(0)[..., None]
+    if specular > 0:
         cos_o = (normal * omega_v).sum(-1).clamp_min(1e-6)
         half = F.normalize(omega_l + omega_v, dim=-1)
         cos_h = (normal * half).sum(-1).clamp_min(0)
-        alpha2 = max(brdf.roughness, 1e-3) ** 2
+        alpha2 = max(roughness, 1e-3) ** 2
         d = alpha2 / (math.pi * (cos_h.square() * (alpha2 - 1) + 1).square())
 
         def smith(c):
             c = c.clamp_min(1e-6)
             return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
 
-        g = smith(cos_i) * smith(cos_o)
-        spec = brdf.specular * math.pi * d * g / (4 * cos_o)
-        value = value + torch.where(cos_i > 0, spec, torch.zeros_like(spec))[:, None]
+        spec = specular * math.pi * d * smith(cos_i) * smith(cos_o) / (4 * cos_o)
+        value = value + torch.where(cos_i > 0, spec, torch.zeros_like(spec))[..., None]
     return value
+
+
+def _shade_hits(field, hit_u, hit_v, in_shadow, omega_l, omega_v, specular: float, roughness: float):
+    """Radiance (K, P, C) at hit points (K, P) from the texel field, for K direction pairs (K, 3)."""
+    k, p = hit_u.shape
+    data = _sample_field(field, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p, -1)
+    normal = F.normalize(torch.cat((-data[..., :2], torch.ones_like(data[..., :1])), -1), dim=-1)
+    value = _shade(normal, data[..., 2:], omega_l[:, None], omega_v[:, None], specular, roughness)
+    return value * (~in_shadow)[..., None]
 
 
 def _check_inputs(height, albedo, configs, light_intensity, boundary):
@@ -392,13 +422,16 @@ def _check_inputs(height, albedo, configs, light_intensity, boundary):
 def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
            brdf: Brdf = Brdf(), light_intensity: torch.Tensor | None = None,
            boundary: str = "periodic", shadows: bool = True, method: str = "maxmip",
-           step: float = 0.1, compiled: bool = False, chunk: int = DEFAULT_CHUNK) -> RenderResult:
+           step: float = 0.1, compiled: bool = False, chunk: int = DEFAULT_CHUNK,
+           progress: bool = False) -> RenderResult:
     """Rectified images of a height map under N (light, view) configurations.
 
     height (H, W) in texels; albedo (C, H, W); configs (N, 4) radians
     (theta_l, phi_l, theta_v, phi_v); light_intensity (N, C) or None for white unit light.
     boundary: "periodic" (the sample tiles) or "clamp" (edges extend outward).
     method: "maxmip" (maximum-mipmap traversal) or "fixed" (reference, `step` texels).
+    compiled: fuse the marchers with torch.compile (pays off above ~10 M pixels).
+    chunk: pixels rendered together (bounds memory). progress: a progress bar on a terminal.
     Returns a :class:`RenderResult`; images (N, C, H, W).
 
     >>> h = torch.zeros(8, 8); rho = torch.full((1, 8, 8), 0.5)
@@ -439,7 +472,8 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     shadow_out = torch.zeros(n_cfg, pixels, dtype=torch.bool)
     per_chunk = max(1, chunk // pixels)
     max_steps = 0
-    for first in range(0, n_cfg, per_chunk):
+    chunks = range(0, n_cfg, per_chunk)
+    for first in tqdm(chunks, desc="render", unit="chunk", leave=False, disable=None if progress else True):
         idx = torch.arange(first, min(first + per_chunk, n_cfg))
         wl, wv = omega_l[idx], omega_v[idx]
         hit_u, hit_v, hit_z, steps = _view_hits(pyr, march, wv, cc, rr, z_top, z_bottom)
@@ -448,12 +482,8 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         if shadows:
             in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top)
             max_steps = max(max_steps, steps)
-        data = _sample_field(field, hit_u.reshape(-1), hit_v.reshape(-1))
-        normal = F.normalize(torch.cat((-data[:, :2], torch.ones_like(data[:, :1])), 1), dim=1)
-        k = idx.numel()
-        rep = lambda w: w.repeat_interleave(pixels, 0)  # noqa: E731 - one direction per pixel
-        value = shade(normal, data[:, 2:], rep(wl), rep(wv), brdf).reshape(k, pixels, n_chan)
-        value = value * (~in_shadow)[..., None]
+        value = _kernel("shade", compiled)(field, hit_u, hit_v, in_shadow, wl, wv, brdf.specular,
+                                           brdf.roughness)
         if light_intensity is not None:
             value = value * light_intensity[idx].to(torch.float32)[:, None, :]
         images[idx] = value.permute(0, 2, 1)

@@ -11,22 +11,25 @@ What is measured, per height family (procedural, default amplitude, fixed seed):
 * speed: views * H * W / median wall time of one full render (all views, shadows on), for
   the max-mipmap and for every fixed step of --steps. Each configuration runs in a fresh
   worker process (this script with a hidden flag) so that compile caches and memory peaks do
-  not mix; in the worker an untimed warm-up render of the same H x W (and the same method and
-  step; --warmup-views views) comes first, which is where torch.compile compiles.
+  not mix; in the worker an untimed warm-up render comes first, by default the timed render
+  itself (same H x W, views, method and step), which is where torch.compile compiles. (A
+  warm-up with fewer views is cheaper but can leave recompiles to the timed renders: e.g. a
+  batch of 3 views is specialised to 3 = the channel count by dynamo's duck sizing.)
 * accuracy, against a very fine fixed-step render (--reference-step) of --reference-views
   views spread evenly over the benchmark views, evaluated on those views only (taken from the
   last timed render): shadow-mask agreement (fraction of pixels), fraction of pixels whose hit
   point (column, row, height) lies within 0.05 texel of the reference's, and image PSNR in dB
   (peak 1.0 = a white Lambertian texel facing the light).
-* equal accuracy: the cheapest fixed step whose shadow agreement is at least the
-  max-mipmap's minus 0.1 percentage point; if none in the sweep reaches it, the finest step
+* equal accuracy: the cheapest fixed step whose shadow agreement and hit accuracy are both
+  at least the max-mipmap's minus 0.05 percentage point; if none in the sweep reaches it, the finest step
   (and the summary says so). ratio = max-mipmap speed / that fixed step's speed.
 * memory: peak resident set of the worker during the timed renders (VmHWM of
   /proc/self/status, reset after the warm-up through /proc/self/clear_refs; where that is not
   possible, the whole worker's peak). Also in the CSV: ru_maxrss of the worker
-  (resource.getrusage, whole lifetime, compile included; Linux may carry the parent's peak
-  into it at exec), the resident set just before the timed renders and the difference
-  (the renderer's own working set, as seen by the OS; tracemalloc does not see torch).
+  (resource.getrusage, whole lifetime: warm-up and compile included), the resident set just
+  before the timed renders and the difference (the renderer's own working set as the OS
+  sees it; tracemalloc does not see torch). Most of the peak is the baseline of a process
+  that has imported torch.
 
 Outputs in --out: bench_render.csv (one row per family x method x step), bench_render.png
 (speed against shadow agreement), both written atomically.
@@ -68,7 +71,7 @@ from btftorch.procedural import make_albedo, make_height  # noqa: E402
 from btftorch.render import DEFAULT_CHUNK, Brdf, render  # noqa: E402
 
 HIT_TOL = 0.05  # texels
-AGREE_SLACK = 0.001  # 0.1 percentage point
+AGREE_SLACK = 0.0005  # 0.05 percentage point
 CSV_FIELDS = [
     "family", "method", "step", "views", "size", "time_median_s", "time_all_s", "mpix_per_s",
     "shadow_agree", "hit_within_0.05", "psnr_db", "peak_rss_mib", "compiled", "threads",
@@ -125,6 +128,9 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -173,6 +179,7 @@ def worker(spec: dict) -> None:
         render(height, albedo, configs[spec["warmup_pos"]], **kwargs)
         warmup_s = time.perf_counter() - t0
 
+    ru_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB; before the reset
     reset = _reset_peak_rss()
     rss_before = _status_kib("VmRSS")
     times, keep, steps = [], None, 0
@@ -185,7 +192,9 @@ def worker(spec: dict) -> None:
         steps = res.steps
         del res  # do not hold one render's output through the next
     peak = _status_kib("VmHWM")
-    ru = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    # Linux derives ru_maxrss from the same high-water mark, so after the reset it only sees
+    # the timed renders; the max with the value before the reset is the whole worker's peak.
+    ru = max(ru_warm, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     torch.save({
         "times": times, "warmup_s": warmup_s, "steps": steps,
         "images": keep[0], "hit": keep[1], "shadow": keep[2],
@@ -220,8 +229,9 @@ def accuracy(res: dict, ref: dict) -> tuple[float, float, float]:
 
 
 def equal_accuracy(mm: dict, fixed: list[dict]) -> tuple[dict, bool]:
-    """The cheapest fixed row whose shadow agreement reaches the max-mipmap's (minus 0.1 pp)."""
-    ok = [r for r in fixed if r["shadow_agree"] >= mm["shadow_agree"] - AGREE_SLACK]
+    """The cheapest fixed row as accurate as the max-mipmap (minus 0.05 pp) on shadows and hits."""
+    ok = [r for r in fixed if r["shadow_agree"] >= mm["shadow_agree"] - AGREE_SLACK
+          and r["hit_within_0.05"] >= mm["hit_within_0.05"] - AGREE_SLACK]
     if ok:
         return min(ok, key=lambda r: r["time_median_s"]), True
     return min(fixed, key=lambda r: r["step"]), False
@@ -255,7 +265,8 @@ def write_chart(path: Path, rows: list[dict], args, title_info: str) -> None:
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
     def xval(agree):
-        return 100 * (1 - agree) if args.logx else 100 * agree
+        # on the log axis a perfect agreement sits at 1e-4 % (below one pixel in a million)
+        return max(100 * (1 - agree), 1e-4) if args.logx else 100 * agree
 
     for i, fam in enumerate(args.families):
         c = colors[i % len(colors)]
@@ -279,7 +290,13 @@ def write_chart(path: Path, rows: list[dict], args, title_info: str) -> None:
         ax.set_xlabel("shadow disagreement with the reference (%, log; better to the right)")
     else:
         ax.set_xlabel("shadow agreement with the reference (%)")
+        ax.ticklabel_format(axis="x", useOffset=False, style="plain")
     ax.set_yscale("log")
+    from matplotlib.ticker import FormatStrFormatter
+
+    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+    ax.tick_params(axis="y", which="minor", labelsize=7)
     ax.set_ylabel("shaded + shadow-tested pixels per second (Mpix/s, log)")
     ax.set_title(title_info, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
@@ -308,11 +325,12 @@ def parse_args(argv=None):
     p.add_argument("--compiled", action=argparse.BooleanOptionalAction, default=True,
                    help="torch.compile the marchers (compiled in the untimed warm-up)")
     p.add_argument("--steps", default="0.4,0.2,0.1,0.05", help="fixed-step sizes (texels)")
-    p.add_argument("--reference-step", type=float, default=0.01, help="fixed step of the reference")
+    p.add_argument("--reference-step", type=float, default=0.005, help="fixed step of the reference")
     p.add_argument("--reference-views", type=int, default=9,
                    help="views (spread evenly over the benchmark views) that accuracy uses")
     p.add_argument("--warmup-views", type=int, default=0,
-                   help="views of the warm-up render (0: as many as --reference-views)")
+                   help="views of the warm-up render (0: all, the timed render itself; fewer "
+                        "can leave recompiles to the timed renders)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="render chunk (pixels)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--target-mpix", type=float, default=2.0)
@@ -357,7 +375,7 @@ def main(argv=None) -> None:
     n_views = len(view_idx)
     eval_pos = spread(n_views, args.reference_views)
     ref_idx = [view_idx[i] for i in eval_pos]
-    n_warm = args.warmup_views or len(eval_pos)
+    n_warm = args.warmup_views or n_views
     warm_pos = spread(n_views, n_warm)
     pix = n_views * args.size * args.size
     ver = torch.__version__

@@ -67,22 +67,6 @@ def test_flat_plane_normal_view_exact():
     assert torch.equal(res.hit[:, 2], torch.zeros_like(rr))
 
 
-def test_flat_plane_oblique_view_close():
-    """Oblique views of a flat plane: right to the 1e-4 texel the ray marcher advances by."""
-    res, expected, rr, cc = _flat_case(FLAT_OBLIQUE_VIEW)
-    torch.testing.assert_close(res.images, expected, atol=2e-4, rtol=0)
-    assert not res.shadow.any()
-    torch.testing.assert_close(res.hit[:, 0], cc, atol=2e-4, rtol=0)
-    torch.testing.assert_close(res.hit[:, 1], rr, atol=2e-4, rtol=0)
-    torch.testing.assert_close(res.hit[:, 2], torch.zeros_like(rr), atol=1e-6, rtol=0)
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "maxmip view rays whose hit lies on a cell border (every rectified ray of a flat plane "
-    "hits at a texel centre = cell corner) miss the root by float32 rounding (root > span), "
-    "are advanced _ADVANCE = 1e-4 texel into the next cell and recorded there (root 0): hits "
-    "are up to 1e-4 texel too far along the ray, so flat-plane images are off by up to "
-    "1e-4 * albedo contrast instead of exact"))
 def test_flat_plane_oblique_view_exact():
     res, expected, rr, cc = _flat_case(FLAT_OBLIQUE_VIEW)
     torch.testing.assert_close(res.images, expected, atol=1e-5, rtol=0)
@@ -358,11 +342,15 @@ def test_grazing_view_box_occludes_ground_behind_it(boundary):
         front = cols >= c1 + 2
         torch.testing.assert_close(hz[r, front], torch.zeros_like(hz[r, front]), atol=1e-4, rtol=0)
         torch.testing.assert_close(hu[r, front], cols[front].float(), atol=1e-3, rtol=0)
-        # Seeing the box shows the box's albedo (its top is lit at theta_l = 0).
-        top = occluded & (hz[r] > h - 1e-3)
-        torch.testing.assert_close(res.images[0, 0, r, top], torch.full_like(res.images[0, 0, r, top], 0.9))
-    # The shadow of view shows up in the image: box albedo seen at ground texels.
-    assert (res.images[0, 0, r0:r1 + 1, c0 - 15:c0 - 1] == 0.9).all()
+        # Ground pixels whose ray lands on the flat inside of the box top show the box's
+        # albedo (lit at theta_l = 0): the ray meets z = h at column c + h tan 75.
+        top = occluded & (hz[r] > h - 1e-3) & (hu[r] >= c0 + 1) & (hu[r] <= c1 - 1)
+        assert top.sum() >= 4
+        torch.testing.assert_close(hu[r, top], cols[top].float() + reach, atol=1e-3, rtol=0)
+        if r0 < r < r1:  # (edge rows of the box have a slope across the row)
+            torch.testing.assert_close(res.images[0, 0, r, top], torch.full_like(res.images[0, 0, r, top], 0.9))
+        # Pixels on the box itself see the box too (its top or its camera-side face).
+        assert (hz[r, c0:c1 + 1] > 1e-3).all()
     # Rows away from the box see themselves.
     away = torch.ones(H, dtype=torch.bool)
     away[r0 - 1:r1 + 2] = False
@@ -528,3 +516,16 @@ def test_compiled_matches_eager():
     comp = render(height, albedo, configs, method="maxmip", compiled=True)
     torch.testing.assert_close(comp.images, eager.images, atol=1e-5, rtol=0)
     assert (comp.shadow != eager.shadow).float().mean() < 1e-3
+
+
+def test_chunking_does_not_change_the_result():
+    height = bumps((32, 32), seed=9, amplitude=4.0, feature_size=6.0)
+    albedo = torch.rand(2, 32, 32, generator=gen(10))
+    configs = cfg([45, 30, 0, 0], [70, 200, 60, 10], [30, 100, 75, 250], [60, 0, 45, 180])
+    a = render(height, albedo, configs)
+    b = render(height, albedo, configs, chunk=1)          # one configuration at a time
+    c = render(height, albedo, configs, chunk=2 * 32 * 32)  # two at a time
+    for other in (b, c):
+        torch.testing.assert_close(other.images, a.images, atol=1e-6, rtol=0)
+        torch.testing.assert_close(other.hit, a.hit, atol=1e-5, rtol=0)
+        assert torch.equal(other.shadow, a.shadow)
