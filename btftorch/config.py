@@ -69,10 +69,11 @@ class FolderDataset:
 
 @dataclass
 class RenderConfig:
-    """method: maxmip | fixed; compile: auto | true | false (torch.compile the marchers)."""
+    """method: maxmip | fixed; interpolation: bilinear | bicubic; compile: auto | true | false."""
 
     method: str = "maxmip"
     step: float = 0.1
+    interpolation: str = "bilinear"
     compile: str = "auto"
     chunk: int = 1 << 19
 

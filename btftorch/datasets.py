@@ -166,10 +166,13 @@ def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_
 
 
 def render_samples(truth: GroundTruth, configs_deg: torch.Tensor, *, noise: float = 0.0, seed: int = 0,
-                   compiled: bool = False) -> SampleSet:
-    """Rectified images of a known material at configurations (N, 4) in degrees, as a SampleSet."""
+                   **render_options) -> SampleSet:
+    """Rectified images of a known material at configurations (N, 4) in degrees, as a SampleSet.
+
+    render_options go to :func:`btftorch.render.render` (method, interpolation, compiled, ...).
+    """
     images = render(truth.height, truth.albedo, torch.deg2rad(configs_deg), brdf=truth.brdf,
-                    boundary=truth.boundary, compiled=compiled, progress=True).images
+                    boundary=truth.boundary, progress=True, **render_options).images
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
     return SampleSet(images=images, configs=torch.deg2rad(configs_deg))

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from . import __version__
-from .config import Config
+from .config import Config, RenderConfig
 from .datasets import (
     Dataset,
     folder_dataset,
@@ -58,7 +58,19 @@ def use_compile(setting: str, pixels: int) -> bool:
     return setting == "true" or (setting == "auto" and pixels > COMPILE_PIXELS)
 
 
-def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, compile_setting: str = "auto") -> Dataset:
+def render_options(rc, pixels: int) -> dict:
+    """Keyword options of btftorch.render.render from a render config, for a job of `pixels`."""
+    for key, value, allowed in (("method", rc.method, ("maxmip", "fixed")),
+                                ("interpolation", rc.interpolation, ("bilinear", "bicubic"))):
+        if value not in allowed:
+            raise BtfInputError(f"render.{key} must be one of {', '.join(allowed)}; got '{value}'")
+    if not rc.step > 0:
+        raise BtfInputError(f"render.step must be positive, got {rc.step}")
+    return {"method": rc.method, "step": rc.step, "interpolation": rc.interpolation,
+            "chunk": rc.chunk, "compiled": use_compile(rc.compile, pixels)}
+
+
+def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, render_cfg=None) -> Dataset:
     """The Dataset a dataset config describes (synthetic, heightmap or folder)."""
     if ds.kind == "folder":
         return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic)
@@ -78,8 +90,8 @@ def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, compile_settin
     sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l,
                                 max_theta_v=s.max_theta_v)
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
-    samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2,
-                             compiled=use_compile(compile_setting, pixels))
+    options = render_options(render_cfg or RenderConfig(), pixels)
+    samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2, **options)
     samples.meta = {"synthetic": ds.kind == "synthetic", "noise": ds.noise}
     return Dataset(samples=samples, truth=truth, isotropic=ds.isotropic)
 
@@ -93,7 +105,7 @@ def run_dataset_stage(cfg: Config, out: Path) -> dict:
     ds = cfg.dataset
     configs_deg = parse_configs(cfg.configs) if ds.kind != "folder" and cfg.output.ground_truth else None
     t0 = time.perf_counter()
-    data = build_dataset(ds, configs_deg=configs_deg, compile_setting=cfg.render.compile)
+    data = build_dataset(ds, configs_deg=configs_deg, render_cfg=cfg.render)
     figures: dict = {"samples": len(data.samples), "image_size": list(data.samples.images.shape[-2:]),
                      "time_samples_s": time.perf_counter() - t0}
     provenance = {"btftorch": __version__, "dataset": _plain(ds)}
@@ -104,7 +116,7 @@ def run_dataset_stage(cfg: Config, out: Path) -> dict:
         t1 = time.perf_counter()
         truth = data.truth
         pixels = truth.height.numel() * len(configs_deg)
-        btf = render_samples(truth, configs_deg, compiled=use_compile(cfg.render.compile, pixels))
+        btf = render_samples(truth, configs_deg, **render_options(cfg.render, pixels))
         figures["time_ground_truth_s"] = time.perf_counter() - t1
         figures["ground_truth_configs"] = len(configs_deg)
         gt = out / "ground_truth"

@@ -37,6 +37,8 @@ from .geometry import config_directions
 _ADVANCE = 1e-4
 #: Shadow rays start this high (texels) above their hit point, against self-shadowing.
 _SHADOW_BIAS = 2e-3
+#: Refinement of the grid for interpolation="bicubic".
+BICUBIC_SCALE = 4
 #: Pixels rendered together; bounds the working memory (about 150 bytes a pixel).
 DEFAULT_CHUNK = 1 << 19
 
@@ -334,6 +336,32 @@ def _bilinear_height(pyr: MaxMipmap, u: torch.Tensor, v: torch.Tensor) -> torch.
     return _bilinear(pyr.corners, u, v, *pyr.size)
 
 
+def _catmull_rom(t: torch.Tensor) -> torch.Tensor:
+    """Weights (len(t), 4) of samples at -1, 0, 1, 2 for positions t in [0, 1)."""
+    t2, t3 = t * t, t * t * t
+    return 0.5 * torch.stack((-t3 + 2 * t2 - t, 3 * t3 - 5 * t2 + 2, -3 * t3 + 4 * t2 + t, t3 - t2), dim=1)
+
+
+def _refine_axis(x: torch.Tensor, scale: int, dim: int) -> torch.Tensor:
+    taps = torch.stack([torch.roll(x, -k, dims=dim) for k in (-1, 0, 1, 2)], dim=-1)
+    weights = _catmull_rom(torch.arange(scale, dtype=x.dtype) / scale)  # (scale, 4)
+    # (..., n, ..., scale) -> (..., n, scale, ...): fine index = scale * i + phase.
+    fine = torch.einsum("...k,sk->...s", taps, weights).movedim(-1, x.ndim + dim + 1)
+    shape = list(x.shape)
+    shape[dim] *= scale
+    return fine.reshape(shape)
+
+
+def refine_bicubic(image: torch.Tensor, scale: int) -> torch.Tensor:
+    """Periodic Catmull-Rom refinement of (H, W) or (C, H, W): (.., scale H, scale W).
+
+    The bicubic interpolant through the texel centres, sampled every 1 / scale texel: fine
+    texel (scale r, scale c) is texel (r, c) exactly. Third-order accurate, so slopes taken
+    on the fine grid follow smooth surfaces closely.
+    """
+    return _refine_axis(_refine_axis(image, scale, -1), scale, -2)
+
+
 def _pad_for_clamp(height: torch.Tensor, margin: int) -> torch.Tensor:
     return F.pad(height[None, None], (margin, margin, margin, margin), mode="replicate")[0, 0]
 
@@ -422,14 +450,17 @@ def _check_inputs(height, albedo, configs, light_intensity, boundary):
 def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
            brdf: Brdf = Brdf(), light_intensity: torch.Tensor | None = None,
            boundary: str = "periodic", shadows: bool = True, method: str = "maxmip",
-           step: float = 0.1, compiled: bool = False, chunk: int = DEFAULT_CHUNK,
-           progress: bool = False) -> RenderResult:
+           step: float = 0.1, interpolation: str = "bilinear", compiled: bool = False,
+           chunk: int = DEFAULT_CHUNK, progress: bool = False) -> RenderResult:
     """Rectified images of a height map under N (light, view) configurations.
 
     height (H, W) in texels; albedo (C, H, W); configs (N, 4) radians
     (theta_l, phi_l, theta_v, phi_v); light_intensity (N, C) or None for white unit light.
     boundary: "periodic" (the sample tiles) or "clamp" (edges extend outward).
     method: "maxmip" (maximum-mipmap traversal) or "fixed" (reference, `step` texels).
+    interpolation: the surface between texel centres, "bilinear" (exact intersection) or
+    "bicubic" (Catmull-Rom, refined BICUBIC_SCALE times and marched as bilinear: smoother
+    silhouettes and normals for BICUBIC_SCALE^2 times the cells).
     compiled: fuse the marchers with torch.compile (pays off above ~10 M pixels).
     chunk: pixels rendered together (bounds memory). progress: a progress bar on a terminal.
     Returns a :class:`RenderResult`; images (N, C, H, W).
@@ -442,6 +473,8 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     _check_inputs(height, albedo, configs, light_intensity, boundary)
     if method not in ("maxmip", "fixed"):
         raise ValueError(f"method must be 'maxmip' or 'fixed', got {method!r}")
+    if interpolation not in ("bilinear", "bicubic"):
+        raise ValueError(f"interpolation must be 'bilinear' or 'bicubic', got {interpolation!r}")
     rows_h, cols_w = height.shape
     height = height.to(torch.float32)
     albedo = albedo.to(torch.float32)
@@ -451,6 +484,12 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         margin = min(int(math.ceil(reach)) + 2, 2 * max(rows_h, cols_w))
         height = _pad_for_clamp(height, margin)
         albedo = F.pad(albedo[None], (margin,) * 4, mode="replicate")[0]
+    # Bicubic: march a bilinear surface over a grid refined `scale` times by bicubic
+    # interpolation; lengths (heights included) are in fine texels until the hits come out.
+    scale = BICUBIC_SCALE if interpolation == "bicubic" else 1
+    if scale > 1:
+        height = refine_bicubic(height, scale) * scale
+        albedo = refine_bicubic(albedo, scale).clamp_min(0)
     pyr = build_max_mipmap(height)
     field = _texel_field(height, albedo)
     z_top = float(height.max()) + 1e-3
@@ -458,13 +497,13 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     if method == "maxmip":
         march = lambda p, r: march_maxmip(p, r, compiled=compiled)  # noqa: E731
     else:
-        march = lambda p, r: march_fixed(p, r, step=step, compiled=compiled)  # noqa: E731
+        march = lambda p, r: march_fixed(p, r, step=step * scale, compiled=compiled)  # noqa: E731
 
     n_cfg = configs.shape[0]
     n_chan = albedo.shape[0]
     omega_l, omega_v = (w.to(torch.float32) for w in config_directions(configs.to(torch.float64)))
-    rr, cc = torch.meshgrid(torch.arange(rows_h, dtype=torch.float32) + margin,
-                            torch.arange(cols_w, dtype=torch.float32) + margin, indexing="ij")
+    rr, cc = torch.meshgrid((torch.arange(rows_h, dtype=torch.float32) + margin) * scale,
+                            (torch.arange(cols_w, dtype=torch.float32) + margin) * scale, indexing="ij")
     rr, cc = rr.reshape(-1), cc.reshape(-1)
     pixels = rr.numel()
     images = torch.empty(n_cfg, n_chan, pixels)
@@ -487,7 +526,7 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         if light_intensity is not None:
             value = value * light_intensity[idx].to(torch.float32)[:, None, :]
         images[idx] = value.permute(0, 2, 1)
-        hits[idx] = torch.stack((hit_u - margin, hit_v - margin, hit_z), 1)
+        hits[idx] = torch.stack((hit_u / scale - margin, hit_v / scale - margin, hit_z / scale), 1)
         shadow_out[idx] = in_shadow
     return RenderResult(
         images=images.reshape(n_cfg, n_chan, rows_h, cols_w),

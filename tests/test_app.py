@@ -110,6 +110,22 @@ def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
     assert str(tmp_path / "missing") in out and "does not exist" in out
 
 
+@pytest.mark.parametrize("override, key", [("render.method=raytrace", "render.method"),
+                                           ("render.interpolation=nearest", "render.interpolation"),
+                                           ("stages=[dataset,paint]", "stages"),
+                                           ("configs=ubo81:0", "configs")])
+def test_bad_values_name_their_key(tmp_path, override, key):
+    cfg = app.to_config(_compose(TINY + [override]))
+    with pytest.raises(pipeline.BtfInputError, match=key.replace(".", r"\.")):
+        pipeline.run(cfg, tmp_path)
+
+
+def test_bicubic_interpolation_reaches_the_renderer(tmp_path):
+    cfg = app.to_config(_compose(TINY + ["render.interpolation=bicubic", "output.contact_sheet=false"]))
+    pipeline.run(cfg, tmp_path)
+    assert len(read_sampleset(tmp_path / "samples")) == 5
+
+
 def test_cli_mistyped_key_fails_without_traceback(tmp_path):
     res = _cli(["dataset.famly=x"], tmp_path)
     assert res.returncode != 0

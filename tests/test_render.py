@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from btftorch.procedural import bumps
-from btftorch.render import Brdf, build_max_mipmap, render, render_template
+from btftorch.render import Brdf, build_max_mipmap, refine_bicubic, render, render_template
 
 
 def cfg(*rows):
@@ -529,3 +529,50 @@ def test_chunking_does_not_change_the_result():
         torch.testing.assert_close(other.images, a.images, atol=1e-6, rtol=0)
         torch.testing.assert_close(other.hit, a.hit, atol=1e-5, rtol=0)
         assert torch.equal(other.shadow, a.shadow)
+
+
+# ----------------------------------------------------------------------------- bicubic option
+
+
+def test_bicubic_refinement_passes_through_texels_and_follows_a_sinusoid():
+    W, P, A = 32, 16, 1.5
+    x = torch.arange(W, dtype=torch.float64)
+    h = (A * torch.sin(2 * math.pi * x / P))[None].expand(8, W).contiguous()
+    fine = refine_bicubic(h, 4)
+    assert fine.shape == (32, 128)
+    torch.testing.assert_close(fine[::4, ::4], h, atol=1e-12, rtol=0)
+    xf = torch.arange(4 * W, dtype=torch.float64) / 4
+    assert (fine[3] - A * torch.sin(2 * math.pi * xf / P)).abs().max() < 0.01 * A
+    # rows refine like columns
+    torch.testing.assert_close(refine_bicubic(h.t().contiguous(), 4)[:, 0], fine[0], atol=1e-12, rtol=0)
+
+
+def test_bicubic_shades_a_sinusoid_closer_to_its_analytic_normal_than_bilinear():
+    W, P, A, theta = 32, 16, 1.5, math.radians(40)
+    x = torch.arange(W, dtype=torch.float32)
+    h = (A * torch.sin(2 * math.pi * x / P))[None].expand(16, W).contiguous()
+    slope = A * 2 * math.pi / P * torch.cos(2 * math.pi * x / P)
+    exact = ((-slope * math.sin(theta) + math.cos(theta)) / torch.sqrt(1 + slope ** 2)).clamp_min(0)
+    configs = torch.tensor([[theta, 0.0, 0.0, 0.0]])
+    err = {interp: (render(h, torch.ones(1, 16, W), configs, shadows=False, interpolation=interp)
+                    .images[0, 0, 5] - exact).abs().max().item() for interp in ("bilinear", "bicubic")}
+    assert err["bicubic"] < 0.5 * err["bilinear"]
+    assert err["bicubic"] < 0.006
+
+
+def test_bicubic_flat_plane_is_exact_and_marchers_agree():
+    albedo = torch.rand(3, 16, 20, generator=gen(2))
+    configs = cfg([45, 90, 60, 0], [70, 200, 30, 300])
+    res = render(torch.zeros(16, 20), albedo, configs, interpolation="bicubic")
+    expected = albedo[None] * torch.cos(configs[:, 0].double()).float()[:, None, None, None]
+    torch.testing.assert_close(res.images, expected, atol=1e-5, rtol=0)
+    h = bumps((32, 32), seed=3, amplitude=4.0, feature_size=6.0)
+    configs = cfg([60, 30, 45, 200], [75, 300, 0, 0])
+    a = render(h, torch.ones(1, 32, 32), configs, interpolation="bicubic")
+    b = render(h, torch.ones(1, 32, 32), configs, interpolation="bicubic", method="fixed", step=0.05)
+    assert (a.shadow == b.shadow).float().mean() >= 0.995
+
+
+def test_unknown_interpolation_is_refused():
+    with pytest.raises(ValueError, match="interpolation"):
+        render(torch.zeros(8, 8), torch.ones(1, 8, 8), cfg([30, 0, 0, 0]), interpolation="nearest")
