@@ -31,14 +31,10 @@ class SamplingConfig:
 
 
 @dataclass
-class SyntheticDataset:
-    kind: str = "synthetic"
-    family: str = "stones"
-    size: List[int] = field(default_factory=lambda: [128, 128])
+class RenderedDataset:
+    """What every dataset made by rendering a known surface shares."""
+
     seed: int = 0
-    albedo: str = "per_feature"
-    height_params: Dict[str, Any] = field(default_factory=dict)
-    albedo_params: Dict[str, Any] = field(default_factory=dict)
     brdf: BrdfConfig = field(default_factory=BrdfConfig)
     noise: float = 0.0
     boundary: str = "periodic"
@@ -47,16 +43,20 @@ class SyntheticDataset:
 
 
 @dataclass
-class HeightmapDataset:
+class SyntheticDataset(RenderedDataset):
+    kind: str = "synthetic"
+    family: str = "stones"
+    size: List[int] = field(default_factory=lambda: [128, 128])
+    albedo: str = "per_feature"
+    height_params: Dict[str, Any] = field(default_factory=dict)
+    albedo_params: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class HeightmapDataset(RenderedDataset):
     kind: str = "heightmap"
     height: str = MISSING
     albedo: Optional[str] = None
-    seed: int = 0
-    brdf: BrdfConfig = field(default_factory=BrdfConfig)
-    noise: float = 0.0
-    boundary: str = "periodic"
-    isotropic: bool = True
-    samples: SamplingConfig = field(default_factory=SamplingConfig)
 
 
 @dataclass
