@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from .conventions import BOUNDARIES
 from .geometry import config_directions
+from .metrics import height_slopes
 
 #: A ray counts as having left a cell this far (texels) past the computed exit.
 _ADVANCE = 1e-4
@@ -367,12 +368,8 @@ def _pad_for_clamp(height: torch.Tensor, margin: int) -> torch.Tensor:
 
 
 def _texel_field(height: torch.Tensor, albedo: torch.Tensor) -> torch.Tensor:
-    """Per-texel shading data (H, W, 2 + C): surface-frame slopes dh/dx, dh/dy, then albedo.
-
-    Slopes are central differences on the periodic grid; y is up, so dh/dy = -dh/drow.
-    """
-    dh_dx = 0.5 * (torch.roll(height, -1, 1) - torch.roll(height, 1, 1))
-    dh_dy = -0.5 * (torch.roll(height, -1, 0) - torch.roll(height, 1, 0))
+    """Per-texel shading data (H, W, 2 + C): surface-frame slopes dh/dx, dh/dy, then albedo."""
+    dh_dx, dh_dy = height_slopes(height)
     return torch.cat((dh_dx[None], dh_dy[None], albedo), 0).permute(1, 2, 0).contiguous()
 
 

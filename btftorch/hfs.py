@@ -1,0 +1,369 @@
+"""Height from shading: a height map and albedo from images under known lights.
+
+The unknown is the height map z itself (Leclerc & Bobick 1991), not the normals. Energy:
+
+    E(z) = sum_k sum_ij w_ijk (I_ijk - e_k rho_ij max(0, n_ij(z) . l_k))^2 / (K H W)
+         + lambda * sum_ij s_ij (z_xx^2 + z_yy^2 + 2 z_xy^2) / (H W)
+
+with n(z) the renderer's normals (central differences, y up), e_k the light intensity, and
+the albedo rho eliminated in closed form per pixel and channel, pulled toward the robust
+albedo rho_0 by the regulariser mu (rho = (sum w I e s + mu rho_0) / (sum w e^2 s^2 + mu)).
+s_ij = exp(-|grad I|^2 / sigma^2) relaxes the smoothness at intensity edges of the mean
+input image. w_ijk are the weights of each sample's class: normal (1), shadow (dark against
+the prediction, attached, or in cast shadow of the current height under the renderer's
+shadow test) and highlight (brighter than the diffuse prediction by a margin), recomputed
+between stages (iteratively reweighted). L-BFGS with a strong-Wolfe line search solves each
+stage, coarse to fine over an image pyramid, while lambda falls stage by stage.
+
+Images with theta_v > 0 are rectified: their pixels show the view ray's hit, which the
+renderer gives for the current height at each stage; the shading there is sampled from the
+normal field. The baseline is least-squares photometric stereo (Woodham 1980) integrated by
+Frankot-Chellappa.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import kornia
+import torch
+import torch.nn.functional as F
+
+from .errors import BtfInputError
+from .geometry import config_directions
+from .metrics import normals_from_height
+from .render import render
+
+log = logging.getLogger(__name__)
+
+NORMAL, SHADOW, HIGHLIGHT = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class HfsOptions:
+    """Weights and schedules of :func:`solve`; every length is in texels of the finest level.
+
+    levels > 1 solves coarse to fine; measured so far it helps a flat start but loses detail
+    of a baseline start (downsampled images are not images of the downsampled surface), so
+    the default is one level from the baseline.
+    """
+
+    levels: int = 1
+    stages: int = 3
+    smoothness: float = 0.02
+    smoothness_decay: float = 0.3
+    albedo_prior: float = 1e-3
+    edge_sigma: float = 0.2
+    max_iter: int = 40
+    history: int = 10
+    shadow_ratio: float = 0.4
+    highlight_margin: float = 0.1
+    shadow_weight: float = 0.02
+    highlight_weight: float = 0.02
+    attached_cos: float = 0.05
+    cast_shadows: bool = True
+    init: str = "baseline"
+
+
+@dataclass
+class HfsResult:
+    """height (H, W) texels, zero-mean; albedo (C, H, W); classes (K, H, W) uint8 (0 normal,
+    1 shadow, 2 highlight); weights (K, H, W); residual (K, H, W) RMS over channels;
+    energy: one row per L-BFGS iteration (level, stage, iteration, energy); warnings."""
+
+    height: torch.Tensor
+    albedo: torch.Tensor
+    classes: torch.Tensor
+    weights: torch.Tensor
+    residual: torch.Tensor
+    energy: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+def light_matrix(configs: torch.Tensor) -> torch.Tensor:
+    """Unit light directions (K, 3) of configurations (K, 4) in radians."""
+    return config_directions(configs.to(torch.float64))[0].to(torch.float32)
+
+
+def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
+    """Refuse fewer than 3 lights; coplanar lights are an error unless a regulariser helps.
+
+    Returns warnings (strings). The conditioning figure is the ratio of the smallest to the
+    largest singular value of the (K, 3) light matrix (0: coplanar, 1: ideal).
+    """
+    k = lights.shape[0]
+    if k < 3:
+        raise BtfInputError(f"height from shading needs at least 3 lights, got {k}")
+    sv = torch.linalg.svdvals(lights.double())
+    ratio = (sv[-1] / sv[0]).item()
+    if ratio < 0.02:
+        msg = (f"the {k} lights are nearly coplanar (singular-value ratio {ratio:.3g} < 0.02): "
+               "their directions do not determine the normals")
+        if not regularised:
+            raise BtfInputError(msg)
+        return [msg + "; the smoothness term decides what the images cannot"]
+    return []
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+def photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
+                       intensity: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham), no outlier handling.
+
+    images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
+    the channel mean, the albedo per channel.
+    """
+    check_lights(lights, regularised=False)
+    k, c, h, w = images.shape
+    e = torch.ones(k, c) if intensity is None else intensity
+    gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)
+    g = torch.linalg.lstsq(lights.double(), gray.double()).solution.float()  # (3, HW)
+    n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
+    n = torch.where(n[2:3] > 1e-3, n, torch.tensor([[0.0], [0.0], [1.0]]))
+    n = n / n.norm(dim=0, keepdim=True)
+    shading = (lights @ n).clamp_min(0)  # (K, HW)
+    flat = images.reshape(k, c, -1)
+    albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(0).clamp_min(1e-8)
+    return n.reshape(3, h, w), albedo.reshape(c, h, w)
+
+
+def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
+    """Frankot-Chellappa: the periodic zero-mean height (H, W) whose gradient best fits normals (3, H, W).
+
+    The fit uses the central-difference operator of the renderer, so that
+    normals_from_height(integrate_normals(n)) reproduces integrable normals.
+    """
+    nz = normals[2].clamp_min(1e-3)
+    p = -normals[0] / nz          # dh/dx
+    q = normals[1] / nz           # dh/drow = -dh/dy
+    h, w = p.shape
+    ku = torch.fft.fftfreq(w, dtype=torch.float64)[None, :] * 2 * math.pi
+    kv = torch.fft.fftfreq(h, dtype=torch.float64)[:, None] * 2 * math.pi
+    du = 1j * torch.sin(ku)       # central difference along columns, in Fourier space
+    dv = 1j * torch.sin(kv)
+    den = du.abs() ** 2 + dv.abs() ** 2
+    num = du.conj() * torch.fft.fft2(p.double()) + dv.conj() * torch.fft.fft2(q.double())
+    z = torch.where(den > 1e-12, num / torch.where(den > 1e-12, den, torch.ones_like(den)), 0)
+    return torch.fft.ifft2(z).real.float()
+
+
+def baseline(images: torch.Tensor, configs: torch.Tensor,
+             intensity: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The baseline a user would pick: LS photometric stereo + Frankot-Chellappa. (height, albedo)."""
+    n, albedo = photometric_stereo(images, light_matrix(configs), intensity)
+    return integrate_normals(n), albedo
+
+
+# ----------------------------------------------------------------------------- energy
+
+
+def _second_differences(z: torch.Tensor) -> torch.Tensor:
+    zxx = torch.roll(z, -1, 1) - 2 * z + torch.roll(z, 1, 1)
+    zyy = torch.roll(z, -1, 0) - 2 * z + torch.roll(z, 1, 0)
+    zxy = (torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z)
+    return zxx.square() + zyy.square() + 2 * zxy.square()
+
+
+def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Smoothness weights (H, W) in (0, 1]: low at intensity edges of the mean image (kornia)."""
+    mean = images.mean((0, 1))
+    mean = mean / mean.mean().clamp_min(1e-8)
+    grad = kornia.filters.spatial_gradient(mean[None, None], normalized=True)[0, 0]
+    return torch.exp(-(grad.square().sum(0)) / sigma ** 2)
+
+
+def _shading(z: torch.Tensor, lights: torch.Tensor, hits: torch.Tensor | None) -> torch.Tensor:
+    """max(0, n . l) (K, H, W) of height z; hits (K, H, W, 2) grid-sample coordinates or None."""
+    n = normals_from_height(z)
+    if hits is None:
+        return torch.einsum("kc,chw->khw", lights, n).clamp_min(0)
+    k = lights.shape[0]
+    padded = F.pad(n[None], (2, 2, 2, 2), mode="circular").expand(k, -1, -1, -1)
+    sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
+    sampled = sampled / sampled.norm(dim=1, keepdim=True).clamp_min(1e-8)
+    return (sampled * lights[:, :, None, None]).sum(1).clamp_min(0)
+
+
+def _albedo(images, e, shade, weights, prior, mu):
+    num = (weights[:, None] * images * e[:, :, None, None] * shade[:, None]).sum(0) + mu * prior
+    den = (weights[:, None] * (e[:, :, None, None] * shade[:, None]) ** 2).sum(0) + mu
+    return num / den
+
+
+def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None):
+    """(data, smoothness, albedo) of height z under the current weights; see the module docstring."""
+    shade = _shading(z, lights, hits)
+    albedo = _albedo(images, e, shade, weights, prior, mu)
+    pred = albedo[None] * e[:, :, None, None] * shade[:, None]
+    data = (weights[:, None] * (images - pred).square()).mean()
+    smooth = lam * (smooth_w * _second_differences(z)).mean()
+    return data, smooth, albedo
+
+
+# ----------------------------------------------------------------------------- classification
+
+
+def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None):
+    """Classes and weights (K, H, W) of every sample under height z and albedo (C, H, W)."""
+    with torch.no_grad():
+        shade = _shading(z, lights, hits)
+        diffuse = (albedo[None] * e[:, :, None, None] * shade[:, None]).mean(1)
+        observed = images.mean(1)
+        scale = (albedo[None] * e[:, :, None, None]).mean(1)
+        classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8)
+        dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
+        if opts.cast_shadows:
+            dark |= render(z, torch.ones(1, *z.shape), configs.to(torch.float32)).shadow
+        bright = observed > diffuse + opts.highlight_margin * scale
+        classes[bright] = HIGHLIGHT
+        classes[dark] = SHADOW
+        weights = torch.ones_like(observed)
+        weights[classes == SHADOW] = opts.shadow_weight
+        weights[classes == HIGHLIGHT] = opts.highlight_weight
+    return classes, weights
+
+
+# ----------------------------------------------------------------------------- solver
+
+
+def _hit_grid(z: torch.Tensor, configs: torch.Tensor) -> torch.Tensor | None:
+    """Grid-sample coordinates (K, H, W, 2) of each rectified pixel's hit on height z, padded by 2."""
+    if (configs[:, 2] == 0).all():
+        return None
+    h, w = z.shape
+    hit = render(z.detach(), torch.ones(1, h, w), configs.to(torch.float32), shadows=False).hit
+    u = torch.remainder(hit[:, 0], w) + 2
+    v = torch.remainder(hit[:, 1], h) + 2
+    return torch.stack((u / (w + 3) * 2 - 1, v / (h + 3) * 2 - 1), dim=-1)
+
+
+def _down(x: torch.Tensor) -> torch.Tensor:
+    return F.avg_pool2d(x, 2) if x.ndim == 4 else F.avg_pool2d(x[None], 2)[0]
+
+
+def _up_height(z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    padded = F.pad(z[None, None], (1, 1, 1, 1), mode="circular")
+    up = F.interpolate(padded, scale_factor=2, mode="bilinear", align_corners=False)[0, 0, 2:-2, 2:-2]
+    return 2 * up[: size[0], : size[1]]
+
+
+def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tensor | None = None,
+          mask: torch.Tensor | None = None, opts: HfsOptions = HfsOptions()) -> HfsResult:
+    """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
+
+    mask (H, W) bool: pixels outside carry no data term. Deterministic (no random choice).
+    """
+    k, c, h, w = images.shape
+    if configs.shape != (k, 4):
+        raise ValueError(f"configs must be ({k}, 4), got {tuple(configs.shape)}")
+    if opts.init not in ("baseline", "flat"):
+        raise BtfInputError(f"solver.init must be baseline or flat, got '{opts.init}'")
+    lights = light_matrix(configs)
+    warnings = check_lights(lights, regularised=opts.smoothness > 0)
+    e = torch.ones(k, c) if intensity is None else intensity.to(torch.float32)
+    images = images.to(torch.float32)
+    valid = torch.ones(h, w, dtype=torch.bool) if mask is None else mask
+    levels = max(1, min(opts.levels, 1 + int(math.log2(max(1, min(h, w) // 16)))))
+    while levels > 1 and (h % 2 ** (levels - 1) or w % 2 ** (levels - 1)):
+        levels -= 1
+
+    init = opts.init
+    if init == "baseline" and warnings:
+        init = "flat"
+        warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
+    if init == "baseline":
+        z_full, rho0_full = baseline(images, configs, e)
+    else:
+        z_full = torch.zeros(h, w)
+        rho0_full = images.mean(0) / e.mean(0)[:, None, None]
+    z_full = torch.nan_to_num(z_full)
+    pyramid = [(images, valid.to(torch.float32), rho0_full)]
+    for _ in range(levels - 1):
+        im, va, rho = pyramid[-1]
+        pyramid.append((_down(im), _down(va), _down(rho)))
+    z = z_full
+    for _ in range(levels - 1):
+        z = _down(z[None])[0] / 2
+
+    energy: list = []
+    for level in range(levels - 1, -1, -1):
+        im, va, rho0 = pyramid[level]
+        if z.shape != im.shape[-2:]:
+            z = _up_height(z, im.shape[-2:])
+        smooth_w = edge_weights(im, opts.edge_sigma)
+        scale = 2 ** level
+        z, albedo, classes, weights = _solve_level(im, e, lights, configs, z, rho0, va > 0.5, smooth_w,
+                                                   opts, level, scale, energy)
+    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs))
+    outliers = (classes != NORMAL).float().mean().item()
+    if outliers > 0.5:
+        warnings.append(f"{100 * outliers:.0f}% of the samples are shadow or highlight outliers: "
+                        "the dominant-diffuse assumption may not hold")
+    rel = (residual[classes == NORMAL].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
+    if rel > 0.25:
+        warnings.append(f"the diffuse model leaves a relative RMS residual of {rel:.2f} on normal samples")
+    for msg in warnings:
+        log.warning("%s", msg)
+    z = torch.nan_to_num(z - z.mean())
+    return HfsResult(height=z, albedo=torch.nan_to_num(albedo), classes=classes, weights=weights,
+                     residual=torch.nan_to_num(residual), energy=energy, warnings=warnings)
+
+
+def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, level, scale, energy):
+    """Continuation stages at one pyramid level; appends to energy; returns z, albedo, classes, weights."""
+    z = z0.clone().requires_grad_(True)
+    albedo = rho0
+    hits = _hit_grid(z0, configs)
+    classes, weights = classify(images, e, lights, z0, albedo, opts, configs, hits)
+    lam = opts.smoothness
+    for stage in range(opts.stages):
+        w_all = weights * valid
+        optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, history_size=opts.history,
+                                      line_search_fn="strong_wolfe")
+
+        def closure():
+            optimizer.zero_grad()
+            data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
+                                           smooth_w, lam, hits)
+            loss = data + smooth
+            loss.backward()
+            return loss
+
+        last = None
+        for it in range(opts.max_iter):
+            before = z.detach().clone()
+            loss = optimizer.step(closure)
+            with torch.no_grad():
+                data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
+                                               smooth_w, lam, hits)
+                value = (data + smooth).item()
+            if not math.isfinite(value) or (last is not None and value > last):
+                with torch.no_grad():
+                    z.copy_(before)  # keep the last accepted, finite step
+                break
+            energy.append({"level": level, "stage": stage, "iteration": it, "energy": value,
+                           "data": data.item(), "smoothness": smooth.item(), "lambda": lam})
+            if last is not None and last - value <= 1e-9 * max(1.0, abs(last)):
+                break
+            last = value
+            del loss
+        with torch.no_grad():
+            hits = _hit_grid(z.detach(), configs)
+            _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
+                                        smooth_w, lam, hits)
+            classes, weights = classify(images, e, lights, z.detach(), albedo, opts, configs, hits)
+        lam *= opts.smoothness_decay
+    return z.detach(), albedo.detach(), classes, weights
+
+
+def _residual(images, e, lights, z, albedo, hits):
+    with torch.no_grad():
+        pred = albedo[None] * e[:, :, None, None] * _shading(z, lights, hits)[:, None]
+        return (images - pred).square().mean(1).sqrt()

@@ -1,0 +1,95 @@
+"""Height from shading and its baseline: known-answer cases."""
+
+import math
+
+import pytest
+import torch
+
+from btftorch import hfs
+from btftorch.errors import BtfInputError
+from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height
+from btftorch.render import render
+
+
+def configs(*lights):
+    """Fixed-view configurations (radians) from (theta_l, phi_l) pairs in degrees."""
+    rows = [[t, p, 0.0, 0.0] for t, p in lights]
+    return torch.deg2rad(torch.tensor(rows, dtype=torch.float64)).float()
+
+
+EIGHT = configs((30, 0), (30, 90), (30, 180), (30, 270), (50, 45), (50, 135), (50, 225), (50, 315))
+
+
+def sinusoid(h=32, w=32, amplitude=1.0, period=16):
+    x = torch.arange(w, dtype=torch.float32)
+    y = torch.arange(h, dtype=torch.float32)
+    return amplitude * (torch.sin(2 * math.pi * x / period)[None] + torch.cos(2 * math.pi * y / period)[:, None])
+
+
+def test_baseline_recovers_a_sinusoid_and_its_albedo():
+    height = sinusoid()
+    albedo = torch.full((3, 32, 32), 0.5)
+    albedo[1] = 0.7
+    images = render(height, albedo, EIGHT, shadows=False).images
+    z, rho = hfs.baseline(images, EIGHT)
+    assert normal_error_stats(normals_from_height(z), normals_from_height(height))["normal_mean_deg"] < 0.1
+    assert height_rmse(z, height) < 1e-3
+    torch.testing.assert_close(rho, albedo, atol=1e-3, rtol=0)
+
+
+def test_integration_inverts_the_renderers_normals():
+    height = sinusoid(24, 40, amplitude=2.0, period=8)
+    height = height - height.mean()
+    torch.testing.assert_close(hfs.integrate_normals(normals_from_height(height)), height, atol=1e-4, rtol=0)
+
+
+def test_plane_is_recovered_flat_from_a_flat_start():
+    images = render(torch.zeros(16, 16), torch.full((1, 16, 16), 0.6), EIGHT).images
+    res = hfs.solve(images, EIGHT, opts=hfs.HfsOptions(init="flat"))
+    assert res.height.abs().max() < 1e-3
+    torch.testing.assert_close(res.albedo, torch.full((1, 16, 16), 0.6), atol=1e-3, rtol=0)
+
+
+def test_solve_keeps_a_sinusoid_and_energy_never_rises_within_a_stage():
+    height = sinusoid()
+    images = render(height, torch.full((1, 32, 32), 0.5), EIGHT).images
+    res = hfs.solve(images, EIGHT)
+    err = normal_error_stats(normals_from_height(res.height), normals_from_height(height))
+    assert err["normal_mean_deg"] < 1.0
+    assert torch.isfinite(res.height).all() and torch.isfinite(res.albedo).all()
+    stages = {}
+    for row in res.energy:
+        stages.setdefault((row["level"], row["stage"]), []).append(row["energy"])
+    assert stages
+    for values in stages.values():
+        assert all(b <= a + 1e-12 for a, b in zip(values, values[1:]))
+
+
+def test_classification_marks_the_cast_shadow_of_a_box():
+    height = torch.zeros(32, 48)
+    height[12:20, 20:28] = 5.0
+    albedo = torch.full((1, 32, 48), 0.5)
+    grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
+    images = render(height, albedo, grazing).images
+    lights = hfs.light_matrix(grazing)
+    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo[:, :, :], hfs.HfsOptions(),
+                                    grazing)
+    cast = render(height, albedo, grazing).shadow
+    assert cast[0].sum() > 20
+    assert (classes[cast] == hfs.SHADOW).all()
+    assert (weights[cast] == hfs.HfsOptions().shadow_weight).all()
+    lit_flat = ~cast[0] & (height == 0) & (torch.arange(48)[None] < 12)
+    assert (classes[0][lit_flat] == hfs.NORMAL).all()
+
+
+def test_too_few_or_coplanar_lights_fail_clearly():
+    images = torch.rand(2, 1, 8, 8)
+    with pytest.raises(BtfInputError, match="at least 3 lights"):
+        hfs.solve(images, configs((30, 0), (40, 90)))
+    coplanar = configs((30, 0), (50, 0), (60, 180), (20, 180))
+    images = torch.rand(4, 1, 8, 8)
+    with pytest.raises(BtfInputError, match="coplanar"):
+        hfs.baseline(images, coplanar)
+    res = hfs.solve(images, coplanar)
+    assert any("coplanar" in w for w in res.warnings)
+    assert torch.isfinite(res.height).all()
