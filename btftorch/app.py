@@ -35,6 +35,7 @@ def register_configs() -> None:
     cs.store(group="dataset", name="heightmap_schema", node=schemas.HeightmapDataset)
     cs.store(group="dataset", name="folder_schema", node=schemas.FolderDataset)
     cs.store(group="render", name="render_schema", node=schemas.RenderConfig)
+    cs.store(group="solver", name="solver_schema", node=schemas.SolverConfig)
     cs.store(group="output", name="output_schema", node=schemas.OutputConfig)
     if not OmegaConf.has_resolver("btf_pid"):
         # Run folders carry the process id beside the microsecond time, so two runs started

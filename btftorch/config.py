@@ -79,6 +79,32 @@ class RenderConfig:
 
 
 @dataclass
+class SolverConfig:
+    """Height from shading (method hfs) or its baseline (least-squares photometric stereo).
+
+    Every field but method and heldout is an HfsOptions field (btftorch.hfs).
+    """
+
+    method: str = "hfs"
+    init: str = "baseline"
+    levels: int = 1
+    stages: int = 3
+    smoothness: float = 0.001
+    smoothness_decay: float = 0.3
+    albedo_prior: float = 1e-3
+    edge_sigma: float = 0.2
+    max_iter: int = 40
+    history: int = 10
+    shadow_ratio: float = 0.4
+    highlight_margin: float = 0.1
+    shadow_weight: float = 0.02
+    highlight_weight: float = 0.02
+    attached_cos: float = 0.05
+    cast_shadows: bool = True
+    heldout: int = 16
+
+
+@dataclass
 class OutputConfig:
     sample_ext: str = "exr"
     bits: int = 16
@@ -91,7 +117,8 @@ class OutputConfig:
 class Config:
     dataset: Any = MISSING
     render: RenderConfig = field(default_factory=RenderConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
-    stages: List[str] = field(default_factory=lambda: ["dataset"])
+    stages: List[str] = field(default_factory=lambda: ["dataset", "hfs"])
     threads: int = 0

@@ -2,8 +2,8 @@
 
 The unknown is the height map z itself (Leclerc & Bobick 1991), not the normals. Energy:
 
-    E(z) = sum_k sum_ij w_ijk (I_ijk - e_k rho_ij max(0, n_ij(z) . l_k))^2 / (K H W)
-         + lambda * sum_ij s_ij (z_xx^2 + z_yy^2 + 2 z_xy^2) / (H W)
+    E(z) = sum_k sum_ij w_ijk (I_ijk - e_k rho_ij max(0, n_ij(z) . l_k))^2 / K
+         + lambda * sum_ij s_ij (z_xx^2 + z_yy^2 + 2 z_xy^2)
 
 with n(z) the renderer's normals (central differences, y up), e_k the light intensity, and
 the albedo rho eliminated in closed form per pixel and channel, pulled toward the robust
@@ -52,7 +52,7 @@ class HfsOptions:
 
     levels: int = 1
     stages: int = 3
-    smoothness: float = 0.02
+    smoothness: float = 0.001
     smoothness_decay: float = 0.3
     albedo_prior: float = 1e-3
     edge_sigma: float = 0.2
@@ -202,8 +202,10 @@ def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=N
     shade = _shading(z, lights, hits)
     albedo = _albedo(images, e, shade, weights, prior, mu)
     pred = albedo[None] * e[:, :, None, None] * shade[:, None]
-    data = (weights[:, None] * (images - pred).square()).mean()
-    smooth = lam * (smooth_w * _second_differences(z)).mean()
+    # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
+    # gradient of a 256 x 256 map look converged before the first step.
+    data = (weights[:, None] * (images - pred).square()).sum() / images.shape[0]
+    smooth = lam * (smooth_w * _second_differences(z)).sum()
     return data, smooth, albedo
 
 
@@ -326,6 +328,7 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
     for stage in range(opts.stages):
         w_all = weights * valid
         optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, history_size=opts.history,
+                                      tolerance_grad=1e-10, tolerance_change=1e-14,
                                       line_search_fn="strong_wolfe")
 
         def closure():

@@ -11,26 +11,29 @@ import logging
 import os
 import platform
 import time
-from dataclasses import asdict, is_dataclass
+from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 
 import torch
 
 from . import __version__
-from .config import Config, RenderConfig
+from .config import Config, RenderConfig, SolverConfig
 from .datasets import (
     Dataset,
     folder_dataset,
     heightmap_truth,
     parse_configs,
+    random_configs,
     render_samples,
     sample_configs,
     synthetic_truth,
 )
 from .errors import BtfInputError
-from .io import SampleSet, atomic_write, write_albedo, write_height, write_sampleset
-from .render import Brdf
-from .viz import contact_sheet
+from .hfs import HfsOptions, HfsResult, baseline, solve
+from .io import SampleSet, atomic_write, write_albedo, write_exr, write_height, write_sampleset
+from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
+from .render import Brdf, render
+from .viz import contact_sheet, energy_plot
 
 log = logging.getLogger(__name__)
 
@@ -100,12 +103,16 @@ def _plain(cfg) -> dict:
     return asdict(cfg) if is_dataclass(cfg) else dict(cfg)
 
 
-def run_dataset_stage(cfg: Config, out: Path) -> dict:
-    """Make or read the samples; write them, the ground truth and a contact sheet into `out`."""
+def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
+    """Make or read the samples; write them, the ground truth and a contact sheet into `out`.
+
+    Leaves the Dataset in context["dataset"] for the stages after it.
+    """
     ds = cfg.dataset
     configs_deg = parse_configs(cfg.configs) if ds.kind != "folder" and cfg.output.ground_truth else None
     t0 = time.perf_counter()
     data = build_dataset(ds, configs_deg=configs_deg, render_cfg=cfg.render)
+    context["dataset"] = data
     figures: dict = {"samples": len(data.samples), "image_size": list(data.samples.images.shape[-2:]),
                      "time_samples_s": time.perf_counter() - t0}
     provenance = {"btftorch": __version__, "dataset": _plain(ds)}
@@ -134,7 +141,88 @@ def run_dataset_stage(cfg: Config, out: Path) -> dict:
     return figures
 
 
-STAGES = {"dataset": run_dataset_stage}
+def hfs_options(sc: SolverConfig) -> HfsOptions:
+    """The solver config as HfsOptions (every field but method and heldout)."""
+    return HfsOptions(**{f.name: getattr(sc, f.name) for f in fields(HfsOptions)})
+
+
+def recover(samples: SampleSet, sc: SolverConfig) -> HfsResult:
+    """Height and albedo of a sample set by the configured solver (hfs or baseline)."""
+    if sc.method == "hfs":
+        return solve(samples.images, samples.configs.to(torch.float32), intensity=samples.light_intensity,
+                     mask=samples.mask, opts=hfs_options(sc))
+    if sc.method == "baseline":
+        if (samples.configs[:, 2] > 0).any():
+            log.warning("the baseline treats every sample as seen from the normal (theta_v = 0)")
+        height, albedo = baseline(samples.images, samples.configs.to(torch.float32), samples.light_intensity)
+        k, _, h, w = samples.images.shape
+        return HfsResult(height=height - height.mean(), albedo=albedo, classes=torch.zeros(k, h, w, dtype=torch.uint8),
+                         weights=torch.ones(k, h, w), residual=torch.zeros(k, h, w))
+    raise BtfInputError(f"solver.method must be hfs or baseline; got '{sc.method}'")
+
+
+def score_recovery(height: torch.Tensor, albedo: torch.Tensor, truth, *, heldout: int, seed: int,
+                   render_opts: dict) -> dict:
+    """Normal errors, height RMSE and relighting PSNR under `heldout` new lights (fixed view)."""
+    figures = normal_error_stats(normals_from_height(height), normals_from_height(truth.height))
+    figures["height_rmse"] = height_rmse(height, truth.height)
+    if heldout > 0:
+        lights = torch.deg2rad(random_configs(heldout, seed=seed + 1000, max_theta_l=75, fixed_view=True))
+        truth_images = render(truth.height, truth.albedo, lights.float(), brdf=truth.brdf,
+                              boundary=truth.boundary, **render_opts).images
+        relit = render(height, albedo, lights.float(), boundary=truth.boundary, **render_opts).images
+        figures["relight_psnr_db"] = psnr(relit, truth_images)
+    return figures
+
+
+def run_hfs_stage(cfg: Config, out: Path, context: dict) -> dict:
+    """Recover height and albedo from the samples; write maps, classes, residuals and energy."""
+    if "dataset" not in context:
+        raise BtfInputError("stages: 'hfs' needs the 'dataset' stage before it")
+    data: Dataset = context["dataset"]
+    samples = data.samples
+    sc = cfg.solver
+    t0 = time.perf_counter()
+    result = recover(samples, sc)
+    figures: dict = {"method": sc.method, "time_solve_s": time.perf_counter() - t0,
+                     "images": len(samples), "warnings": result.warnings,
+                     "outlier_share": (result.classes != 0).float().mean().item()}
+    context["recovered"] = result
+    folder = out / "hfs"
+    write_height(folder / "height.exr", result.height)
+    write_albedo(folder / "albedo.exr", result.albedo if result.albedo.shape[0] == 3
+                 else result.albedo.expand(3, -1, -1))
+    write_exr(folder / "residual.exr", result.residual[:, None].amax(0))
+    configs_deg = samples.configs_degrees()
+    class_colors = torch.tensor([[0.55, 0.55, 0.55], [0.05, 0.05, 0.4], [1.0, 0.8, 0.1]])
+    contact_sheet(folder / "classes.png", class_colors[result.classes.long()].permute(0, 3, 1, 2) ** 2.2,
+                  configs_deg, title="sample classes: gray normal, blue shadow, yellow highlight",
+                  max_images=cfg.output.contact_max)
+    contact_sheet(folder / "weights.png", result.weights[:, None], configs_deg, title="sample weights",
+                  max_images=cfg.output.contact_max)
+    peak = float(result.residual.max().clamp_min(1e-8))
+    contact_sheet(folder / "residual.png", (result.residual[:, None] / peak), configs_deg,
+                  title=f"|residual| per sample (white = {peak:.3g})", max_images=cfg.output.contact_max)
+    if result.energy:
+        write_energy(folder, result.energy)
+    if data.truth is not None:
+        opts = render_options(cfg.render, data.truth.height.numel() * 2 * sc.heldout)
+        figures["accuracy"] = score_recovery(result.height, result.albedo, data.truth, heldout=sc.heldout,
+                                             seed=cfg.dataset.seed, render_opts=opts)
+    return figures
+
+
+def write_energy(folder: Path, energy: list[dict]) -> None:
+    """energy.csv (one row per L-BFGS iteration) and energy.png (energy against iteration)."""
+    keys = list(energy[0])
+    lines = [",".join(keys)] + [",".join(f"{row[k]:.9g}" if isinstance(row[k], float) else str(row[k])
+                                         for k in keys) for row in energy]
+    with atomic_write(folder / "energy.csv") as tmp:
+        Path(tmp).write_text("\n".join(lines) + "\n")
+    energy_plot(folder / "energy.png", energy)
+
+
+STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage}
 
 
 def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
@@ -147,10 +235,11 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
         torch.set_num_threads(cfg.threads)
     metrics: dict = {"machine": machine_info(), "stages": {}}
     start = time.perf_counter()
+    context: dict = {}
     for stage in cfg.stages:
         t0 = time.perf_counter()
         log.info("stage %s", stage)
-        figures = STAGES[stage](cfg, out)
+        figures = STAGES[stage](cfg, out, context)
         figures["time_s"] = time.perf_counter() - t0
         metrics["stages"][stage] = figures
         log.info("stage %s done in %.2f s", stage, figures["time_s"])

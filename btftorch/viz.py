@@ -44,3 +44,24 @@ def contact_sheet(path: str | os.PathLike, images: torch.Tensor, configs_deg: to
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def energy_plot(path: str | os.PathLike, energy: list[dict]) -> None:
+    """Energy against L-BFGS iteration (log scale), one colour per (level, stage)."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    step = 0
+    groups: dict = {}
+    for row in energy:
+        groups.setdefault((row["level"], row["stage"]), []).append((step, row["energy"]))
+        step += 1
+    for (level, stage), points in groups.items():
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, marker=".", label=f"level {level}, stage {stage}")
+    ax.set_yscale("log")
+    ax.set_xlabel("L-BFGS iteration (all stages)")
+    ax.set_ylabel("energy")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

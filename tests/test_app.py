@@ -32,7 +32,8 @@ def test_default_config_is_the_embedded_synthetic_material():
     cfg = app.to_config(_compose())
     assert isinstance(cfg, config.Config)
     assert isinstance(cfg.dataset, config.SyntheticDataset)
-    assert cfg.stages == ["dataset"] and cfg.dataset.family == "stones"
+    assert cfg.stages == ["dataset", "hfs"] and cfg.dataset.family == "stones"
+    assert isinstance(cfg.solver, config.SolverConfig) and cfg.solver.method == "hfs"
 
 
 @pytest.mark.parametrize("group", ["synthetic", "heightmap", "folder"])
@@ -62,6 +63,24 @@ def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["stages"]["dataset"]["samples"] == metrics["stages"]["dataset"]["samples"] == 5
     assert saved["machine"]["cpu_count"] == os.cpu_count()
+    for name in ("height.exr", "albedo.exr", "residual.exr", "classes.png", "weights.png", "energy.csv",
+                 "energy.png"):
+        assert (tmp_path / "hfs" / name).is_file(), name
+    accuracy = saved["stages"]["hfs"]["accuracy"]
+    assert {"normal_mean_deg", "normal_median_deg", "height_rmse", "relight_psnr_db"} <= set(accuracy)
+
+
+def test_hfs_beats_the_baseline_on_the_default_material_and_needs_the_dataset(tmp_path):
+    figures = {}
+    for method in ("hfs", "baseline"):
+        cfg = app.to_config(_compose(["dataset.size=[64,64]", "dataset.samples.count=8",
+                                      "dataset.samples.max_theta_v=0", "output.ground_truth=false",
+                                      "output.contact_sheet=false", "solver.heldout=0", f"solver={method}"]))
+        figures[method] = pipeline.run(cfg, tmp_path / method)["stages"]["hfs"]["accuracy"]
+    assert figures["hfs"]["normal_mean_deg"] < 0.7 * figures["baseline"]["normal_mean_deg"]
+    cfg = app.to_config(_compose(["stages=[hfs]"]))
+    with pytest.raises(pipeline.BtfInputError, match="dataset"):
+        pipeline.run(cfg, tmp_path / "alone")
 
 
 def test_same_config_gives_the_same_samples(tmp_path):

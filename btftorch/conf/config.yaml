@@ -5,6 +5,7 @@ defaults:
   - btftorch_schema
   - dataset: synthetic
   - render: default
+  - solver: hfs
   - output: default
   - _self_
 
@@ -12,7 +13,7 @@ defaults:
 # ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of
 # theta_l, phi_l, theta_v, phi_v rows in degrees.
 configs: ubo81:41
-stages: [dataset]
+stages: [dataset, hfs]
 # torch threads; 0 keeps torch's default.
 threads: 0
 
