@@ -95,6 +95,7 @@ class SolverConfig:
     edge_sigma: float = 0.2
     max_iter: int = 40
     history: int = 10
+    line_search_evals: int = 25
     shadow_ratio: float = 0.4
     highlight_margin: float = 0.1
     shadow_weight: float = 0.02

@@ -2,7 +2,7 @@
 
 The unknown is the height map z itself (Leclerc & Bobick 1991), not the normals. Energy:
 
-    E(z) = sum_k sum_ij w_ijk (I_ijk - e_k rho_ij max(0, n_ij(z) . l_k))^2 / K
+    E(z) = sum_k sum_ijc w_ijk (I_ijkc - e_kc rho_ijc max(0, n_ij(z) . l_k))^2 / K
          + lambda * sum_ij s_ij (z_xx^2 + z_yy^2 + 2 z_xy^2)
 
 with n(z) the renderer's normals (central differences, y up), e_k the light intensity, and
@@ -58,6 +58,7 @@ class HfsOptions:
     edge_sigma: float = 0.2
     max_iter: int = 40
     history: int = 10
+    line_search_evals: int = 25
     shadow_ratio: float = 0.4
     highlight_margin: float = 0.1
     shadow_weight: float = 0.02
@@ -327,9 +328,11 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
     lam = opts.smoothness
     for stage in range(opts.stages):
         w_all = weights * valid
-        optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, history_size=opts.history,
-                                      tolerance_grad=1e-10, tolerance_change=1e-14,
-                                      line_search_fn="strong_wolfe")
+        # One iteration a call, so every accepted step is logged; max_eval must be given, or
+        # torch derives 1 from max_iter and the line search never searches.
+        optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, max_eval=opts.line_search_evals,
+                                      history_size=opts.history, tolerance_grad=1e-10,
+                                      tolerance_change=1e-14, line_search_fn="strong_wolfe")
 
         def closure():
             optimizer.zero_grad()
@@ -339,7 +342,10 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
             loss.backward()
             return loss
 
-        last = None
+        with torch.no_grad():
+            data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
+                                           smooth_w, lam, hits)
+            last = (data + smooth).item()
         for it in range(opts.max_iter):
             before = z.detach().clone()
             loss = optimizer.step(closure)
@@ -347,13 +353,13 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
                 data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
                                                smooth_w, lam, hits)
                 value = (data + smooth).item()
-            if not math.isfinite(value) or (last is not None and value > last):
+            if not math.isfinite(value) or value > last:
                 with torch.no_grad():
                     z.copy_(before)  # keep the last accepted, finite step
                 break
             energy.append({"level": level, "stage": stage, "iteration": it, "energy": value,
                            "data": data.item(), "smoothness": smooth.item(), "lambda": lam})
-            if last is not None and last - value <= 1e-9 * max(1.0, abs(last)):
+            if last - value <= 1e-9 * max(1.0, abs(last)):
                 break
             last = value
             del loss

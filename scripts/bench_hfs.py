@@ -329,7 +329,8 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
 
 def _time_line(part: str, args, median_s: float, max_s: float, images: int | None = None) -> str:
     images = args.images if images is None else images
-    line = f"{part} time of hfs.solve ({args.size}x{args.size}, {images} images): median {median_s:.2f} s, max {max_s:.2f} s"
+    line = (f"{part} time of hfs.solve ({args.size}x{args.size}, {images} images): median {median_s:.2f} s, "
+            f"max {max_s:.2f} s")
     if args.size == 256 and images == 8:
         return line + f"; target < {args.target_time:g} s: {'PASS' if max_s < args.target_time else 'FAIL'}"
     return line + f" (the {args.target_time:g} s target is for 256x256 from 8 images: not evaluated)"
@@ -443,14 +444,17 @@ def run_speed(args, common: dict) -> tuple[list[dict], list[str]]:
     summaries = [
         f"speed {fam}/{case}: default hfs {default['time_s']:.2f} s, {default['normal_mean_deg']:.3f} deg; "
         f"baseline {base['time_s']:.3f} s, {base['normal_mean_deg']:.3f} deg; most accurate hfs point "
-        f"{'default' if best['factor'] == 'default' else best['factor'] + '=' + str(best['value'])} "
+        f"{_point(best)} "
         f"{best['normal_mean_deg']:.3f} deg in {best['time_s']:.2f} s; "
-        + (f"fastest hfs point below the baseline's error: "
-           f"{'default' if fastest_better[0]['factor'] == 'default' else fastest_better[0]['factor'] + '=' + str(fastest_better[0]['value'])}"
-           f" {fastest_better[0]['time_s']:.2f} s" if fastest_better else "no hfs point beats the baseline's error"),
+        + (f"fastest hfs point below the baseline's error: {_point(fastest_better[0])} "
+           f"{fastest_better[0]['time_s']:.2f} s" if fastest_better else "no hfs point beats the baseline's error"),
         _time_line("speed", args, default["time_s"], default["time_s"]),
     ]
     return rows, summaries
+
+
+def _point(row: dict) -> str:
+    return "default" if row["factor"] == "default" else f"{row['factor']}={row['value']}"
 
 
 def write_speed_chart(path: Path, rows: list[dict], args, info: str) -> None:
