@@ -12,6 +12,8 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
+from .hfs import HfsOptions
+
 
 @dataclass
 class BrdfConfig:
@@ -79,29 +81,14 @@ class RenderConfig:
 
 
 @dataclass
-class SolverConfig:
+class SolverConfig(HfsOptions):
     """Height from shading (method hfs) or its baseline (least-squares photometric stereo).
 
-    Every field but method and heldout is an HfsOptions field (btftorch.hfs).
+    The HfsOptions fields (btftorch.hfs) with their defaults, plus the method and the number
+    of held-out lights a synthetic job is scored under.
     """
 
     method: str = "hfs"
-    init: str = "baseline"
-    levels: int = 1
-    stages: int = 3
-    smoothness: float = 0.001
-    smoothness_decay: float = 0.3
-    albedo_prior: float = 1e-3
-    edge_sigma: float = 0.2
-    max_iter: int = 40
-    history: int = 10
-    line_search_evals: int = 25
-    shadow_ratio: float = 0.4
-    highlight_margin: float = 0.1
-    shadow_weight: float = 0.02
-    highlight_weight: float = 0.02
-    attached_cos: float = 0.05
-    cast_shadows: bool = True
     heldout: int = 16
 
 

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 NORMAL, SHADOW, HIGHLIGHT = 0, 1, 2
 
 
-@dataclass(frozen=True)
+@dataclass
 class HfsOptions:
     """Weights and schedules of :func:`solve`; every length is in texels of the finest level.
 
