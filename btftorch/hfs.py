@@ -65,7 +65,7 @@ class HfsOptions:
     highlight_weight: float = 0.02
     attached_cos: float = 0.05
     cast_shadows: bool = True
-    init: str = "baseline"
+    init: str = "baseline"  # baseline | robust (trimmed least squares) | flat
 
 
 @dataclass
@@ -132,6 +132,34 @@ def photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
     shading = (lights @ n).clamp_min(0)  # (K, HW)
     flat = images.reshape(k, c, -1)
     albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(0).clamp_min(1e-8)
+    return n.reshape(3, h, w), albedo.reshape(c, h, w)
+
+
+def robust_photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
+                              intensity: torch.Tensor | None = None, *, drop_dark: float = 0.25,
+                              drop_bright: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares normals and albedo from each pixel's middle samples (shadows and
+    highlights trimmed): the darkest `drop_dark` and brightest `drop_bright` share of each
+    pixel's samples are left out, keeping at least 3. A start for :func:`solve`.
+    """
+    k, c, h, w = images.shape
+    e = torch.ones(k, c) if intensity is None else intensity
+    gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
+    n_dark = min(int(drop_dark * k), k - 3)
+    n_bright = min(int(drop_bright * k), k - 3 - n_dark)
+    rank = gray.argsort(0).argsort(0)
+    keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
+    lk = lights.double()
+    ata = torch.einsum("kp,ki,kj->pij", keep, lk, lk)
+    atb = torch.einsum("kp,ki,kp->pi", keep, lk, gray.double())
+    g = torch.linalg.solve(ata + 1e-9 * torch.eye(3, dtype=torch.float64), atb).T.float()  # (3, HW)
+    n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
+    n = torch.where(n[2:3] > 1e-3, n, torch.tensor([[0.0], [0.0], [1.0]]))
+    n = n / n.norm(dim=0, keepdim=True)
+    shading = (lights @ n).clamp_min(0) * keep.float()
+    flat = images.reshape(k, c, -1)
+    albedo = ((flat * e[:, :, None] * shading[:, None]).sum(0)
+              / ((e[:, :, None] * shading[:, None]) ** 2).sum(0).clamp_min(1e-8))
     return n.reshape(3, h, w), albedo.reshape(c, h, w)
 
 
@@ -266,8 +294,8 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
     k, c, h, w = images.shape
     if configs.shape != (k, 4):
         raise ValueError(f"configs must be ({k}, 4), got {tuple(configs.shape)}")
-    if opts.init not in ("baseline", "flat"):
-        raise BtfInputError(f"solver.init must be baseline or flat, got '{opts.init}'")
+    if opts.init not in ("baseline", "robust", "flat"):
+        raise BtfInputError(f"solver.init must be baseline, robust or flat, got '{opts.init}'")
     lights = light_matrix(configs)
     warnings = check_lights(lights, regularised=opts.smoothness > 0)
     e = torch.ones(k, c) if intensity is None else intensity.to(torch.float32)
@@ -278,11 +306,14 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
         levels -= 1
 
     init = opts.init
-    if init == "baseline" and warnings:
+    if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
     if init == "baseline":
         z_full, rho0_full = baseline(images, configs, e)
+    elif init == "robust":
+        n0, rho0_full = robust_photometric_stereo(images, lights, e)
+        z_full = integrate_normals(n0)
     else:
         z_full = torch.zeros(h, w)
         rho0_full = images.mean(0) / e.mean(0)[:, None, None]

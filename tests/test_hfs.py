@@ -93,3 +93,21 @@ def test_too_few_or_coplanar_lights_fail_clearly():
     res = hfs.solve(images, coplanar)
     assert any("coplanar" in w for w in res.warnings)
     assert torch.isfinite(res.height).all()
+
+
+def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
+    height = torch.zeros(32, 48)
+    height[12:20, 20:28] = 4.0
+    albedo = torch.full((1, 32, 48), 0.5)
+    grazing = configs((70, 0), (70, 90), (70, 180), (70, 270), (30, 45), (30, 135), (30, 225), (30, 315))
+    images = render(height, albedo, grazing).images
+    lights = hfs.light_matrix(grazing)
+    truth = normals_from_height(height)
+    plain, _ = hfs.photometric_stereo(images, lights)
+    trimmed, _ = hfs.robust_photometric_stereo(images, lights)
+    plain_err = normal_error_stats(plain, truth)["normal_mean_deg"]
+    trimmed_err = normal_error_stats(trimmed, truth)["normal_mean_deg"]
+    assert plain_err > 1.0
+    assert trimmed_err < 0.3 * plain_err
+    res = hfs.solve(images, grazing, opts=hfs.HfsOptions(init="robust", max_iter=10))
+    assert torch.isfinite(res.height).all()
