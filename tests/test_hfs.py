@@ -72,7 +72,7 @@ def test_classification_marks_the_cast_shadow_of_a_box():
     grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
     images = render(height, albedo, grazing).images
     lights = hfs.light_matrix(grazing)
-    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo[:, :, :], hfs.HfsOptions(),
+    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(),
                                     grazing)
     cast = render(height, albedo, grazing).shadow
     assert cast[0].sum() > 20
