@@ -1,0 +1,109 @@
+#!/usr/bin/env python
+"""Height from shading on real captures: recover from a few lights, relight the others.
+
+For each RTI capture under ../shared/data/rti (fixed camera, 48-60 calibrated lights), pick
+--inputs lights spread over the set (farthest-point order in direction, seeded), recover
+height and albedo with the baseline (least-squares photometric stereo + Frankot-Chellappa)
+and with solver=hfs, render both Lambertian with cast shadows under every other light, and
+report the PSNR against the photos (all pixels, linear values). There is no ground truth.
+Images are downsampled by --downsample (area) to keep the run short.
+
+Run:  OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_hfs_real.py
+Writes outputs/bench_hfs_real/bench_hfs_real.csv (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+from btftorch import hfs  # noqa: E402
+from btftorch.errors import BtfInputError  # noqa: E402
+from btftorch.io import atomic_write, read_sampleset  # noqa: E402
+from btftorch.metrics import psnr  # noqa: E402
+from btftorch.render import render  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def spread_lights(lights: torch.Tensor, count: int, seed: int) -> torch.Tensor:
+    """Indices of `count` lights (K, 3) in farthest-point order from a seeded first pick."""
+    gen = torch.Generator().manual_seed(seed)
+    chosen = [int(torch.randint(len(lights), (1,), generator=gen))]
+    dist = (lights - lights[chosen[0]]).norm(dim=1)
+    while len(chosen) < count:
+        nxt = int(dist.argmax())
+        chosen.append(nxt)
+        dist = torch.minimum(dist, (lights - lights[nxt]).norm(dim=1))
+    return torch.tensor(sorted(chosen))
+
+
+def relight_psnr(height, albedo, configs, photos) -> float:
+    images = render(height, albedo, configs.to(torch.float32)).images
+    return psnr(images.clamp(0, 1), photos.clamp(0, 1))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rti"))
+    p.add_argument("--items", default="item1,item6,item7")
+    p.add_argument("--inputs", type=int, default=8)
+    p.add_argument("--downsample", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=str(ROOT / "outputs" / "bench_hfs_real"))
+    args = p.parse_args()
+    data = Path(args.data)
+    if not data.is_dir():
+        print(f"{data} not present: nothing to measure")
+        return
+    rows = []
+    for item in args.items.split(","):
+        try:
+            samples = read_sampleset(data / item)
+        except BtfInputError as err:
+            print(f"{item:6s} skipped: {err}")
+            continue
+        images = samples.images
+        if args.downsample > 1:
+            images = F.avg_pool2d(images, args.downsample)
+        configs = samples.configs.to(torch.float32)
+        lights = hfs.light_matrix(configs)
+        pick = spread_lights(lights, args.inputs, args.seed)
+        rest = torch.tensor([i for i in range(len(lights)) if i not in set(pick.tolist())])
+        row = {"item": item, "size": f"{images.shape[-1]}x{images.shape[-2]}", "inputs": len(pick),
+               "heldout": len(rest)}
+        t0 = time.perf_counter()
+        z_b, rho_b = hfs.baseline(images[pick], configs[pick])
+        row["baseline_time_s"] = time.perf_counter() - t0
+        row["baseline_psnr_db"] = relight_psnr(z_b, rho_b, configs[rest], images[rest])
+        t0 = time.perf_counter()
+        res = hfs.solve(images[pick], configs[pick])
+        row["hfs_time_s"] = time.perf_counter() - t0
+        row["hfs_psnr_db"] = relight_psnr(res.height, res.albedo, configs[rest], images[rest])
+        row["hfs_outlier_share"] = (res.classes != 0).float().mean().item()
+        rows.append(row)
+        print(f"{item:6s} {row['size']:>8s} in {len(pick)} / held out {len(rest)}: baseline "
+              f"{row['baseline_psnr_db']:.2f} dB ({row['baseline_time_s']:.2f} s) | hfs "
+              f"{row['hfs_psnr_db']:.2f} dB ({row['hfs_time_s']:.1f} s, outliers "
+              f"{100 * row['hfs_outlier_share']:.0f}%)", flush=True)
+    out = Path(args.out)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_write(out / "bench_hfs_real.csv") as tmp:
+        Path(tmp).write_text(buf.getvalue())
+    print(f"wrote {out / 'bench_hfs_real.csv'}")
+
+
+if __name__ == "__main__":
+    main()
