@@ -115,33 +115,16 @@ def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
 
 
 def photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
-                       intensity: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham), no outlier handling.
+                       intensity: torch.Tensor | None = None, *, drop_dark: float = 0.0,
+                       drop_bright: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham).
 
     images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
-    the channel mean, the albedo per channel.
+    the channel mean, the albedo per channel. With the defaults every sample counts (the
+    baseline, no outlier handling); drop_dark / drop_bright leave out that share of each
+    pixel's darkest / brightest samples (shadows, highlights), keeping at least 3.
     """
     check_lights(lights, regularised=False)
-    k, c, h, w = images.shape
-    e = torch.ones(k, c) if intensity is None else intensity
-    gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)
-    g = torch.linalg.lstsq(lights.double(), gray.double()).solution.float()  # (3, HW)
-    n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
-    n = torch.where(n[2:3] > 1e-3, n, torch.tensor([[0.0], [0.0], [1.0]]))
-    n = n / n.norm(dim=0, keepdim=True)
-    shading = (lights @ n).clamp_min(0)  # (K, HW)
-    flat = images.reshape(k, c, -1)
-    albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(0).clamp_min(1e-8)
-    return n.reshape(3, h, w), albedo.reshape(c, h, w)
-
-
-def robust_photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
-                              intensity: torch.Tensor | None = None, *, drop_dark: float = 0.25,
-                              drop_bright: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
-    """Least-squares normals and albedo from each pixel's middle samples (shadows and
-    highlights trimmed): the darkest `drop_dark` and brightest `drop_bright` share of each
-    pixel's samples are left out, keeping at least 3. A start for :func:`solve`.
-    """
     k, c, h, w = images.shape
     e = torch.ones(k, c) if intensity is None else intensity
     gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
@@ -150,9 +133,10 @@ def robust_photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
     rank = gray.argsort(0).argsort(0)
     keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
     lk = lights.double()
+    # Per-pixel normal equations: each pixel may keep a different subset of lights.
     ata = torch.einsum("kp,ki,kj->pij", keep, lk, lk)
     atb = torch.einsum("kp,ki,kp->pi", keep, lk, gray.double())
-    g = torch.linalg.solve(ata + 1e-9 * torch.eye(3, dtype=torch.float64), atb).T.float()  # (3, HW)
+    g = torch.linalg.solve(ata, atb).T.float()  # (3, HW)
     n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
     n = torch.where(n[2:3] > 1e-3, n, torch.tensor([[0.0], [0.0], [1.0]]))
     n = n / n.norm(dim=0, keepdim=True)
@@ -312,7 +296,7 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
     if init == "baseline":
         z_full, rho0_full = baseline(images, configs, e)
     elif init == "robust":
-        n0, rho0_full = robust_photometric_stereo(images, lights, e)
+        n0, rho0_full = photometric_stereo(images, lights, e, drop_dark=0.25, drop_bright=0.25)
         z_full = integrate_normals(n0)
     else:
         z_full = torch.zeros(h, w)

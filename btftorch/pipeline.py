@@ -41,9 +41,22 @@ log = logging.getLogger(__name__)
 COMPILE_PIXELS = 10_000_000
 
 
+def cpu_name() -> str:
+    """The processor's model name (Linux /proc/cpuinfo), else what platform reports."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine_info() -> dict:
-    """What the figures of a run depend on: cores, threads, versions."""
+    """What the figures of a run depend on: processor, cores, threads, versions."""
     return {
+        "cpu": cpu_name(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,

@@ -52,10 +52,8 @@ import csv
 import io
 import logging
 import math
-import platform
 import statistics
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -69,7 +67,9 @@ import torch  # noqa: E402
 from btftorch import hfs  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
+from btftorch.io import atomic_write  # noqa: E402
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height, psnr  # noqa: E402
+from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.procedural import FAMILIES, add_noise  # noqa: E402
 from btftorch.render import Brdf, render  # noqa: E402
 
@@ -107,30 +107,8 @@ def _names(text: str) -> list[str]:
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    with atomic_write(path) as tmp:
+        Path(tmp).write_bytes(data)
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
@@ -586,7 +564,7 @@ def main(argv=None) -> None:
           flush=True)
     t_start = time.perf_counter()
     warm_up()
-    machine = f"{_cpu_name()}, {os.cpu_count()} cores, {threads} torch threads, torch {ver}"
+    machine = f"{cpu_name()}, {os.cpu_count()} cores, {threads} torch threads, torch {ver}"
     summaries: list[str] = []
     written: list[Path] = []
     if args.part in ("accuracy", "all"):

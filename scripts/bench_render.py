@@ -51,7 +51,6 @@ import csv
 import io
 import json
 import math
-import platform
 import resource
 import statistics
 import subprocess
@@ -67,6 +66,8 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from btftorch.geometry import ubo81  # noqa: E402
+from btftorch.io import atomic_write  # noqa: E402
+from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.procedural import make_albedo, make_height  # noqa: E402
 from btftorch.render import DEFAULT_CHUNK, Brdf, render  # noqa: E402
 
@@ -123,30 +124,8 @@ def _reset_peak_rss() -> bool:
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    with atomic_write(path) as tmp:
+        Path(tmp).write_bytes(data)
 
 
 def make_inputs(family: str, size: int, seed: int, albedo_kind: str):
@@ -474,7 +453,7 @@ def main(argv=None) -> None:
     write_csv(csv_path, rows)
     info = (f"renderer {args.size}x{args.size}, {n_views} views, shadows, light "
             f"{args.light[0]:g},{args.light[1]:g} deg, compiled={args.compiled}\n"
-            f"{_cpu_name()}, {os.cpu_count()} cores, {threads_seen} torch threads, torch {ver}; "
+            f"{cpu_name()}, {os.cpu_count()} cores, {threads_seen} torch threads, torch {ver}; "
             f"accuracy vs fixed {args.reference_step:g} on {len(ref_idx)} views")
     write_chart(png_path, rows, args, info)
     print()

@@ -104,7 +104,7 @@ def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
     lights = hfs.light_matrix(grazing)
     truth = normals_from_height(height)
     plain, _ = hfs.photometric_stereo(images, lights)
-    trimmed, _ = hfs.robust_photometric_stereo(images, lights)
+    trimmed, _ = hfs.photometric_stereo(images, lights, drop_dark=0.25, drop_bright=0.25)
     plain_err = normal_error_stats(plain, truth)["normal_mean_deg"]
     trimmed_err = normal_error_stats(trimmed, truth)["normal_mean_deg"]
     assert plain_err > 1.0
