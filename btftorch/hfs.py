@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from .errors import BtfInputError
 from .geometry import config_directions
-from .metrics import normals_from_height
+from .metrics import height_slopes, normals_from_height
 from .render import render
 
 log = logging.getLogger(__name__)
@@ -194,9 +194,12 @@ def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
 
 def _shading(z: torch.Tensor, lights: torch.Tensor, hits: torch.Tensor | None) -> torch.Tensor:
     """max(0, n . l) (K, H, W) of height z; hits (K, H, W, 2) grid-sample coordinates or None."""
-    n = normals_from_height(z)
     if hits is None:
-        return torch.einsum("kc,chw->khw", lights, n).clamp_min(0)
+        dh_dx, dh_dy = height_slopes(z)
+        inv = torch.rsqrt(1 + dh_dx.square() + dh_dy.square())
+        lx, ly, lz = (lights[:, i, None, None] for i in range(3))
+        return ((lz - lx * dh_dx - ly * dh_dy) * inv).clamp_min(0)
+    n = normals_from_height(z)
     k = lights.shape[0]
     padded = F.pad(n[None], (2, 2, 2, 2), mode="circular").expand(k, -1, -1, -1)
     sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
@@ -348,36 +351,45 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
         optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, max_eval=opts.line_search_evals,
                                       history_size=opts.history, tolerance_grad=1e-10,
                                       tolerance_change=1e-14, line_search_fn="strong_wolfe")
+        # L-BFGS starts each step by evaluating the point its last line search accepted, which
+        # that search has evaluated already (bit for bit: both are x + t d): remember recent
+        # evaluations instead of paying a forward and backward pass twice per iteration.
+        recent: list = []
+
+        def remembered():
+            return next((r for r in recent if torch.equal(r[0], z)), None)
 
         def closure():
+            hit = remembered()
+            if hit is not None:
+                z.grad = hit[2].clone()
+                return hit[1]
             optimizer.zero_grad()
             data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
                                            smooth_w, lam, hits)
             loss = data + smooth
             loss.backward()
-            return loss
+            recent.insert(0, (z.detach().clone(), loss.detach(), z.grad.clone(),
+                              (data.item(), smooth.item())))
+            del recent[4:]
+            return loss.detach()
 
-        with torch.no_grad():
-            data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                           smooth_w, lam, hits)
-            last = (data + smooth).item()
+        last = closure().item()
         for it in range(opts.max_iter):
             before = z.detach().clone()
-            loss = optimizer.step(closure)
-            with torch.no_grad():
-                data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                               smooth_w, lam, hits)
-                value = (data + smooth).item()
+            optimizer.step(closure)
+            closure()  # the accepted point: normally remembered, so free
+            _, loss, _, (data_value, smooth_value) = remembered()
+            value = loss.item()
             if not math.isfinite(value) or value > last:
                 with torch.no_grad():
                     z.copy_(before)  # keep the last accepted, finite step
                 break
             energy.append({"level": level, "stage": stage, "iteration": it, "energy": value,
-                           "data": data.item(), "smoothness": smooth.item(), "lambda": lam})
+                           "data": data_value, "smoothness": smooth_value, "lambda": lam})
             if last - value <= 1e-9 * max(1.0, abs(last)):
                 break
             last = value
-            del loss
         with torch.no_grad():
             hits = _hit_grid(z.detach(), configs)
             _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,

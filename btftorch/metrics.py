@@ -23,8 +23,9 @@ def height_slopes(height: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def normals_from_height(height: torch.Tensor) -> torch.Tensor:
     """Unit normals (3, H, W) of a periodic height map (H, W) in texels: (-dh/dx, -dh/dy, 1)."""
     dh_dx, dh_dy = height_slopes(height)
-    n = torch.stack((-dh_dx, -dh_dy, torch.ones_like(height)))
-    return n / n.norm(dim=0, keepdim=True)
+    # The norm is known in closed form; torch's norm over the leading dim is ~10x slower.
+    inv = torch.rsqrt(1 + dh_dx.square() + dh_dy.square())
+    return torch.stack((-dh_dx * inv, -dh_dy * inv, inv))
 
 
 def angular_error(n_est: torch.Tensor, n_true: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
