@@ -34,11 +34,26 @@ import torch.nn.functional as F
 from .errors import BtfInputError
 from .geometry import config_directions
 from .metrics import height_slopes, normals_from_height
-from .render import render
+from .render import Brdf, ggx_lobe, render
 
 log = logging.getLogger(__name__)
 
 NORMAL, SHADOW, HIGHLIGHT = 0, 1, 2
+
+#: Share of the squared residual a fitted lobe must explain to be kept.
+LOBE_MIN_GAIN = 0.02
+#: ... and no lobe is fitted where Lambert leaves under this relative RMS residual.
+LOBE_MIN_RESIDUAL = 0.01
+
+#: Pyramid depth of the flat start tried when a glossy lobe is found (see solve).
+GLOSSY_LEVELS = 3
+#: ... also tried when the solution leaves this relative RMS residual on lit samples.
+GLOSSY_RESIDUAL = 0.15
+
+#: Roughness values tried when fitting the glossy lobe (GGX alpha, log-spaced 0.04 .. 0.5).
+#: Rougher lobes vary with the normal almost like Lambert does and trade off against the
+#: albedo: fitted to Lambertian images they take large, meaningless values.
+ROUGHNESS_GRID = tuple(round(0.04 * 12.5 ** (i / 9), 4) for i in range(10))
 
 
 @dataclass
@@ -66,13 +81,15 @@ class HfsOptions:
     attached_cos: float = 0.05
     cast_shadows: bool = True
     init: str = "baseline"  # baseline | robust (trimmed least squares) | flat
+    specular: str = "fit"  # fit: a global GGX lobe joins the model | off: Lambert only
 
 
 @dataclass
 class HfsResult:
     """height (H, W) texels, zero-mean; albedo (C, H, W); classes (K, H, W) uint8 (0 normal,
     1 shadow, 2 highlight); weights (K, H, W); residual (K, H, W) RMS over channels;
-    energy: one row per L-BFGS iteration (level, stage, iteration, energy); warnings."""
+    energy: one row per L-BFGS iteration (level, stage, iteration, energy); warnings; brdf:
+    the fitted glossy lobe (specular 0 when off), on the renderer's scale."""
 
     height: torch.Tensor
     albedo: torch.Tensor
@@ -81,6 +98,7 @@ class HfsResult:
     residual: torch.Tensor
     energy: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    brdf: Brdf = Brdf()
 
 
 # ----------------------------------------------------------------------------- checks
@@ -192,19 +210,38 @@ def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
     return torch.exp(-(grad.square().sum(0)) / sigma ** 2)
 
 
-def _shading(z: torch.Tensor, lights: torch.Tensor, hits: torch.Tensor | None) -> torch.Tensor:
-    """max(0, n . l) (K, H, W) of height z; hits (K, H, W, 2) grid-sample coordinates or None."""
-    if hits is None:
-        dh_dx, dh_dy = height_slopes(z)
-        inv = torch.rsqrt(1 + dh_dx.square() + dh_dy.square())
-        lx, ly, lz = (lights[:, i, None, None] for i in range(3))
-        return ((lz - lx * dh_dx - ly * dh_dy) * inv).clamp_min(0)
+def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None) -> torch.Tensor:
+    """Normals (1 or K, 3, H, W) of height z at each pixel, or at its rectified hit (K, H, W, 2)."""
     n = normals_from_height(z)
-    k = lights.shape[0]
+    if hits is None:
+        return n[None]
     padded = F.pad(n[None], (2, 2, 2, 2), mode="circular").expand(k, -1, -1, -1)
     sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
-    sampled = sampled / sampled.norm(dim=1, keepdim=True).clamp_min(1e-8)
-    return (sampled * lights[:, :, None, None]).sum(1).clamp_min(0)
+    return sampled * torch.rsqrt(sampled.square().sum(1, keepdim=True).clamp_min(1e-16))
+
+
+def _dot(n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """n . d (K, H, W) of normals (1 or K, 3, H, W) and directions (K, 3)."""
+    return sum(n[:, i] * d[:, i, None, None] for i in range(3))
+
+
+@dataclass(frozen=True)
+class Lobe:
+    """A global GGX lobe in the model: specular on the renderer's scale, views (K, 3) unit."""
+
+    specular: float
+    roughness: float
+    views: torch.Tensor
+
+
+def _shading(z, lights, hits, lobe: Lobe | None = None):
+    """max(0, n . l) (K, H, W) of height z, and the lobe's term per unit specular (or None)."""
+    n = _normal_field(z, lights.shape[0], hits)
+    cos_i = _dot(n, lights)
+    if lobe is None or lobe.specular <= 0:
+        return cos_i.clamp_min(0), None
+    half = F.normalize(lights + lobe.views, dim=-1)
+    return cos_i.clamp_min(0), ggx_lobe(cos_i, _dot(n, lobe.views), _dot(n, half), lobe.roughness)
 
 
 def _albedo(images, e, shade, weights, prior, mu):
@@ -213,11 +250,18 @@ def _albedo(images, e, shade, weights, prior, mu):
     return num / den
 
 
-def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None):
+def _diffuse_part(images, e, spec):
+    """The images less the lobe's prediction (spec (K, H, W) already times specular), or as is."""
+    return images if spec is None else images - e[:, :, None, None] * spec[:, None]
+
+
+def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None, lobe=None):
     """(data, smoothness, albedo) of height z under the current weights; see the module docstring."""
-    shade = _shading(z, lights, hits)
-    albedo = _albedo(images, e, shade, weights, prior, mu)
-    pred = albedo[None] * e[:, :, None, None] * shade[:, None]
+    shade, spec = _shading(z, lights, hits, lobe)
+    if spec is not None:
+        spec = lobe.specular * spec
+    albedo = _albedo(_diffuse_part(images, e, spec), e, shade, weights, prior, mu)
+    pred = _predict(albedo, e, shade, spec)
     # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
     # gradient of a 256 x 256 map look converged before the first step.
     data = (weights[:, None] * (images - pred).square()).sum() / images.shape[0]
@@ -225,20 +269,82 @@ def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=N
     return data, smooth, albedo
 
 
+def _predict(albedo, e, shade, spec):
+    """Modelled images (K, C, H, W): Lambert plus the lobe (spec (K, H, W) times specular, or None)."""
+    diffuse = albedo[None] * shade[:, None]
+    return e[:, :, None, None] * (diffuse if spec is None else diffuse + spec[:, None])
+
+
+def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *,
+             grid=ROUGHNESS_GRID) -> Lobe:
+    """The global GGX lobe (specular >= 0, roughness in grid's range) that best explains the images.
+
+    For each roughness the albedo per pixel and channel and the one specular are a linear
+    least-squares problem: projecting every pixel's samples off its albedo direction leaves a
+    1D fit for the specular. The roughness is the best of the grid, refined by a golden-section
+    search. albedo_weights (K, H, W) say which samples count (shadows none).
+    No lobe (specular 0) unless the best one removes LOBE_MIN_GAIN of the squared residual.
+    """
+    with torch.no_grad():
+        shade, _ = _shading(z, lights, hits)
+        diffuse = e[:, :, None, None] * shade[:, None]
+        w = albedo_weights[:, None]
+        den = (w * diffuse.square()).sum(0).clamp_min(1e-12)
+
+        def off_albedo(x):
+            return x - diffuse * ((w * diffuse * x).sum(0) / den)
+
+        obs = off_albedo(images)
+        err_none = (w * obs.square()).sum().item()
+        if err_none <= (LOBE_MIN_RESIDUAL * images.mean().item()) ** 2 * (w.sum().item() * images.shape[1]):
+            return Lobe(0.0, grid[0], views)  # Lambert explains the images already
+
+        def fit(roughness: float) -> tuple[float, float]:
+            _, lobe = _shading(z, lights, hits, Lobe(1.0, roughness, views))
+            basis = off_albedo(e[:, :, None, None] * lobe[:, None])
+            ks = max(0.0, ((w * obs * basis).sum() / (w * basis.square()).sum().clamp_min(1e-12)).item())
+            return (w * (obs - ks * basis).square()).sum().item(), ks
+
+        errs = [fit(r)[0] for r in grid]
+        i = min(range(len(grid)), key=errs.__getitem__)
+        # Golden-section search in log roughness between the best grid value's neighbours.
+        lo, hi = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, len(grid) - 1)])
+        g = (math.sqrt(5) - 1) / 2
+        for _ in range(10):
+            left, right = hi - g * (hi - lo), lo + g * (hi - lo)
+            if fit(math.exp(left))[0] < fit(math.exp(right))[0]:
+                hi = right
+            else:
+                lo = left
+        roughness = math.exp((lo + hi) / 2)
+        best_err, ks = fit(roughness)
+        best = Lobe(ks, roughness, views)
+        none = Lobe(0.0, grid[0], views)
+    # A lobe that barely helps is the model bending to noise or shadow, not a highlight.
+    return best if best_err < (1 - LOBE_MIN_GAIN) * err_none else none
+
+
 # ----------------------------------------------------------------------------- classification
 
 
-def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None):
-    """Classes and weights (K, H, W) of every sample under height z and albedo (C, H, W)."""
+def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None, lobe=None, cast=None):
+    """Classes and weights (K, H, W) of every sample under height z, albedo (C, H, W) and lobe.
+
+    Highlights are samples brighter than the model's prediction (Lambert, plus the fitted
+    lobe if any) by the margin: what the model cannot explain. cast (K, H, W) bool: the cast
+    shadows of z if already known (otherwise rendered when opts.cast_shadows).
+    """
     with torch.no_grad():
-        shade = _shading(z, lights, hits)
-        diffuse = (albedo[None] * e[:, :, None, None] * shade[:, None]).mean(1)
+        shade, spec = _shading(z, lights, hits, lobe)
+        if spec is not None:
+            spec = lobe.specular * spec
+        diffuse = _predict(albedo, e, shade, spec).mean(1)
         observed = images.mean(1)
         scale = (albedo[None] * e[:, :, None, None]).mean(1)
         classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8)
         dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
         if opts.cast_shadows:
-            dark |= render(z, torch.ones(1, *z.shape), configs.to(torch.float32)).shadow
+            dark |= cast_shadows(z, configs) if cast is None else cast
         bright = observed > diffuse + opts.highlight_margin * scale
         classes[bright] = HIGHLIGHT
         classes[dark] = SHADOW
@@ -246,6 +352,11 @@ def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None)
         weights[classes == SHADOW] = opts.shadow_weight
         weights[classes == HIGHLIGHT] = opts.highlight_weight
     return classes, weights
+
+
+def cast_shadows(z: torch.Tensor, configs: torch.Tensor) -> torch.Tensor:
+    """(K, H, W) bool: each pixel's surface point is in cast shadow of height z (the renderer's test)."""
+    return render(z, torch.ones(1, *z.shape), configs.to(torch.float32)).shadow
 
 
 # ----------------------------------------------------------------------------- solver
@@ -272,77 +383,131 @@ def _up_height(z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return 2 * up[: size[0], : size[1]]
 
 
+def _levels(h: int, w: int, wanted: int) -> int:
+    """Pyramid depth: at most `wanted`, the coarsest level at least 16 texels, sizes halving exactly."""
+    levels = max(1, min(wanted, 1 + int(math.log2(max(1, min(h, w) // 16)))))
+    while levels > 1 and (h % 2 ** (levels - 1) or w % 2 ** (levels - 1)):
+        levels -= 1
+    return levels
+
+
+def _start(name: str, images, lights, e):
+    """Initial height (H, W) and albedo prior (C, H, W) of a named start."""
+    if name == "baseline":
+        n0, rho0 = photometric_stereo(images, lights, e)
+    elif name == "robust":
+        n0, rho0 = photometric_stereo(images, lights, e, drop_dark=0.25, drop_bright=0.25)
+    else:
+        return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
+    return torch.nan_to_num(integrate_normals(n0)), rho0
+
+
 def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tensor | None = None,
           mask: torch.Tensor | None = None, opts: HfsOptions = HfsOptions()) -> HfsResult:
     """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
 
     mask (H, W) bool: pixels outside carry no data term. Deterministic (no random choice).
+    With opts.specular="fit" a global GGX lobe joins the model (:func:`fit_lobe`, refitted
+    between stages); it is returned as result.brdf.
     """
     k, c, h, w = images.shape
     if configs.shape != (k, 4):
         raise ValueError(f"configs must be ({k}, 4), got {tuple(configs.shape)}")
     if opts.init not in ("baseline", "robust", "flat"):
         raise BtfInputError(f"solver.init must be baseline, robust or flat, got '{opts.init}'")
+    if opts.specular not in ("fit", "off"):
+        raise BtfInputError(f"solver.specular must be fit or off, got '{opts.specular}'")
     lights = light_matrix(configs)
+    views = config_directions(configs.to(torch.float64))[1].to(torch.float32)
     warnings = check_lights(lights, regularised=opts.smoothness > 0)
     e = torch.ones(k, c) if intensity is None else intensity.to(torch.float32)
     images = images.to(torch.float32)
-    valid = torch.ones(h, w, dtype=torch.bool) if mask is None else mask
-    levels = max(1, min(opts.levels, 1 + int(math.log2(max(1, min(h, w) // 16)))))
-    while levels > 1 and (h % 2 ** (levels - 1) or w % 2 ** (levels - 1)):
-        levels -= 1
+    valid = (torch.ones(h, w, dtype=torch.bool) if mask is None else mask).to(torch.float32)
 
     init = opts.init
     if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
-    if init == "baseline":
-        z_full, rho0_full = baseline(images, configs, e)
-    elif init == "robust":
-        n0, rho0_full = photometric_stereo(images, lights, e, drop_dark=0.25, drop_bright=0.25)
-        z_full = integrate_normals(n0)
-    else:
-        z_full = torch.zeros(h, w)
-        rho0_full = images.mean(0) / e.mean(0)[:, None, None]
-    z_full = torch.nan_to_num(z_full)
-    pyramid = [(images, valid.to(torch.float32), rho0_full)]
-    for _ in range(levels - 1):
-        im, va, rho = pyramid[-1]
-        pyramid.append((_down(im), _down(va), _down(rho)))
-    z = z_full
-    for _ in range(levels - 1):
-        z = _down(z[None])[0] / 2
-
-    energy: list = []
-    for level in range(levels - 1, -1, -1):
-        im, va, rho0 = pyramid[level]
-        if z.shape != im.shape[-2:]:
-            z = _up_height(z, im.shape[-2:])
-        smooth_w = edge_weights(im, opts.edge_sigma)
-        scale = 2 ** level
-        z, albedo, classes, weights = _solve_level(im, e, lights, configs, z, rho0, va > 0.5, smooth_w,
-                                                   opts, level, scale, energy)
-    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs))
+    z, albedo, lobe, classes, weights, energy = _solve_from(init, _levels(h, w, opts.levels), images, e, lights,
+                                                            views, configs, valid, opts)
+    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs), lobe)
+    lit = (classes != SHADOW) & (valid > 0.5)
+    rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
+    glossy = lobe is not None and lobe.specular > 0
+    if opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
+        # A glossy lobe bends the baseline's normals toward the half vectors, a basin the
+        # descent does not leave (it may even hide the lobe); a flat start climbing the
+        # pyramid often does better. Keep whichever explains the samples that neither
+        # solution calls shadow better.
+        other = _solve_from("flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), images, e, lights, views,
+                            configs, valid, opts)
+        other_residual = _residual(images, e, lights, *other[:2], _hit_grid(other[0], configs), other[2])
+        common = lit & (other[3] != SHADOW)
+        mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
+        log.info("residual from the %s start %.4g, from a flat start %.4g", init, mine, theirs)
+        if theirs < mine:
+            (z, albedo, lobe, classes, weights, energy), residual = other, other_residual
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > 0.5:
         warnings.append(f"{100 * outliers:.0f}% of the samples are shadow or highlight outliers: "
                         "the dominant-diffuse assumption may not hold")
     rel = (residual[classes == NORMAL].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
     if rel > 0.25:
-        warnings.append(f"the diffuse model leaves a relative RMS residual of {rel:.2f} on normal samples")
+        model = "diffuse + lobe" if lobe is not None and lobe.specular > 0 else "diffuse"
+        warnings.append(f"the {model} model leaves a relative RMS residual of {rel:.2f} on normal samples")
     for msg in warnings:
         log.warning("%s", msg)
     z = torch.nan_to_num(z - z.mean())
     return HfsResult(height=z, albedo=torch.nan_to_num(albedo), classes=classes, weights=weights,
-                     residual=torch.nan_to_num(residual), energy=energy, warnings=warnings)
+                     residual=torch.nan_to_num(residual), energy=energy, warnings=warnings,
+                     brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness))
 
 
-def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, level, scale, energy):
-    """Continuation stages at one pyramid level; appends to energy; returns z, albedo, classes, weights."""
+def _solve_from(start, levels, images, e, lights, views, configs, valid, opts):
+    """Coarse to fine from a named start; returns z, albedo, lobe, classes, weights, energy rows."""
+    z, rho0 = _start(start, images, lights, e)
+    pyramid = [(images, valid, rho0)]
+    for _ in range(levels - 1):
+        pyramid.append(tuple(_down(x) for x in pyramid[-1]))
+        z = _down(z[None])[0] / 2
+    energy: list = []
+    for level in range(levels - 1, -1, -1):
+        im, va, rho = pyramid[level]
+        if z.shape != im.shape[-2:]:
+            z = _up_height(z, im.shape[-2:])
+        z, albedo, lobe, classes, weights = _solve_level(
+            im, e, lights, views, configs, z, rho, va > 0.5, edge_weights(im, opts.edge_sigma), opts, level, energy)
+    return z, albedo, lobe, classes, weights, energy
+
+
+def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, fit: bool = True):
+    """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
+
+    Returns lobe (or None), albedo, classes, weights.
+    """
+    cast = cast_shadows(z, configs) if opts.cast_shadows else None
+    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast)
+    if opts.specular != "fit" or not fit:
+        return None, albedo, classes, weights
+    lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits)
+    with torch.no_grad():
+        albedo = energy_terms(z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0,
+                              hits, lobe)[2]
+    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast)
+    return lobe, albedo, classes, weights
+
+
+def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, opts, level, energy):
+    """Continuation stages at one pyramid level; appends to energy.
+
+    Returns z, albedo, lobe (or None), classes, weights.
+    """
     z = z0.clone().requires_grad_(True)
-    albedo = rho0
     hits = _hit_grid(z0, configs)
-    classes, weights = classify(images, e, lights, z0, albedo, opts, configs, hits)
+    # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
+    # each image's overall brightness.
+    lobe, _, classes, weights = _refit(images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts,
+                                       hits, valid, fit=bool(z0.std() > 0))
     lam = opts.smoothness
     for stage in range(opts.stages):
         w_all = weights * valid
@@ -366,7 +531,7 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
                 return hit[1]
             optimizer.zero_grad()
             data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                           smooth_w, lam, hits)
+                                           smooth_w, lam, hits, lobe)
             loss = data + smooth
             loss.backward()
             recent.insert(0, (z.detach().clone(), loss.detach(), z.grad.clone(),
@@ -393,13 +558,15 @@ def _solve_level(images, e, lights, configs, z0, rho0, valid, smooth_w, opts, le
         with torch.no_grad():
             hits = _hit_grid(z.detach(), configs)
             _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                        smooth_w, lam, hits)
-            classes, weights = classify(images, e, lights, z.detach(), albedo, opts, configs, hits)
+                                        smooth_w, lam, hits, lobe)
+            lobe, albedo, classes, weights = _refit(images, e, lights, views, configs, z.detach(), albedo,
+                                                    rho0, smooth_w, opts, hits, valid)
         lam *= opts.smoothness_decay
-    return z.detach(), albedo.detach(), classes, weights
+    return z.detach(), albedo.detach(), lobe, classes, weights
 
 
-def _residual(images, e, lights, z, albedo, hits):
+def _residual(images, e, lights, z, albedo, hits, lobe):
     with torch.no_grad():
-        pred = albedo[None] * e[:, :, None, None] * _shading(z, lights, hits)[:, None]
+        shade, spec = _shading(z, lights, hits, lobe)
+        pred = _predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
         return (images - pred).square().mean(1).sqrt()

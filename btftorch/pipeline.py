@@ -175,15 +175,18 @@ def recover(samples: SampleSet, sc: SolverConfig) -> HfsResult:
 
 
 def score_recovery(height: torch.Tensor, albedo: torch.Tensor, truth, *, heldout: int, seed: int,
-                   render_opts: dict) -> dict:
-    """Normal errors, height RMSE and relighting PSNR under `heldout` new lights (fixed view)."""
+                   render_opts: dict, brdf: Brdf = Brdf()) -> dict:
+    """Normal errors, height RMSE and relighting PSNR under `heldout` new lights (fixed view).
+
+    The recovery is relit with its own (fitted) brdf; the truth with the true one.
+    """
     figures = normal_error_stats(normals_from_height(height), normals_from_height(truth.height))
     figures["height_rmse"] = height_rmse(height, truth.height)
     if heldout > 0:
         lights = torch.deg2rad(random_configs(heldout, seed=seed + 1000, max_theta_l=75, fixed_view=True))
         truth_images = render(truth.height, truth.albedo, lights.float(), brdf=truth.brdf,
                               boundary=truth.boundary, **render_opts).images
-        relit = render(height, albedo, lights.float(), boundary=truth.boundary, **render_opts).images
+        relit = render(height, albedo, lights.float(), brdf=brdf, boundary=truth.boundary, **render_opts).images
         figures["relight_psnr_db"] = psnr(relit, truth_images)
     return figures
 
@@ -199,7 +202,8 @@ def run_hfs_stage(cfg: Config, out: Path, context: dict) -> dict:
     result = recover(samples, sc)
     figures: dict = {"method": sc.method, "time_solve_s": time.perf_counter() - t0,
                      "images": len(samples), "warnings": result.warnings,
-                     "outlier_share": (result.classes != 0).float().mean().item()}
+                     "outlier_share": (result.classes != 0).float().mean().item(),
+                     "brdf": asdict(result.brdf)}
     context["recovered"] = result
     folder = out / "hfs"
     write_height(folder / "height.exr", result.height)
@@ -221,7 +225,7 @@ def run_hfs_stage(cfg: Config, out: Path, context: dict) -> dict:
     if data.truth is not None:
         opts = render_options(cfg.render, data.truth.height.numel() * 2 * sc.heldout)
         figures["accuracy"] = score_recovery(result.height, result.albedo, data.truth, heldout=sc.heldout,
-                                             seed=cfg.dataset.seed, render_opts=opts)
+                                             seed=cfg.dataset.seed, render_opts=opts, brdf=result.brdf)
     return figures
 
 

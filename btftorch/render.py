@@ -398,22 +398,31 @@ def shade(normal: torch.Tensor, albedo: torch.Tensor, omega_l: torch.Tensor, ome
     return _shade(normal, albedo, omega_l, omega_v, brdf.specular, brdf.roughness)
 
 
+def ggx_lobe(cos_i: torch.Tensor, cos_o: torch.Tensor, cos_h: torch.Tensor, roughness: float) -> torch.Tensor:
+    """The specular term of :class:`Brdf` per unit `specular`: pi D G / (4 cos_o), 0 where cos_i <= 0.
+
+    Cosines of the normal with the light, view and half vectors (any matching shapes).
+    Multiplied by `specular` and added to albedo * cos_i, it is the rendered radiance.
+    """
+    alpha2 = max(roughness, 1e-3) ** 2
+    cos_o = cos_o.clamp_min(1e-6)
+    d = alpha2 / (math.pi * (cos_h.clamp_min(0).square() * (alpha2 - 1) + 1).square())
+
+    def smith(c):
+        c = c.clamp_min(1e-6)
+        return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
+
+    lobe = math.pi * d * smith(cos_i) * smith(cos_o) / (4 * cos_o)
+    return torch.where(cos_i > 0, lobe, torch.zeros_like(lobe))
+
+
 def _shade(normal, albedo, omega_l, omega_v, specular: float, roughness: float):
     cos_i = (normal * omega_l).sum(-1)
     value = albedo * cos_i.clamp_min(0)[..., None]
     if specular > 0:
-        cos_o = (normal * omega_v).sum(-1).clamp_min(1e-6)
         half = F.normalize(omega_l + omega_v, dim=-1)
-        cos_h = (normal * half).sum(-1).clamp_min(0)
-        alpha2 = max(roughness, 1e-3) ** 2
-        d = alpha2 / (math.pi * (cos_h.square() * (alpha2 - 1) + 1).square())
-
-        def smith(c):
-            c = c.clamp_min(1e-6)
-            return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
-
-        spec = specular * math.pi * d * smith(cos_i) * smith(cos_o) / (4 * cos_o)
-        value = value + torch.where(cos_i > 0, spec, torch.zeros_like(spec))[..., None]
+        lobe = ggx_lobe(cos_i, (normal * omega_v).sum(-1), (normal * half).sum(-1), roughness)
+        value = value + specular * lobe[..., None]
     return value
 
 

@@ -9,10 +9,10 @@ fixed view theta_v = 0, lights uniform on a cap of the hemisphere, deterministic
   HfsOptions, each timed, at --size from --images input images. Figures: mean and median
   angular error of the normals (degrees; normals of both heights by the renderer's central
   differences, every pixel), height RMSE (texels, each map's mean removed), and the
-  relighting error: the recovered height + albedo rendered *Lambertian* (cast shadows on)
-  under --heldout other random lights from the case's cap, against the ground truth rendered
-  with the *true* BRDF under those lights (noise-free), as PSNR in dB (peak 1 = a white
-  Lambertian texel facing the light). For the glossy case the CSV also holds the PSNR
+  relighting error: the recovered height + albedo rendered with the recovered BRDF (Lambert
+  for the baseline, the fitted lobe for hfs; cast shadows on) under --heldout other random
+  lights from the case's cap, against the ground truth rendered with the *true* BRDF under
+  those lights (noise-free), as PSNR in dB (peak 1 = a white Lambertian texel facing the light). For the glossy case the CSV also holds the PSNR
   against the truth's diffuse part alone (psnr_heldout_diffuse_db). Cases:
     gentle   Lambert, theta_l <= 45
     grazing  Lambert, theta_l <= 75 (deep cast shadows)
@@ -32,8 +32,19 @@ Times are wall-clock seconds of one call (median of --repeats) in this process, 
 untimed warm-up solve on a small map; the baseline time is hfs.baseline alone (hfs.solve
 runs its own baseline as a start, inside its time).
 
-Outputs in --out: bench_hfs_accuracy.csv / .png (mean normal error per family and case) and
-bench_hfs_speed.csv / .png (time against mean normal error), written atomically.
+* stability (--part stability): on --stability-family at --stability-size, one factor varied
+  at a time around the gentle case (8 images, theta_l <= 45, Lambert, no noise): input noise
+  sigma, specular strength (roughness 0.25, theta_l <= 60), the light cap theta_l max, the
+  number of images (2 to 16; 2 must be refused with a clear error), light-direction
+  calibration error (each light given to the solvers rotated by that angle about a random
+  axis perpendicular to it; the images are rendered with the true lights), and albedo
+  contrast (per-feature albedo scaled about its mean). Mean normal error and held-out PSNR of
+  hfs and the baseline per value; a point that raises anything but the documented refusal,
+  or returns NaN/Inf, counts as a failure of the sweep.
+
+Outputs in --out: bench_hfs_accuracy.csv / .png (mean normal error per family and case),
+bench_hfs_speed.csv / .png (time against mean normal error) and bench_hfs_stability.csv /
+.png (one panel per factor), written atomically.
 
 Run:  cd /work/main && OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_hfs.py
 Smoke test:  ... scripts/bench_hfs.py --quick [--part accuracy|speed|all]
@@ -67,6 +78,7 @@ import torch  # noqa: E402
 from btftorch import hfs  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
+from btftorch.geometry import angles, config_directions  # noqa: E402
 from btftorch.io import atomic_write  # noqa: E402
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height, psnr  # noqa: E402
 from btftorch.pipeline import cpu_name  # noqa: E402
@@ -86,7 +98,8 @@ ACC_FIELDS = [
     "family", "case", "method", "size", "images", "heldout", "max_theta_l", "specular",
     "roughness", "noise", "time_s", "normal_mean_deg", "normal_median_deg", "height_rmse",
     "psnr_heldout_db", "psnr_heldout_diffuse_db", "ratio_mean_vs_baseline", "target_ratio",
-    "target_met", "baseline_at_floor", "iterations", "outlier_fraction", "warnings", "seed", "threads", "torch_version",
+    "target_met", "baseline_at_floor", "iterations", "outlier_fraction", "fitted_specular", "fitted_roughness",
+    "warnings", "seed", "threads", "torch_version",
 ]
 SPEED_FIELDS = [
     "factor", "value", "is_default", "method", "family", "case", "size", "images", "max_iter",
@@ -193,10 +206,10 @@ def shape_metrics(scene: Scene, height: torch.Tensor) -> dict:
     return {**st, "height_rmse": height_rmse(height, scene.truth.height)}
 
 
-def relight_metrics(scene: Scene, case: str, n_held: int, height, albedo) -> dict:
+def relight_metrics(scene: Scene, case: str, n_held: int, height, albedo, brdf: Brdf = Brdf()) -> dict:
     cfg, ref, diffuse = scene.heldout(case, n_held)
     albedo = torch.nan_to_num(albedo).clamp_min(0)
-    pred = render(torch.nan_to_num(height), albedo, cfg).images  # Lambertian, cast shadows on
+    pred = render(torch.nan_to_num(height), albedo, cfg, brdf=brdf).images  # cast shadows on
     out = {"psnr_heldout_db": psnr(pred.clamp(0, 1), ref.clamp(0, 1))}
     out["psnr_heldout_diffuse_db"] = (out["psnr_heldout_db"] if diffuse is ref
                                       else psnr(pred.clamp(0, 1), diffuse.clamp(0, 1)))
@@ -227,8 +240,9 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
     rows: list[dict] = []
     print(f"\n== accuracy: {args.size}x{args.size}, {args.images} input images (fixed view), "
           f"{args.heldout} held-out lights; families {','.join(args.families)}; cases {','.join(args.cases)}")
-    print("   relighting PSNR: recovered height + albedo rendered Lambertian (cast shadows on) vs the "
-          "ground truth rendered with the true BRDF (noise-free) under the held-out lights", flush=True)
+    print("   relighting PSNR: recovered height + albedo rendered with the recovered BRDF (the baseline: "
+          "Lambert; hfs: its fitted lobe), cast shadows on, vs the ground truth rendered with the true BRDF "
+          "(noise-free) under the held-out lights", flush=True)
     for fam in args.families:
         scene = Scene(fam, args.size, args.seed, args.albedo)
         for case in args.cases:
@@ -246,7 +260,8 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
             ratio = shape_metrics(scene, res.height)["normal_mean_deg"] / base["normal_mean_deg"]
             target = case_target(case, args)
             ours = dict(meta, method="hfs", time_s=ts, **shape_metrics(scene, res.height),
-                        **relight_metrics(scene, case, args.heldout, res.height, res.albedo),
+                        **relight_metrics(scene, case, args.heldout, res.height, res.albedo, res.brdf),
+                        fitted_specular=res.brdf.specular, fitted_roughness=res.brdf.roughness,
                         ratio_mean_vs_baseline=ratio, target_ratio=target if target is not None else "",
                         target_met="" if target is None else ratio <= target,
                         baseline_at_floor=base["normal_mean_deg"] < args.error_floor,
@@ -489,13 +504,146 @@ def write_speed_chart(path: Path, rows: list[dict], args, info: str) -> None:
     _savefig(fig, path)
 
 
+# ----------------------------------------------------------------------------- stability
+
+STABILITY = {
+    "noise": [0.0, 0.01, 0.02, 0.05, 0.1],
+    "specular": [0.0, 0.1, 0.2, 0.4, 0.8],
+    "max_theta_l": [30.0, 45.0, 60.0, 75.0, 85.0],
+    "images": [2, 3, 4, 6, 8, 12, 16],
+    "calibration_deg": [0.0, 1.0, 2.0, 3.0, 5.0],
+    "albedo_contrast": [0.0, 0.5, 1.0, 1.5],
+}
+STAB_FIELDS = ["factor", "value", "method", "family", "size", "images", "normal_mean_deg", "normal_median_deg",
+               "height_rmse", "psnr_heldout_db", "time_s", "finite", "error", "warnings", "seed", "threads",
+               "torch_version"]
+
+
+def perturb_lights(configs: torch.Tensor, degrees: float, seed: int) -> torch.Tensor:
+    """Configs (K, 4) radians with each light rotated by `degrees` about a random perpendicular axis."""
+    if degrees == 0:
+        return configs
+    g = torch.Generator().manual_seed(seed)
+    light, _ = config_directions(configs.double())
+    axis = torch.linalg.cross(light, torch.randn(light.shape, generator=g, dtype=torch.float64))
+    axis = axis / axis.norm(dim=1, keepdim=True)
+    a = math.radians(degrees)
+    rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
+    rotated[:, 2] = rotated[:, 2].clamp_min(math.cos(math.radians(89.0)))
+    theta, phi = angles(rotated)
+    out = configs.clone()
+    out[:, 0], out[:, 1] = theta.float(), phi.float()
+    return out
+
+
+def _stability_case(factor: str, value: float, images: int) -> tuple[dict, int, float, float]:
+    """(case parameters, image count, calibration error deg, albedo contrast) of one sweep point."""
+    case, count, calib, contrast = dict(CASES["gentle"]), images, 0.0, 1.0
+    if factor == "noise":
+        case["noise"] = value
+    elif factor == "specular":
+        case.update(specular=value, roughness=0.25, max_theta_l=60.0)
+    elif factor == "max_theta_l":
+        case["max_theta_l"] = value
+    elif factor == "images":
+        count = int(value)
+    elif factor == "calibration_deg":
+        calib = value
+    else:
+        contrast = value
+    return case, count, calib, contrast
+
+
+def run_stability(args, common: dict) -> tuple[list[dict], list[str]]:
+    fam, size = args.stability_family, args.stability_size
+    scene = Scene(fam, size, args.seed, args.albedo)
+    truth = scene.truth
+    mean_albedo = truth.albedo.mean((1, 2), keepdim=True)
+    print(f"\n== stability: {fam} {size}x{size}, one factor at a time around gentle/{args.images} images",
+          flush=True)
+    rows: list[dict] = []
+    for factor, values in STABILITY.items():
+        for value in values:
+            case, count, calib, contrast = _stability_case(factor, value, args.images)
+            albedo = (mean_albedo + contrast * (truth.albedo - mean_albedo)).clamp(0.02, 1.0)
+            brdf = Brdf(specular=case["specular"], roughness=case["roughness"])
+            cfg = torch.deg2rad(random_configs(count, seed=args.seed + LIGHT_SEED, max_theta_l=case["max_theta_l"],
+                                               fixed_view=True)).float()
+            images = render(truth.height, albedo, cfg, brdf=brdf).images
+            if case["noise"] > 0:
+                images = add_noise(images, sigma=case["noise"], seed=args.seed + NOISE_SEED)
+            held = torch.deg2rad(random_configs(args.heldout, seed=args.seed + HELDOUT_SEED,
+                                                max_theta_l=case["max_theta_l"], fixed_view=True)).float()
+            ref = render(truth.height, albedo, held, brdf=brdf).images
+            given = perturb_lights(cfg, calib, args.seed + 4)
+            for method in ("baseline", "hfs"):
+                row = dict(common, factor=factor, value=value, method=method, family=fam, size=size, images=count,
+                           error="", warnings="", finite=True)
+                t0 = time.perf_counter()
+                try:
+                    if method == "baseline":
+                        (z, rho), fitted = hfs.baseline(images, given), Brdf()
+                    else:
+                        res = hfs.solve(images, given, opts=args.opts)
+                        z, rho, fitted = res.height, res.albedo, res.brdf
+                        row["warnings"] = " | ".join(res.warnings)
+                except BtfInputError as exc:
+                    row.update(error=str(exc), time_s=time.perf_counter() - t0)
+                    rows.append(row)
+                    print(f"[{factor}={value:g}] {method}: refused: {exc}", flush=True)
+                    continue
+                row["time_s"] = time.perf_counter() - t0
+                row["finite"] = bool(torch.isfinite(z).all() and torch.isfinite(rho).all())
+                row.update(shape_metrics(scene, torch.nan_to_num(z)))
+                pred = render(torch.nan_to_num(z), torch.nan_to_num(rho).clamp_min(0), held, brdf=fitted).images
+                row["psnr_heldout_db"] = psnr(pred.clamp(0, 1), ref.clamp(0, 1))
+                rows.append(row)
+                print(f"[{factor}={value:g}] {method}: {row['normal_mean_deg']:.3f} deg, "
+                      f"{row['psnr_heldout_db']:.2f} dB, {row['time_s']:.2f} s", flush=True)
+    # Anything but BtfInputError (a clear refusal) propagates and stops the sweep: a crash.
+    refused = [f"{r['factor']}={r['value']:g} {r['method']}" for r in rows if r["error"]]
+    bad = [r for r in rows if not r["finite"]]
+    summary = [f"stability: {len(rows)} solves over {len(STABILITY)} factors; crashes 0; non-finite results "
+               f"{len(bad)}; clear refusals {len(refused)} ({', '.join(refused) or 'none'})"]
+    for factor in STABILITY:
+        for method in ("baseline", "hfs"):
+            pts = [r for r in rows if r["factor"] == factor and r["method"] == method and not r["error"]]
+            summary.append(f"  {factor:<16} {method:<8} mean normal error (deg): " +
+                           ", ".join(f"{r['value']:g}: {r['normal_mean_deg']:.2f}" for r in pts))
+    return rows, summary
+
+
+def write_stability_chart(path: Path, rows: list[dict], info: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+    for ax, factor in zip(axes.flat, STABILITY):
+        for method, color in (("baseline", "C3"), ("hfs", "C0")):
+            pts = [r for r in rows if r["factor"] == factor and r["method"] == method and not r["error"]]
+            ax.plot([r["value"] for r in pts], [r["normal_mean_deg"] for r in pts], "o-", color=color, label=method)
+        for v in sorted({r["value"] for r in rows if r["factor"] == factor and r["error"]}):
+            ax.axvline(v, color="gray", ls=":", lw=1)
+            ax.annotate("refused", (v, 0.5), xycoords=("data", "axes fraction"), rotation=90, fontsize=7,
+                        color="gray")
+        ax.set_xlabel(factor)
+        ax.set_ylabel("mean normal error (deg)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(info, fontsize=8)
+    fig.tight_layout()
+    _savefig(fig, path)
+
+
 # ----------------------------------------------------------------------------- main
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--part", choices=("accuracy", "speed", "all"), default="all")
+    p.add_argument("--part", choices=("accuracy", "speed", "stability", "all"), default="all")
     p.add_argument("--size", type=int, default=256, help="height map H = W (texels)")
     p.add_argument("--images", type=int, default=8, help="input images (the default count)")
     p.add_argument("--heldout", type=int, default=16, help="held-out lights for the relighting PSNR")
@@ -505,6 +653,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="height/albedo seed; lights seed+1, held-out "
                    "seed+2, noise seed+3")
     p.add_argument("--speed-family", default="stones")
+    p.add_argument("--stability-family", default="stones")
+    p.add_argument("--stability-size", type=int, default=128, help="stability: height map H = W (texels)")
     p.add_argument("--speed-case", default="grazing")
     p.add_argument("--max-iters", default="5,10,20,40,80", help="speed: L-BFGS max_iter values")
     p.add_argument("--levels", default="1,2,3", help="speed: pyramid depths")
@@ -525,6 +675,7 @@ def parse_args(argv=None):
     if args.quick:
         args.size, args.families, args.cases = 64, "bumps,stones", "gentle,grazing"
         args.max_iters, args.levels, args.image_counts = "10,40", "1,2", "3,8"
+        args.stability_size = 32
     args.families = _names(args.families)
     args.cases = _names(args.cases)
     args.max_iters, args.levels, args.image_counts = _ints(args.max_iters), _ints(args.levels), _ints(args.image_counts)
@@ -584,6 +735,15 @@ def main(argv=None) -> None:
         info = (f"hfs.solve speed vs accuracy: {args.speed_family}/{args.speed_case}, {args.size}x{args.size}, "
                 f"one factor varied around the default\n{machine}")
         write_speed_chart(png_path, rows, args, info)
+        written += [csv_path, png_path]
+    if args.part in ("stability", "all"):
+        rows, s = run_stability(args, common)
+        summaries += s
+        csv_path, png_path = out_dir / "bench_hfs_stability.csv", out_dir / "bench_hfs_stability.png"
+        write_csv(csv_path, STAB_FIELDS, rows)
+        info = (f"stability of hfs.solve and the baseline: {args.stability_family} {args.stability_size}x"
+                f"{args.stability_size}, one factor varied around gentle / {args.images} images\n{machine}")
+        write_stability_chart(png_path, rows, info)
         written += [csv_path, png_path]
     print()
     for s in summaries:

@@ -8,7 +8,7 @@ import torch
 from btftorch import hfs
 from btftorch.errors import BtfInputError
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height
-from btftorch.render import render
+from btftorch.render import Brdf, render
 
 
 def configs(*lights):
@@ -111,3 +111,31 @@ def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
     assert trimmed_err < 0.3 * plain_err
     res = hfs.solve(images, grazing, opts=hfs.HfsOptions(init="robust", max_iter=10))
     assert torch.isfinite(res.height).all()
+
+
+def test_fit_lobe_recovers_the_renderers_glossy_lobe_and_refuses_one_on_lambert():
+    height = sinusoid(amplitude=1.5)
+    albedo = torch.full((3, 32, 32), 0.4)
+    lights, views = hfs.light_matrix(EIGHT), hfs.config_directions(EIGHT.double())[1].float()
+    everything = torch.ones(8, 32, 32)
+    glossy = render(height, albedo, EIGHT, brdf=Brdf(specular=0.3, roughness=0.25), shadows=False).images
+    lobe = hfs.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)
+    assert lobe.roughness == pytest.approx(0.25, rel=0.15)
+    assert lobe.specular == pytest.approx(0.3, rel=0.1)
+    matte = render(height, albedo, EIGHT, shadows=False).images
+    assert hfs.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
+
+
+def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
+    height = sinusoid(amplitude=1.5)
+    images = render(height, torch.full((3, 32, 32), 0.4), EIGHT, brdf=Brdf(specular=0.3, roughness=0.25)).images
+    truth = normals_from_height(height)
+    errors = {}
+    for specular in ("fit", "off"):
+        res = hfs.solve(images, EIGHT, opts=hfs.HfsOptions(specular=specular))
+        errors[specular] = normal_error_stats(normals_from_height(res.height), truth)["normal_mean_deg"]
+        if specular == "fit":
+            assert res.brdf.specular > 0.1
+        else:
+            assert res.brdf.specular == 0
+    assert errors["fit"] < 0.7 * errors["off"]

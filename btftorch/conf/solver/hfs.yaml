@@ -5,3 +5,5 @@ defaults:
   - _self_
 method: hfs
 init: baseline
+# fit: a global GGX lobe joins the model (written to metrics.json as brdf); off: Lambert only
+specular: fit
