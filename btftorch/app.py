@@ -37,6 +37,7 @@ def register_configs() -> None:
     cs.store(group="render", name="render_schema", node=schemas.RenderConfig)
     cs.store(group="solver", name="solver_schema", node=schemas.SolverConfig)
     cs.store(group="output", name="output_schema", node=schemas.OutputConfig)
+    cs.store(group="heightsynth", name="heightsynth_schema", node=schemas.HeightsynthConfig)
     if not OmegaConf.has_resolver("btf_pid"):
         # Run folders carry the process id beside the microsecond time, so two runs started
         # at the same moment never share a folder.

@@ -93,6 +93,29 @@ class SolverConfig(HfsOptions):
 
 
 @dataclass
+class HeightsynthConfig:
+    """Height-map synthesis (btftorch.heightsynth.synthesize; see its parameters).
+
+    exemplar: a height file (EXR, texels); None takes the height the hfs stage recovered
+    (and synthesises its albedo jointly when `albedo` is true). size: output [H, W].
+    """
+
+    exemplar: Optional[str] = None
+    size: List[int] = field(default_factory=lambda: [256, 256])
+    method: str = "fast"
+    patch: int = 5
+    epsilon: float = 0.1
+    levels: Optional[int] = None
+    passes: int = 2
+    candidates: int = 2
+    random_candidates: int = 2
+    jitter: float = 0.5
+    periodic: bool = True
+    albedo: bool = True
+    seed: int = 0
+
+
+@dataclass
 class OutputConfig:
     sample_ext: str = "exr"
     bits: int = 16
@@ -106,6 +129,7 @@ class Config:
     dataset: Any = MISSING
     render: RenderConfig = field(default_factory=RenderConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    heightsynth: HeightsynthConfig = field(default_factory=HeightsynthConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
     stages: List[str] = field(default_factory=lambda: ["dataset", "hfs"])

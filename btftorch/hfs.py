@@ -310,12 +310,17 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *,
         # Golden-section search in log roughness between the best grid value's neighbours.
         lo, hi = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, len(grid) - 1)])
         g = (math.sqrt(5) - 1) / 2
+        left, right = hi - g * (hi - lo), lo + g * (hi - lo)
+        f_left, f_right = fit(math.exp(left))[0], fit(math.exp(right))[0]
         for _ in range(10):
-            left, right = hi - g * (hi - lo), lo + g * (hi - lo)
-            if fit(math.exp(left))[0] < fit(math.exp(right))[0]:
-                hi = right
+            if f_left < f_right:
+                hi, right, f_right = right, left, f_left
+                left = hi - g * (hi - lo)
+                f_left = fit(math.exp(left))[0]
             else:
-                lo = left
+                lo, left, f_left = left, right, f_right
+                right = lo + g * (hi - lo)
+                f_right = fit(math.exp(right))[0]
         roughness = math.exp((lo + hi) / 2)
         best_err, ks = fit(roughness)
         best = Lobe(ks, roughness, views)

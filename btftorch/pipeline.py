@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from . import __version__
-from .config import Config, RenderConfig, SolverConfig
+from .config import Config, HeightsynthConfig, RenderConfig, SolverConfig
 from .datasets import (
     Dataset,
     folder_dataset,
@@ -29,11 +29,12 @@ from .datasets import (
     synthetic_truth,
 )
 from .errors import BtfInputError
+from .heightsynth import check_synthesis, synthesize
 from .hfs import HfsOptions, HfsResult, baseline, solve
-from .io import SampleSet, atomic_write, write_albedo, write_exr, write_height, write_sampleset
-from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
+from .io import SampleSet, atomic_write, read_height, write_albedo, write_exr, write_height, write_sampleset
+from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, texture_metrics
 from .render import Brdf, render
-from .viz import contact_sheet, energy_plot
+from .viz import contact_sheet, energy_plot, height_panels
 
 log = logging.getLogger(__name__)
 
@@ -239,7 +240,44 @@ def write_energy(folder: Path, energy: list[dict]) -> None:
     energy_plot(folder / "energy.png", energy)
 
 
-STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage}
+def run_heightsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
+    """Grow a new height map (and albedo) from the exemplar; write it, a picture and its statistics."""
+    hc: HeightsynthConfig = cfg.heightsynth
+    albedo = None
+    if hc.exemplar:
+        exemplar = read_height(hc.exemplar)
+        if not torch.isfinite(exemplar).all():
+            raise BtfInputError(f"heightsynth.exemplar: {hc.exemplar} holds NaN or Inf heights")
+        source = str(hc.exemplar)
+    elif "recovered" in context:
+        exemplar = context["recovered"].height
+        albedo = context["recovered"].albedo if hc.albedo else None
+        source = "recovered height (stage hfs)"
+    else:
+        raise BtfInputError("stages: 'heightsynth' needs heightsynth.exemplar=PATH or the 'hfs' stage before it")
+    t0 = time.perf_counter()
+    result = synthesize(exemplar, tuple(hc.size), patch=hc.patch, epsilon=hc.epsilon, levels=hc.levels,
+                        passes=hc.passes, candidates=hc.candidates, random_candidates=hc.random_candidates,
+                        jitter=hc.jitter, method=hc.method, extra=albedo, periodic=hc.periodic, seed=hc.seed)
+    figures: dict = {"exemplar": source, "exemplar_size": list(exemplar.shape), "size": list(hc.size),
+                     "method": hc.method, "time_synthesis_s": time.perf_counter() - t0}
+    t1 = time.perf_counter()
+    figures["statistics"] = texture_metrics(result.height, exemplar)
+    figures["warning"] = check_synthesis(result.height, exemplar)
+    figures["time_metrics_s"] = time.perf_counter() - t1
+    context["synthesized"] = result
+    # CONVENTIONS: synthetic height maps are zero-mean (the library keeps exemplar values).
+    figures["mean_removed"] = result.height.mean().item()
+    folder = out / "heightsynth"
+    write_height(folder / "height_synth.exr", result.height - figures["mean_removed"])
+    if result.extra is not None:
+        write_albedo(folder / "albedo_synth.exr", result.extra)
+    height_panels(folder / "exemplar_vs_synth.png", [exemplar, result.height], ["exemplar", "synthesized"],
+                  title=f"heightsynth ({hc.method}, patch {hc.patch}, seed {hc.seed}); same gray scale")
+    return figures
+
+
+STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage}
 
 
 def run(cfg: Config, out_dir: str | os.PathLike) -> dict:

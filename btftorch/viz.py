@@ -40,10 +40,7 @@ def contact_sheet(path: str | os.PathLike, images: torch.Tensor, configs_deg: to
         ax.set_title(f"l {tl:.0f}/{pl:.0f}  v {tv:.0f}/{pv:.0f}", fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    _save(fig, path)
 
 
 def energy_plot(path: str | os.PathLike, energy: list[dict]) -> None:
@@ -61,6 +58,26 @@ def energy_plot(path: str | os.PathLike, energy: list[dict]) -> None:
     ax.set_xlabel("L-BFGS iteration (all stages)")
     ax.set_ylabel("energy")
     ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def height_panels(path: str | os.PathLike, maps: list, titles: list[str], *, title: str = "") -> None:
+    """Height maps (H_i, W_i) side by side at one scale (shared gray range), each at its own size."""
+    lo = min(float(m.min()) for m in maps)
+    hi = max(float(m.max()) for m in maps)
+    widths = [m.shape[1] for m in maps]
+    fig, axes = plt.subplots(1, len(maps), figsize=(3.2 * len(maps), 3.6), squeeze=False,
+                             gridspec_kw={"width_ratios": widths})
+    for ax, m, t in zip(axes.flat, maps, titles):
+        ax.imshow(m.numpy(), cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+        ax.set_title(f"{t} ({m.shape[0]}x{m.shape[1]})", fontsize=8)
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    _save(fig, path)
+
+
+def _save(fig, path: str | os.PathLike) -> None:
     fig.tight_layout()
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

@@ -30,7 +30,7 @@ from btftorch import hfs  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.io import atomic_write, read_sampleset  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
-from btftorch.render import render  # noqa: E402
+from btftorch.render import Brdf, render  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,8 +47,19 @@ def spread_lights(lights: torch.Tensor, count: int, seed: int) -> torch.Tensor:
     return torch.tensor(sorted(chosen))
 
 
-def relight_psnr(height, albedo, configs, photos) -> float:
-    images = render(height, albedo, configs.to(torch.float32)).images
+def photo_options() -> hfs.HfsOptions:
+    """The solver=hfs_photo preset as shipped (btftorch/conf/solver/hfs_photo.yaml over HfsOptions)."""
+    from dataclasses import fields
+
+    from omegaconf import OmegaConf
+
+    preset = OmegaConf.load(ROOT / "btftorch" / "conf" / "solver" / "hfs_photo.yaml")
+    names = {f.name for f in fields(hfs.HfsOptions)}
+    return hfs.HfsOptions(**{k: v for k, v in OmegaConf.to_container(preset).items() if k in names})
+
+
+def relight_psnr(height, albedo, configs, photos, brdf: Brdf = Brdf()) -> float:
+    images = render(height, albedo, configs.to(torch.float32), brdf=brdf).images
     return psnr(images.clamp(0, 1), photos.clamp(0, 1))
 
 
@@ -85,16 +96,20 @@ def main() -> None:
         z_b, rho_b = hfs.baseline(images[pick], configs[pick])
         row["baseline_time_s"] = time.perf_counter() - t0
         row["baseline_psnr_db"] = relight_psnr(z_b, rho_b, configs[rest], images[rest])
-        t0 = time.perf_counter()
-        res = hfs.solve(images[pick], configs[pick])
-        row["hfs_time_s"] = time.perf_counter() - t0
-        row["hfs_psnr_db"] = relight_psnr(res.height, res.albedo, configs[rest], images[rest])
-        row["hfs_outlier_share"] = (res.classes != 0).float().mean().item()
+        line = (f"{item:6s} {row['size']:>8s} in {len(pick)} / held out {len(rest)}: baseline "
+                f"{row['baseline_psnr_db']:.2f} dB ({row['baseline_time_s']:.2f} s)")
+        for name, opts in (("hfs", hfs.HfsOptions()), ("hfs_photo", photo_options())):
+            t0 = time.perf_counter()
+            res = hfs.solve(images[pick], configs[pick], opts=opts)
+            row[f"{name}_time_s"] = time.perf_counter() - t0
+            row[f"{name}_psnr_db"] = relight_psnr(res.height, res.albedo, configs[rest], images[rest], res.brdf)
+            row[f"{name}_outlier_share"] = (res.classes != 0).float().mean().item()
+            row[f"{name}_specular"], row[f"{name}_roughness"] = res.brdf.specular, res.brdf.roughness
+            line += (f" | {name} {row[f'{name}_psnr_db']:.2f} dB ({row[f'{name}_time_s']:.1f} s, outliers "
+                     f"{100 * row[f'{name}_outlier_share']:.0f}%, lobe {res.brdf.specular:.3f} / "
+                     f"{res.brdf.roughness:.2f})")
         rows.append(row)
-        print(f"{item:6s} {row['size']:>8s} in {len(pick)} / held out {len(rest)}: baseline "
-              f"{row['baseline_psnr_db']:.2f} dB ({row['baseline_time_s']:.2f} s) | hfs "
-              f"{row['hfs_psnr_db']:.2f} dB ({row['hfs_time_s']:.1f} s, outliers "
-              f"{100 * row['hfs_outlier_share']:.0f}%)", flush=True)
+        print(line, flush=True)
     out = Path(args.out)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")

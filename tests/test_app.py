@@ -179,3 +179,44 @@ def test_log_lines_appear_once(tmp_path):
     out = res.stdout + res.stderr
     assert out.count("stage dataset done") == 1
     assert Path(tmp_path / "r" / "app.log").read_text().count("stage dataset done") == 1
+
+
+def test_heightsynth_stage_grows_a_height_file_to_the_asked_size(tmp_path):
+    from btftorch.io import read_height
+    from btftorch.procedural import make_height
+
+    exemplar = tmp_path / "exemplar.exr"
+    write_height(exemplar, make_height("stones", (48, 48), seed=1))
+    cfg = app.to_config(_compose(["stages=[heightsynth]", f"heightsynth.exemplar={exemplar}",
+                                  "heightsynth.size=[40,56]"]))
+    metrics = pipeline.run(cfg, tmp_path / "run")
+    out = read_height(tmp_path / "run" / "heightsynth" / "height_synth.exr")
+    assert out.shape == (40, 56)
+    assert abs(out.mean().item()) < 1e-5  # zero-mean, as CONVENTIONS asks
+    copied = out + metrics["stages"]["heightsynth"]["mean_removed"]
+    gap = torch.cdist(copied.reshape(-1, 1), read_height(exemplar).reshape(-1, 1),
+                      compute_mode="donot_use_mm_for_euclid_dist").amin(1)
+    assert gap.max() < 1e-5  # every texel is an exemplar value, shifted by the mean
+    stats = metrics["stages"]["heightsynth"]["statistics"]
+    assert 0 <= stats["largest_copy"] <= 1 and stats["coherence"] >= 0
+    assert (tmp_path / "run" / "heightsynth" / "exemplar_vs_synth.png").stat().st_size > 0
+
+
+def test_heightsynth_stage_refuses_nan_heights_and_a_missing_exemplar(tmp_path):
+    bad = tmp_path / "bad.exr"
+    height = torch.zeros(32, 32)
+    height[3, 4] = float("nan")
+    write_height(bad, height)
+    res = _cli(["stages=[heightsynth]", f"heightsynth.exemplar={bad}", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
+    out = res.stdout + res.stderr
+    assert res.returncode == 2 and "heightsynth.exemplar" in out and "NaN" in out and "Traceback" not in out
+    cfg = app.to_config(_compose(["stages=[heightsynth]"]))
+    with pytest.raises(pipeline.BtfInputError, match="heightsynth.exemplar"):
+        pipeline.run(cfg, tmp_path / "b")
+
+
+def test_heightsynth_config_is_checked_against_its_schema():
+    cfg = app.to_config(_compose(["heightsynth.size=[64,32]"]))
+    assert isinstance(cfg.heightsynth, config.HeightsynthConfig) and cfg.heightsynth.size == [64, 32]
+    with pytest.raises(ConfigCompositionException, match="patch"):
+        _compose(["heightsynth.patch=big"])
