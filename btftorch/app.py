@@ -38,6 +38,7 @@ def register_configs() -> None:
     cs.store(group="solver", name="solver_schema", node=schemas.SolverConfig)
     cs.store(group="output", name="output_schema", node=schemas.OutputConfig)
     cs.store(group="heightsynth", name="heightsynth_schema", node=schemas.HeightsynthConfig)
+    cs.store(group="btfsynth", name="btfsynth_schema", node=schemas.BtfsynthConfig)
     if not OmegaConf.has_resolver("btf_pid"):
         # Run folders carry the process id beside the microsecond time, so two runs started
         # at the same moment never share a folder.

@@ -116,6 +116,24 @@ class HeightsynthConfig:
 
 
 @dataclass
+class BtfsynthConfig:
+    """BTF synthesis of the captured surface (btftorch.btfsynth.synthesize; see its parameters).
+
+    configs: the wanted configurations (as the top-level `configs`; None: those). method:
+    blockcopy | nearest | blend | render. k: references blended per image.
+    """
+
+    configs: Optional[str] = None
+    method: str = "blockcopy"
+    k: int = 3
+    block_sizes: List[int] = field(default_factory=lambda: [16, 8, 4])
+    search_radius: Optional[int] = 16
+    align: str = "meanstd"
+    max_distance: float = 0.5
+    batch: int = 8
+
+
+@dataclass
 class OutputConfig:
     sample_ext: str = "exr"
     bits: int = 16
@@ -130,6 +148,7 @@ class Config:
     render: RenderConfig = field(default_factory=RenderConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     heightsynth: HeightsynthConfig = field(default_factory=HeightsynthConfig)
+    btfsynth: BtfsynthConfig = field(default_factory=BtfsynthConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
     stages: List[str] = field(default_factory=lambda: ["dataset", "hfs"])

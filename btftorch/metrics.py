@@ -62,6 +62,11 @@ def psnr(images: torch.Tensor, reference: torch.Tensor, *, peak: float = 1.0) ->
     return kornia.metrics.psnr(images.float(), reference.float(), peak).item()
 
 
+def ssim(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0) -> float:
+    """Mean SSIM (kornia, Gaussian window) of images (N, C, H, W) against a reference of the same shape."""
+    return kornia.metrics.ssim(images.float(), reference.float(), window, max_val=peak).mean().item()
+
+
 # ----------------------------------------------------------------------------- texture statistics
 #
 # Figures that compare a synthesised texture with its exemplar, for textures of different

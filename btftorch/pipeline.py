@@ -17,7 +17,8 @@ from pathlib import Path
 import torch
 
 from . import __version__
-from .config import Config, HeightsynthConfig, RenderConfig, SolverConfig
+from . import btfsynth
+from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, SolverConfig
 from .datasets import (
     Dataset,
     folder_dataset,
@@ -32,7 +33,7 @@ from .errors import BtfInputError
 from .heightsynth import check_synthesis, synthesize
 from .hfs import HfsOptions, HfsResult, baseline, solve
 from .io import SampleSet, atomic_write, read_height, write_albedo, write_exr, write_height, write_sampleset
-from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, texture_metrics
+from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, texture_metrics
 from .render import Brdf, render
 from .viz import contact_sheet, energy_plot, height_panels
 
@@ -144,6 +145,7 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
         write_height(gt / "height.exr", truth.height)
         write_albedo(gt / "albedo.exr", truth.albedo)
         write_sampleset(gt / "btf", btf, ext="exr", meta={"provenance": provenance, "configs": cfg.configs})
+        context["ground_truth_btf"] = btf
         with atomic_write(gt / "material.json") as tmp:
             Path(tmp).write_text(json.dumps({"brdf": asdict(truth.brdf), "boundary": truth.boundary,
                                              "isotropic": data.isotropic}, indent=2))
@@ -277,7 +279,48 @@ def run_heightsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     return figures
 
 
-STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage}
+def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
+    """The BTF of the captured surface at btfsynth.configs; scored against the truth when known."""
+    if "dataset" not in context or "recovered" not in context:
+        raise BtfInputError("stages: 'btfsynth' needs the 'dataset' and 'hfs' stages before it")
+    bc: BtfsynthConfig = cfg.btfsynth
+    data: Dataset = context["dataset"]
+    recovered: HfsResult = context["recovered"]
+    spec = bc.configs or cfg.configs
+    targets_deg = parse_configs(spec, key="btfsynth.configs" if bc.configs else "configs")
+    targets = torch.deg2rad(targets_deg.double())
+    t0 = time.perf_counter()
+    images, refs, warnings = btfsynth.synthesize(
+        targets, data.samples.images, data.samples.configs, height=recovered.height, albedo=recovered.albedo,
+        brdf=recovered.brdf, method=bc.method, k=bc.k, isotropic=data.isotropic,
+        periodic=data.truth is None or data.truth.boundary == "periodic", block_sizes=tuple(bc.block_sizes),
+        search_radius=bc.search_radius, align=bc.align, max_distance=bc.max_distance, batch=bc.batch,
+        progress=True)
+    elapsed = time.perf_counter() - t0
+    figures: dict = {"method": bc.method, "configs": len(targets), "time_synthesis_s": elapsed,
+                     "time_per_image_s": elapsed / len(targets), "warnings": warnings,
+                     "nearest_distance_max": refs.distance[:, 0].max().item()}
+    folder = out / "btfsynth"
+    btf = SampleSet(images=images, configs=targets, meta={"method": bc.method, "configs": spec})
+    write_sampleset(folder / "btf", btf, ext="exr", meta={"method": bc.method, "configs": spec})
+    if cfg.output.contact_sheet:
+        contact_sheet(folder / "contact_sheet.png", images, targets_deg,
+                      title=f"synthesized BTF ({bc.method}, {len(targets)} configurations)",
+                      max_images=cfg.output.contact_max)
+    truth = context.get("ground_truth_btf")
+    if truth is not None and torch.allclose(truth.configs, targets, atol=1e-9):
+        figures["accuracy"] = btf_accuracy(images, truth.images)
+    return figures
+
+
+def btf_accuracy(images: torch.Tensor, truth: torch.Tensor) -> dict:
+    """PSNR (dB) and SSIM (kornia, 7 x 7) of BTF images (M, C, H, W) against the truth's."""
+    return {"psnr_db": psnr(images.clamp(0, 1), truth.clamp(0, 1)),
+            "ssim": ssim(images.clamp(0, 1), truth.clamp(0, 1))}
+
+
+STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage,
+          "btfsynth": run_btfsynth_stage}
 
 
 def run(cfg: Config, out_dir: str | os.PathLike) -> dict:

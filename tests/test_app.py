@@ -220,3 +220,22 @@ def test_heightsynth_config_is_checked_against_its_schema():
     assert isinstance(cfg.heightsynth, config.HeightsynthConfig) and cfg.heightsynth.size == [64, 32]
     with pytest.raises(ConfigCompositionException, match="patch"):
         _compose(["heightsynth.patch=big"])
+
+
+def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
+    cfg = app.to_config(_compose(TINY + ["stages=[dataset,hfs,btfsynth]", "solver.max_iter=5", "solver.stages=1",
+                                         "btfsynth.method=nearest"]))
+    metrics = pipeline.run(cfg, tmp_path)
+    btf = read_sampleset(tmp_path / "btfsynth" / "btf")
+    truth = read_sampleset(tmp_path / "ground_truth" / "btf")
+    assert len(btf) == len(truth) == 9 and btf.images.shape == truth.images.shape
+    torch.testing.assert_close(btf.configs, truth.configs)
+    figures = metrics["stages"]["btfsynth"]
+    assert figures["configs"] == 9 and 0 < figures["accuracy"]["ssim"] <= 1
+    assert (tmp_path / "btfsynth" / "contact_sheet.png").stat().st_size > 0
+
+
+def test_btfsynth_stage_needs_the_recovered_height(tmp_path):
+    cfg = app.to_config(_compose(TINY + ["stages=[dataset,btfsynth]"]))
+    with pytest.raises(pipeline.BtfInputError, match="btfsynth"):
+        pipeline.run(cfg, tmp_path)

@@ -7,6 +7,7 @@ defaults:
   - render: default
   - solver: hfs
   - heightsynth: default
+  - btfsynth: default
   - output: default
   - _self_
 
@@ -14,7 +15,8 @@ defaults:
 # ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of
 # theta_l, phi_l, theta_v, phi_v rows in degrees.
 configs: ubo81:41
-# dataset, hfs, heightsynth (in this order; heightsynth alone needs heightsynth.exemplar)
+# dataset, hfs, heightsynth, btfsynth (in this order; heightsynth alone needs heightsynth.exemplar;
+# btfsynth needs dataset and hfs)
 stages: [dataset, hfs]
 # torch threads; 0 keeps torch's default.
 threads: 0

@@ -1,0 +1,127 @@
+"""BTF synthesis: references, warps, blending weights, and the methods on known answers."""
+
+import math
+
+import pytest
+import torch
+
+from btftorch import btfsynth
+from btftorch.errors import BtfInputError
+from btftorch.geometry import mirror_configs, rotate_configs
+from btftorch.metrics import psnr
+from btftorch.procedural import make_height
+from btftorch.render import render
+
+
+@pytest.fixture(scope="module")
+def stones():
+    return make_height("stones", (48, 48), seed=0)
+
+
+def deg(*rows):
+    return torch.deg2rad(torch.tensor(rows, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("quarter", [1, 2, 3])
+def test_warp_matches_the_render_of_the_rotated_configuration(stones, quarter):
+    config = deg([60, 20, 0, 0])
+    sample = render(stones, torch.ones(1, 48, 48), config.float()).images
+    r = torch.tensor([quarter * math.pi / 2])
+    warped = btfsynth.warp_reference(sample, r, torch.tensor([False]))
+    truth = render(torch.rot90(stones, quarter), torch.ones(1, 48, 48), rotate_configs(config, r).float()).images
+    torch.testing.assert_close(warped, truth, atol=1e-5, rtol=0)
+
+
+def test_warp_mirror_matches_the_render_of_the_mirrored_configuration(stones):
+    config = deg([50, 70, 0, 0])
+    sample = render(stones, torch.ones(1, 48, 48), config.float()).images
+    warped = btfsynth.warp_reference(sample, torch.zeros(1), torch.tensor([True]))
+    truth = render(stones.flip(0), torch.ones(1, 48, 48), mirror_configs(config).float()).images
+    torch.testing.assert_close(warped, truth, atol=1e-5, rtol=0)
+
+
+def test_a_rotated_periodic_sample_maps_back():
+    bumps = make_height("bumps", (48, 48), seed=0)
+    image = bumps[None, None] - bumps.min()
+    r = torch.tensor([0.7])
+    there = btfsynth.warp_reference(image, r, torch.tensor([False]))
+    back = btfsynth.warp_reference(there, -r, torch.tensor([False]))
+    # A rotated tile is no longer periodic: the way back is defined inside the inscribed disc.
+    yy, xx = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
+    disc = (yy - 23.5) ** 2 + (xx - 23.5) ** 2 < 21.0 ** 2
+    err = (back - image)[0, 0][disc].abs()
+    assert err.mean() < 0.05 * image.std()  # two bilinear resamplings only
+    assert (there - image)[0, 0][disc].abs().mean() > 0.3 * image.std()
+
+
+def test_references_find_a_rotated_copy_and_anisotropic_ones_do_not_rotate():
+    samples = deg([30, 0, 0, 0], [60, 0, 0, 0], [60, 90, 20, 90])
+    target = deg([60, 45, 0, 0])
+    iso = btfsynth.reference_set(target, samples, k=1)
+    assert iso.index.item() == 1 and iso.distance.item() < 1e-9
+    assert math.isclose(iso.rotation.item(), math.radians(45), abs_tol=1e-9)
+    aniso = btfsynth.reference_set(target, samples, k=2, isotropic=False)
+    assert aniso.rotation.abs().max() == 0 and not aniso.mirrored.any()
+    assert aniso.distance[0, 0] > 0.1
+
+
+def test_blend_weights_change_continuously_as_references_enter_and_leave():
+    samples = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (15, 35, 55, 75) for p in (0, 120, 240)],
+                                         dtype=torch.float64))
+    path = torch.deg2rad(torch.stack([torch.linspace(10, 80, 400), torch.linspace(0, 200, 400),
+                                      torch.zeros(400), torch.zeros(400)], 1).double())
+    refs = btfsynth.reference_set(path, samples, k=3, isotropic=False)
+    dense = torch.zeros(400, len(samples), dtype=torch.float64).scatter_(1, refs.index, refs.weight)
+    torch.testing.assert_close(dense.sum(1), torch.ones(400, dtype=torch.float64))
+    assert len(torch.unique(refs.index[:, 0])) > 3  # the nearest sample did change along the path
+    # Continuity: around the largest step-to-step change, finer steps give proportionally
+    # smaller changes (a jump would stay whatever the step).
+    i = int((dense[1:] - dense[:-1]).abs().amax(1).argmax())
+    t = torch.linspace(0, 1, 1001, dtype=torch.float64)[:, None]
+    fine = path[i] + t * (path[i + 1] - path[i])
+    refs = btfsynth.reference_set(fine, samples, k=3, isotropic=False)
+    dense = torch.zeros(1001, len(samples), dtype=torch.float64).scatter_(1, refs.index, refs.weight)
+    assert (dense[1:] - dense[:-1]).abs().max() < 0.01
+
+
+def test_bad_requests_are_clear_errors(stones):
+    images = torch.zeros(2, 3, 48, 48)
+    configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
+    with pytest.raises(BtfInputError, match="btfsynth.configs"):
+        btfsynth.synthesize(torch.zeros(0, 4), images, configs, height=stones)
+    with pytest.raises(BtfInputError, match="same size"):
+        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones[:40])
+    with pytest.raises(BtfInputError, match="btfsynth.method"):
+        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, method="magic")
+
+
+def test_sparse_samples_still_give_output_and_warn(stones):
+    configs = deg([20, 0, 0, 0], [25, 90, 0, 0])
+    images = render(stones, torch.ones(3, 48, 48), configs.float()).images
+    out, _, warnings = btfsynth.synthesize(deg([80, 0, 0, 0]), images, configs, height=stones, method="nearest",
+                                           max_distance=0.3)
+    assert out.shape == (1, 3, 48, 48) and torch.isfinite(out).all()
+    assert warnings and "too sparse" in warnings[0]
+
+
+def test_blockcopy_reproduces_a_sample_at_its_own_configuration(stones):
+    configs = deg([30, 0, 0, 0], [60, 45, 0, 0], [45, 200, 0, 0])
+    albedo = torch.full((3, 48, 48), 0.5)
+    images = render(stones, albedo, configs.float()).images
+    out, refs, _ = btfsynth.synthesize(configs[1:2], images, configs, height=stones, k=2)
+    assert refs.weight[0, 0] == 1
+    torch.testing.assert_close(out[0], images[1])
+
+
+def test_blockcopy_beats_the_nearest_sample_on_a_held_out_light(stones):
+    albedo = torch.full((3, 48, 48), 0.5)
+    configs = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (20, 50, 70) for p in (0, 90, 180, 270)],
+                                         dtype=torch.float64))
+    images = render(stones, albedo, configs.float()).images
+    target = deg([62, 130, 0, 0])
+    truth = render(stones, albedo, target.float()).images
+    # Blocks scaled to the 48 x 48 test image (the defaults suit 128 and larger).
+    copied, _, _ = btfsynth.synthesize(target, images, configs, height=stones, k=1, isotropic=False,
+                                       block_sizes=(4, 2, 1))
+    nearest, _, _ = btfsynth.synthesize(target, images, configs, method="nearest", isotropic=False)
+    assert psnr(copied, truth) > psnr(nearest, truth) + 3
