@@ -2,16 +2,18 @@
 
 The unknown is the height map z itself (Leclerc & Bobick 1991), not the normals. Energy:
 
-    E(z) = sum_k sum_ijc w_ijk (I_ijkc - e_kc rho_ijc max(0, n_ij(z) . l_k))^2 / K
+    E(z) = sum_k sum_ijc w_ijk (I_ijkc - e_kc (rho_ijc max(0, n_ij(z) . l_k) + k_s L_ijk(z)))^2 / K
          + lambda * sum_ij s_ij (z_xx^2 + z_yy^2 + 2 z_xy^2)
 
-with n(z) the renderer's normals (central differences, y up), e_k the light intensity, and
-the albedo rho eliminated in closed form per pixel and channel, pulled toward the robust
-albedo rho_0 by the regulariser mu (rho = (sum w I e s + mu rho_0) / (sum w e^2 s^2 + mu)).
+with n(z) the renderer's normals (central differences, y up), e_k the light intensity,
+k_s L the global GGX lobe of the renderer (specular k_s and roughness fitted between stages
+by :func:`fit_lobe`; none with specular="off"), and the albedo rho eliminated in closed form
+per pixel and channel on the images less the lobe, pulled toward the robust albedo rho_0 by
+the regulariser mu (rho = (sum w (I - e k_s L) e s + mu rho_0) / (sum w e^2 s^2 + mu)).
 s_ij = exp(-|grad I|^2 / sigma^2) relaxes the smoothness at intensity edges of the mean
 input image. w_ijk are the weights of each sample's class: normal (1), shadow (dark against
 the prediction, attached, or in cast shadow of the current height under the renderer's
-shadow test) and highlight (brighter than the diffuse prediction by a margin), recomputed
+shadow test) and highlight (brighter than the model's prediction by a margin), recomputed
 between stages (iteratively reweighted). L-BFGS with a strong-Wolfe line search solves each
 stage, coarse to fine over an image pyramid, while lambda falls stage by stage.
 
@@ -398,12 +400,10 @@ def _levels(h: int, w: int, wanted: int) -> int:
 
 def _start(name: str, images, lights, e):
     """Initial height (H, W) and albedo prior (C, H, W) of a named start."""
-    if name == "baseline":
-        n0, rho0 = photometric_stereo(images, lights, e)
-    elif name == "robust":
-        n0, rho0 = photometric_stereo(images, lights, e, drop_dark=0.25, drop_bright=0.25)
-    else:
+    if name == "flat":
         return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
+    trim = 0.25 if name == "robust" else 0.0
+    n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
     return torch.nan_to_num(integrate_normals(n0)), rho0
 
 
