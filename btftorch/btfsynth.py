@@ -154,8 +154,10 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     images (N, C, H, W) with configs (N, 4) radians; height (H, W) texels (for the template,
     and for method "render" with albedo (C, H, W)); brdf: the material's fitted lobe, used by
     the template and the render. Methods: "blockcopy" (the paper), "nearest", "blend",
-    "render" (see the module docstring). Returns the images, the references chosen and the
-    warnings (e.g. targets far from every sample).
+    "render" (see the module docstring). periodic: the surface tiles (warps, the template's
+    and render's boundary, and block matching wrap); otherwise borders reflect or clamp.
+    Returns the images, the references chosen and the warnings (e.g. targets far from every
+    sample).
     """
     if method not in METHODS:
         raise BtfInputError(f"btfsynth.method must be one of {', '.join(METHODS)}, got '{method}'")
@@ -169,10 +171,11 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     refs = reference_set(targets, configs, k=1 if method == "nearest" else k, isotropic=isotropic)
     warnings = [m for m in [check_coverage(refs, max_distance=max_distance)] if m]
     targets32 = targets.to(torch.float32)
+    boundary = "periodic" if periodic else "clamp"
     if method == "render":
         if albedo is None:
             raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
-        return render(height, albedo, targets32, brdf=brdf).images, refs, warnings
+        return render(height, albedo, targets32, brdf=brdf, boundary=boundary).images, refs, warnings
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
     template_albedo = (torch.ones(1, h, w) if albedo is None or method != "blockcopy"
@@ -181,7 +184,7 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     steps = range(0, len(targets), batch)
     for start in tqdm(steps, desc="btfsynth", disable=not progress, unit="batch"):
         stop = min(start + batch, len(targets))
-        templates = (render(height, template_albedo, targets32[start:stop], brdf=brdf).images
+        templates = (render(height, template_albedo, targets32[start:stop], brdf=brdf, boundary=boundary).images
                      if method == "blockcopy" else None)
         for m in range(start, stop):
             warped = warp_reference(images[refs.index[m]], refs.rotation[m], refs.mirrored[m], periodic=periodic)

@@ -293,7 +293,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     images, refs, warnings = btfsynth.synthesize(
         targets, data.samples.images, data.samples.configs, height=recovered.height, albedo=recovered.albedo,
         brdf=recovered.brdf, method=bc.method, k=bc.k, isotropic=data.isotropic,
-        periodic=data.truth is None or data.truth.boundary == "periodic", block_sizes=tuple(bc.block_sizes),
+        periodic=data.truth is not None and data.truth.boundary == "periodic", block_sizes=tuple(bc.block_sizes),
         search_radius=bc.search_radius, align=bc.align, max_distance=bc.max_distance, batch=bc.batch,
         progress=True)
     elapsed = time.perf_counter() - t0
