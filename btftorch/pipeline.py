@@ -301,7 +301,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
                      "time_per_image_s": elapsed / len(targets), "warnings": warnings,
                      "nearest_distance_max": refs.distance[:, 0].max().item()}
     folder = out / "btfsynth"
-    btf = SampleSet(images=images, configs=targets, meta={"method": bc.method, "configs": spec})
+    btf = SampleSet(images=images, configs=targets)
     write_sampleset(folder / "btf", btf, ext="exr", meta={"method": bc.method, "configs": spec})
     if cfg.output.contact_sheet:
         contact_sheet(folder / "contact_sheet.png", images, targets_deg,

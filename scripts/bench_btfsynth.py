@@ -23,8 +23,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
-import csv  # noqa: E402
-import io  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -35,9 +33,10 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
+from _bench import save_png, write_csv  # noqa: E402
+
 from btftorch import btfsynth, hfs  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth, ubo81_configs  # noqa: E402
-from btftorch.io import atomic_write  # noqa: E402
 from btftorch.metrics import psnr, ssim  # noqa: E402
 from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.render import Brdf, render  # noqa: E402
@@ -102,12 +101,7 @@ def run(args) -> list[dict]:
 
 
 def write_outputs(out: Path, rows: list[dict], info: str) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=FIELDS, lineterminator="\n", extrasaction="ignore")
-    w.writeheader()
-    w.writerows(rows)
-    with atomic_write(out / "bench_btfsynth.csv") as tmp:
-        Path(tmp).write_text(buf.getvalue())
+    write_csv(out / "bench_btfsynth.csv", FIELDS, rows)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -129,9 +123,7 @@ def write_outputs(out: Path, rows: list[dict], info: str) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(info, fontsize=8)
     fig.tight_layout()
-    with atomic_write(out / "bench_btfsynth.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_png(fig, out / "bench_btfsynth.png")
 
 
 def main() -> None:

@@ -43,9 +43,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import csv
 import inspect
-import io
 import json
 import logging
 import platform
@@ -62,8 +60,9 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
+from _bench import ints, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
+
 from btftorch.heightsynth import check_synthesis, default_levels, synthesize  # noqa: E402
-from btftorch.io import atomic_write  # noqa: E402
 from btftorch.metrics import (  # noqa: E402
     autocorrelation_distance,
     copy_offsets,
@@ -108,40 +107,6 @@ def load() -> str:
         return "n/a"
 
 
-def _status_kib(key: str) -> int | None:
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
-
-def _reset_peak_rss() -> bool:
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        return True
-    except OSError:
-        return False
-
-
-def _write(path: Path, data: bytes) -> None:
-    with atomic_write(path) as tmp:
-        Path(tmp).write_bytes(data)
-
-
-def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k, "") for k in fields})
-    _write(path, buf.getvalue().encode())
-
-
 def defaults() -> dict:
     """synthesize's defaults of the swept parameters."""
     params = inspect.signature(synthesize).parameters
@@ -167,8 +132,8 @@ def worker(spec: dict) -> None:
     kwargs = spec["kwargs"]
     synthesize(ex, 32, **kwargs)  # warm-up: first-call costs (allocator, thread pool)
     ru_warm = _max_rss_kib()
-    reset = _reset_peak_rss()
-    before = _status_kib("VmRSS")
+    reset = reset_peak_rss()
+    before = status_kib("VmRSS")
     times, results = [], []
     for run in range(spec["runs"]):
         t0 = time.perf_counter()
@@ -176,7 +141,7 @@ def worker(spec: dict) -> None:
         times.append(time.perf_counter() - t0)
         results.append((res.height.clone(), res.source.clone()))
         del res
-    peak = _status_kib("VmHWM")
+    peak = status_kib("VmHWM")
     torch.save({
         "times": times, "results": results,
         "peak_kib": peak if (reset and peak is not None) else max(ru_warm, _max_rss_kib()),
@@ -310,12 +275,6 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    _write(path, buf.getvalue())
-
-
 def quality_chart(path: Path, rows: list[dict], info: str) -> None:
     plt = _plt()
     fams = list(dict.fromkeys(r["family"] for r in rows))
@@ -344,7 +303,7 @@ def quality_chart(path: Path, rows: list[dict], info: str) -> None:
     axs[-1].legend(fontsize=7)
     fig.suptitle(info, fontsize=9)
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
 
 
@@ -378,19 +337,11 @@ def sweep_chart(path: Path, rows: list[dict], info: str) -> None:
     axs[0].legend(fontsize=7)
     fig.suptitle(info, fontsize=9)
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- main
-
-
-def _ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x.strip()]
-
-
-def _names(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
 
 
 def parse_args(argv=None):
@@ -424,9 +375,9 @@ def parse_args(argv=None):
         args.sweep_families, args.sweep_patch, args.sweep_levels, args.sweep_candidates = \
             "stones", "3", "2", "4"
     for name in ("families", "large_families", "sweep_families"):
-        setattr(args, name, _names(getattr(args, name)))
+        setattr(args, name, names(getattr(args, name)))
     for name in ("sweep_patch", "sweep_levels", "sweep_candidates"):
-        setattr(args, name, _ints(getattr(args, name)))
+        setattr(args, name, ints(getattr(args, name)))
     if min(args.repeats, args.ref_repeats, args.large_repeats, args.sweep_repeats) < 1:
         p.error("repeats must be positive")
     return args

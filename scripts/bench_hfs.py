@@ -59,8 +59,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import csv
-import io
 import logging
 import math
 import statistics
@@ -75,11 +73,12 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
+from _bench import ints, names, save_png, write_csv  # noqa: E402
+
 from btftorch import hfs  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.geometry import angles, config_directions  # noqa: E402
-from btftorch.io import atomic_write  # noqa: E402
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height, psnr  # noqa: E402
 from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.procedural import FAMILIES, add_noise  # noqa: E402
@@ -109,43 +108,6 @@ SPEED_FIELDS = [
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x.strip()]
-
-
-def _names(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with atomic_write(path) as tmp:
-        Path(tmp).write_bytes(data)
-
-
-def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        out = {}
-        for k in fields:
-            v = r.get(k, "")
-            if isinstance(v, float):
-                v = ("inf" if v > 0 else "-inf") if math.isinf(v) else ("nan" if math.isnan(v) else f"{v:.6g}")
-            out[k] = v
-        w.writerow(out)
-    _atomic_write_bytes(path, buf.getvalue().encode())
-
-
-def _savefig(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
 
 
 def timed(fn, repeats: int):
@@ -369,7 +331,7 @@ def write_accuracy_chart(path: Path, rows: list[dict], args, info: str) -> None:
     fig.suptitle(info + f"\nnumbers: HFS / baseline mean normal error (red: target missed; *: baseline "
                  f"below {args.error_floor:g} deg)", fontsize=8)
     fig.tight_layout()
-    _savefig(fig, path)
+    save_png(fig, path, dpi=120)
 
 
 # ----------------------------------------------------------------------------- speed
@@ -501,7 +463,7 @@ def write_speed_chart(path: Path, rows: list[dict], args, info: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    _savefig(fig, path)
+    save_png(fig, path, dpi=120)
 
 
 # ----------------------------------------------------------------------------- stability
@@ -634,7 +596,7 @@ def write_stability_chart(path: Path, rows: list[dict], info: str) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(info, fontsize=8)
     fig.tight_layout()
-    _savefig(fig, path)
+    save_png(fig, path, dpi=120)
 
 
 # ----------------------------------------------------------------------------- main
@@ -676,9 +638,9 @@ def parse_args(argv=None):
         args.size, args.families, args.cases = 64, "bumps,stones", "gentle,grazing"
         args.max_iters, args.levels, args.image_counts = "10,40", "1,2", "3,8"
         args.stability_size = 32
-    args.families = _names(args.families)
-    args.cases = _names(args.cases)
-    args.max_iters, args.levels, args.image_counts = _ints(args.max_iters), _ints(args.levels), _ints(args.image_counts)
+    args.families = names(args.families)
+    args.cases = names(args.cases)
+    args.max_iters, args.levels, args.image_counts = ints(args.max_iters), ints(args.levels), ints(args.image_counts)
     for f in args.families + [args.speed_family]:
         if f not in FAMILIES:
             p.error(f"unknown family {f!r}; known: {', '.join(FAMILIES)}")
@@ -718,32 +680,26 @@ def main(argv=None) -> None:
     machine = f"{cpu_name()}, {os.cpu_count()} cores, {threads} torch threads, torch {ver}"
     summaries: list[str] = []
     written: list[Path] = []
-    if args.part in ("accuracy", "all"):
-        rows, s = run_accuracy(args, common)
+    # part: (run, CSV columns, chart, the chart's title line)
+    parts = {
+        "accuracy": (run_accuracy, ACC_FIELDS, lambda path, rows, info: write_accuracy_chart(path, rows, args, info),
+                     f"height from shading vs baseline, {args.size}x{args.size}, {args.images} images (theta_v 0), "
+                     f"{args.albedo} albedo, seed {args.seed}"),
+        "speed": (run_speed, SPEED_FIELDS, lambda path, rows, info: write_speed_chart(path, rows, args, info),
+                  f"hfs.solve speed vs accuracy: {args.speed_family}/{args.speed_case}, {args.size}x{args.size}, "
+                  "one factor varied around the default"),
+        "stability": (run_stability, STAB_FIELDS, write_stability_chart,
+                      f"stability of hfs.solve and the baseline: {args.stability_family} {args.stability_size}x"
+                      f"{args.stability_size}, one factor varied around gentle / {args.images} images"),
+    }
+    for part, (run, fields, chart, title) in parts.items():
+        if args.part not in (part, "all"):
+            continue
+        rows, s = run(args, common)
         summaries += s
-        csv_path, png_path = out_dir / "bench_hfs_accuracy.csv", out_dir / "bench_hfs_accuracy.png"
-        write_csv(csv_path, ACC_FIELDS, rows)
-        info = (f"height from shading vs baseline, {args.size}x{args.size}, {args.images} images (theta_v 0), "
-                f"{args.albedo} albedo, seed {args.seed}\n{machine}")
-        write_accuracy_chart(png_path, rows, args, info)
-        written += [csv_path, png_path]
-    if args.part in ("speed", "all"):
-        rows, s = run_speed(args, common)
-        summaries += s
-        csv_path, png_path = out_dir / "bench_hfs_speed.csv", out_dir / "bench_hfs_speed.png"
-        write_csv(csv_path, SPEED_FIELDS, rows)
-        info = (f"hfs.solve speed vs accuracy: {args.speed_family}/{args.speed_case}, {args.size}x{args.size}, "
-                f"one factor varied around the default\n{machine}")
-        write_speed_chart(png_path, rows, args, info)
-        written += [csv_path, png_path]
-    if args.part in ("stability", "all"):
-        rows, s = run_stability(args, common)
-        summaries += s
-        csv_path, png_path = out_dir / "bench_hfs_stability.csv", out_dir / "bench_hfs_stability.png"
-        write_csv(csv_path, STAB_FIELDS, rows)
-        info = (f"stability of hfs.solve and the baseline: {args.stability_family} {args.stability_size}x"
-                f"{args.stability_size}, one factor varied around gentle / {args.images} images\n{machine}")
-        write_stability_chart(png_path, rows, info)
+        csv_path, png_path = out_dir / f"bench_hfs_{part}.csv", out_dir / f"bench_hfs_{part}.png"
+        write_csv(csv_path, fields, rows)
+        chart(png_path, rows, f"{title}\n{machine}")
         written += [csv_path, png_path]
     print()
     for s in summaries:

@@ -15,8 +15,6 @@ Writes outputs/bench_hfs_real/bench_hfs_real.csv (atomically).
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import os
 import time
 from pathlib import Path
@@ -26,9 +24,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
+from _bench import write_csv  # noqa: E402
+
 from btftorch import hfs  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
-from btftorch.io import atomic_write, read_sampleset  # noqa: E402
+from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
 from btftorch.render import Brdf, render  # noqa: E402
 
@@ -111,12 +111,7 @@ def main() -> None:
         rows.append(row)
         print(line, flush=True)
     out = Path(args.out)
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    with atomic_write(out / "bench_hfs_real.csv") as tmp:
-        Path(tmp).write_text(buf.getvalue())
+    write_csv(out / "bench_hfs_real.csv", list(rows[0]), rows)
     print(f"wrote {out / 'bench_hfs_real.csv'}")
 
 

@@ -47,8 +47,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import csv
-import io
 import json
 import math
 import resource
@@ -65,8 +63,9 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
+from _bench import floats, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
+
 from btftorch.geometry import ubo81  # noqa: E402
-from btftorch.io import atomic_write  # noqa: E402
 from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.procedural import make_albedo, make_height  # noqa: E402
 from btftorch.render import DEFAULT_CHUNK, Brdf, render  # noqa: E402
@@ -86,46 +85,12 @@ CSV_FIELDS = [
 # ----------------------------------------------------------------------------- helpers
 
 
-def _floats(text: str) -> list[float]:
-    return [float(x) for x in text.split(",") if x.strip()]
-
-
-def _names(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
-
-
 def spread(n_total: int, n: int) -> list[int]:
     """n indices spread evenly over range(n_total), first and last included, no repeats."""
     n = max(1, min(n, n_total))
     if n == 1:
         return [0]
     return sorted({round(i * (n_total - 1) / (n - 1)) for i in range(n)})
-
-
-def _status_kib(key: str) -> int | None:
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
-
-def _reset_peak_rss() -> bool:
-    """Reset the VmHWM peak of this process (Linux >= 4.0); False where not possible."""
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        return True
-    except OSError:
-        return False
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with atomic_write(path) as tmp:
-        Path(tmp).write_bytes(data)
 
 
 def make_inputs(family: str, size: int, seed: int, albedo_kind: str):
@@ -159,8 +124,8 @@ def worker(spec: dict) -> None:
         warmup_s = time.perf_counter() - t0
 
     ru_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB; before the reset
-    reset = _reset_peak_rss()
-    rss_before = _status_kib("VmRSS")
+    reset = reset_peak_rss()
+    rss_before = status_kib("VmRSS")
     times, keep, steps = [], None, 0
     for _ in range(spec["repeats"]):
         t0 = time.perf_counter()
@@ -170,7 +135,7 @@ def worker(spec: dict) -> None:
         keep = (res.images[pos].clone(), res.hit[pos].clone(), res.shadow[pos].clone())
         steps = res.steps
         del res  # do not hold one render's output through the next
-    peak = _status_kib("VmHWM")
+    peak = status_kib("VmHWM")
     # Linux derives ru_maxrss from the same high-water mark, so after the reset it only sees
     # the timed renders; the max with the value before the reset is the whole worker's peak.
     ru = max(ru_warm, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
@@ -217,21 +182,6 @@ def equal_accuracy(mm: dict, fixed: list[dict]) -> tuple[dict, bool]:
 
 
 # ----------------------------------------------------------------------------- outputs
-
-
-def write_csv(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        out = {}
-        for k in CSV_FIELDS:
-            v = r.get(k, "")
-            if isinstance(v, float):
-                v = "inf" if math.isinf(v) else f"{v:.6g}"
-            out[k] = v
-        w.writerow(out)
-    _atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def write_chart(path: Path, rows: list[dict], args, title_info: str) -> None:
@@ -281,10 +231,7 @@ def write_chart(path: Path, rows: list[dict], args, title_info: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=120)
 
 
 # ----------------------------------------------------------------------------- main
@@ -322,9 +269,9 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.quick:
         args.size, args.views, args.repeats, args.steps, args.reference_views = 64, 9, 1, "0.2,0.1", 3
-    args.steps = sorted(_floats(args.steps), reverse=True)
-    args.light = tuple(_floats(args.light))
-    args.families = _names(args.families)
+    args.steps = sorted(floats(args.steps), reverse=True)
+    args.light = tuple(floats(args.light))
+    args.families = names(args.families)
     if len(args.light) != 2:
         p.error("--light takes theta_l,phi_l")
     if not args.steps or min(args.steps) <= 0 or args.reference_step <= 0:
@@ -450,7 +397,7 @@ def main(argv=None) -> None:
 
     csv_path = out_dir / "bench_render.csv"
     png_path = out_dir / "bench_render.png"
-    write_csv(csv_path, rows)
+    write_csv(csv_path, CSV_FIELDS, rows)
     info = (f"renderer {args.size}x{args.size}, {n_views} views, shadows, light "
             f"{args.light[0]:g},{args.light[1]:g} deg, compiled={args.compiled}\n"
             f"{cpu_name()}, {os.cpu_count()} cores, {threads_seen} torch threads, torch {ver}; "
