@@ -22,6 +22,8 @@ rendered with the fitted BRDF).
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Callable, Iterator
 from typing import NamedTuple
 
 import kornia
@@ -30,12 +32,14 @@ from tqdm import tqdm
 
 from .blockcopy import block_copy, to_gray
 from .errors import BtfInputError
-from .geometry import config_distance, dist_iso
+from .geometry import TWO_PI, config_distance, dist_iso
 from .render import Brdf, render
 
 log = logging.getLogger(__name__)
 
 METHODS = ("blockcopy", "nearest", "blend", "render")
+MODES = ("reconstruct", "synthesize")
+SHADINGS = ("template", "reference")
 
 
 class References(NamedTuple):
@@ -143,54 +147,218 @@ def check_coverage(refs: References, *, max_distance: float) -> str | None:
     return msg
 
 
+def canonical_configs(targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The isotropic economy: targets (M, 4) radians reduced to the subspace an isotropic BTF
+    depends on, (theta_l, theta_v, |phi_l - phi_v|).
+
+    Returns (canonical (U, 4), inverse (M,) into it, rotation (M,) radians, mirrored (M,)
+    bool): canonical[inverse[m]] rotated by rotation[m] about the normal, then mirrored where
+    flagged (as :func:`warp_reference` does to an image), is targets[m]. Canonical rows put
+    the view at phi_v = 0 (the light at phi_l = 0 when the view is normal) and the azimuth
+    difference in [0, pi]; angles are rounded to 1e-6 rad to find equal rows.
+
+    >>> t = torch.deg2rad(torch.tensor([[30.0, 90, 45, 0], [30, 180, 45, 90], [30, 270, 45, 0]]))
+    >>> can, inv, rot, mir = canonical_configs(t.double())
+    >>> len(can), inv.tolist(), mir.tolist()
+    (1, [0, 0, 0], [False, False, True])
+    """
+    t = targets.double()
+    tl, pl, tv, pv = t.unbind(1)
+    normal_view = tv < 1e-9
+    base = torch.where(normal_view, pl, pv)  # the azimuth that goes to 0
+    delta = torch.where(normal_view | (tl < 1e-9), torch.zeros_like(pl), torch.remainder(pl - pv, TWO_PI))
+    mirrored = delta > math.pi + 1e-9
+    delta = torch.where(mirrored, TWO_PI - delta, delta)
+    zero = torch.zeros_like(tl)
+    canonical = torch.stack((tl, delta, tv, zero), 1)
+    key = torch.round(canonical / 1e-6).long()
+    unique, inverse = torch.unique(key, dim=0, return_inverse=True)
+    first = torch.full((len(unique),), len(t), dtype=torch.long).scatter_reduce(
+        0, inverse, torch.arange(len(t)), reduce="amin")
+    # Mirroring phi -> -phi comes after the rotation: rotate the canonical by -base, then mirror.
+    rotation = torch.remainder(torch.where(mirrored, -base, base), TWO_PI)
+    return canonical[first], inverse, rotation, mirrored
+
+
+def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, floor: float = 1e-3) -> torch.Tensor:
+    """Copied colour blocks (C, H, W) given the template's shading (1, H, W): each pixel keeps
+    its chromaticity (colour over gray) and takes the template's gray value.
+
+    Copying verbatim keeps the shading of the reference's own light and view; where that is
+    far from the target (sparse samples), this is the render's shading with copied detail.
+    Pixels darker than ``floor`` in the copy have no chromaticity to keep and take the
+    template's value in every channel.
+
+    >>> out = shade_by_template(torch.tensor([[[0.2]], [[0.1]], [[0.1]]]), torch.tensor([[[0.5]]]))
+    >>> [round(v, 4) for v in out.flatten().tolist()], round(float(to_gray(out)), 4)
+    ([0.8247, 0.4123, 0.4123], 0.5)
+    """
+    gray = to_gray(copied)
+    chroma = torch.where(gray > floor, copied / gray.clamp_min(floor), torch.ones_like(copied))
+    return chroma * template
+
+
 def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tensor, *,
                height: torch.Tensor | None = None, albedo: torch.Tensor | None = None, brdf: Brdf = Brdf(),
-               method: str = "blockcopy", k: int = 3, isotropic: bool = True, periodic: bool = True,
+               method: str = "blockcopy", mode: str = "reconstruct", k: int = 3, isotropic: bool = True,
+               rotate: bool | None = None, economy: bool = False, periodic: bool = True,
                block_sizes: tuple[int, ...] = (16, 8, 4), search_radius: int | None = 16,
-               align: str = "meanstd", max_distance: float = 0.5, batch: int = 8,
+               align: str = "meanstd", shading: str = "template", max_distance: float = 0.5, batch: int = 8,
+               write: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
                progress: bool = False) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
-    images (N, C, H, W) with configs (N, 4) radians; height (H, W) texels (for the template,
+    images (N, C, H', W') with configs (N, 4) radians; height (H, W) texels (for the template,
     and for method "render" with albedo (C, H, W)); brdf: the material's fitted lobe, used by
     the template and the render. Methods: "blockcopy" (the paper), "nearest", "blend",
-    "render" (see the module docstring). periodic: the surface tiles (warps, the template's
-    and render's boundary, and block matching wrap); otherwise borders reflect or clamp.
-    Returns the images, the references chosen and the warnings (e.g. targets far from every
-    sample).
+    "render" (see the module docstring).
+
+    mode: "reconstruct" (the captured surface: height and samples the same size, H' = H) or
+    "synthesize" (a new surface, any size; blockcopy and render only).
+    isotropic and rotate: references are rotated (and mirrored) to the target when
+    ``rotate`` (None: when isotropic); rotating anisotropic samples is an error.
+    economy (isotropic only): synthesize each distinct (theta_l, theta_v, |phi_l - phi_v|)
+    once and rotate the result to the other azimuths (:func:`canonical_configs`); the
+    images are then rotated copies, equal in statistics but not texel for texel.
+    shading: what a copied block's gray value comes from: "reference" (verbatim, the paper)
+    or "template" (:func:`shade_by_template`; without an albedo the white template is
+    scaled to the copy's mean gray).
+    periodic: the surface tiles (warps, the template's and render's boundary, and block
+    matching wrap); otherwise borders reflect or clamp.
+    write: called as write(indices (b,), images (b, C, H, W)) for every batch as it is made;
+    the images are then not kept (the returned tensor is empty): memory stays bounded for
+    large BTFs.
+    Returns the images, the references chosen (for the canonical targets under the
+    economy) and the warnings (e.g. targets far from every sample).
     """
     if method not in METHODS:
         raise BtfInputError(f"btfsynth.method must be one of {', '.join(METHODS)}, got '{method}'")
+    if mode not in MODES:
+        raise BtfInputError(f"btfsynth.mode must be one of {', '.join(MODES)}, got '{mode}'")
+    if shading not in SHADINGS:
+        raise BtfInputError(f"btfsynth.shading must be one of {', '.join(SHADINGS)}, got '{shading}'")
+    rotate = isotropic if rotate is None else rotate
+    if (rotate or economy) and not isotropic:
+        raise BtfInputError("btfsynth: the material is anisotropic (dataset.isotropic=false): its samples "
+                            "cannot be rotated (set btfsynth.rotate and btfsynth.economy to false)")
+    if targets.ndim != 2 or targets.shape[1] != 4 or len(targets) == 0:
+        raise BtfInputError(f"btfsynth.configs: need a non-empty (M, 4) list of directions, got {tuple(targets.shape)}")
     n, c, h, w = images.shape
     needs_height = method in ("blockcopy", "render")
     if needs_height and height is None:
         raise BtfInputError(f"btfsynth.method={method} needs a height map (run the hfs stage first)")
-    if needs_height and tuple(height.shape) != (h, w):
+    if mode == "reconstruct" and needs_height and tuple(height.shape) != (h, w):
         raise BtfInputError(f"the height map is {tuple(height.shape)} but the samples are {h} x {w}: "
-                            "they must be the same size")
-    refs = reference_set(targets, configs, k=1 if method == "nearest" else k, isotropic=isotropic)
+                            "in reconstruct mode they must be the same size")
+    if mode == "synthesize" and not needs_height:
+        raise BtfInputError(f"btfsynth.method={method} copies the captured surface and cannot make a new one: "
+                            "use blockcopy or render in synthesize mode")
+    if method == "render" and albedo is None:
+        raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
+    size = tuple(height.shape) if needs_height else (h, w)
+    made = targets
+    if economy:
+        made, inverse, rotation, mirrored = canonical_configs(targets)
+    refs = reference_set(made, configs, k=1 if method == "nearest" else k, isotropic=rotate)
     warnings = [m for m in [check_coverage(refs, max_distance=max_distance)] if m]
+    batches = _batches(made, images, refs, height=height, albedo=albedo, brdf=brdf, method=method,
+                       periodic=periodic, block_sizes=block_sizes, search_radius=search_radius, align=align,
+                       shading=shading, batch=batch, size=size)
+    bar = tqdm(total=len(targets), desc="btfsynth", disable=not progress, unit="image")
+    keep = write is None or economy
+    out = torch.empty(len(made) if keep else 0, c, *size)
+    for index, result in batches:
+        if keep:
+            out[index] = result
+        else:
+            write(index, result)
+        bar.update(0 if economy else len(index))
+    if economy:
+        full = torch.empty(0 if write else len(targets), c, *size)
+        for start in range(0, len(targets), batch):
+            index = torch.arange(start, min(start + batch, len(targets)))
+            turned = warp_reference(out[inverse[index]], rotation[index], mirrored[index], periodic=periodic)
+            if write:
+                write(index, turned)
+            else:
+                full[index] = turned
+            bar.update(len(index))
+        out = full
+    bar.close()
+    return out, refs, warnings
+
+
+def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, block_sizes, search_radius,
+             align, shading, batch, size) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
     boundary = "periodic" if periodic else "clamp"
-    if method == "render":
-        if albedo is None:
-            raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
-        return render(height, albedo, targets32, brdf=brdf, boundary=boundary).images, refs, warnings
+    c = images.shape[1]
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
-    template_albedo = (torch.ones(1, h, w) if albedo is None or method != "blockcopy"
+    template_albedo = (torch.ones(1, *size) if albedo is None or method != "blockcopy"
                        else to_gray(albedo.clamp_min(0)))
-    out = torch.empty(len(targets), c, h, w)
-    steps = range(0, len(targets), batch)
-    for start in tqdm(steps, desc="btfsynth", disable=not progress, unit="batch"):
-        stop = min(start + batch, len(targets))
-        templates = (render(height, template_albedo, targets32[start:stop], brdf=brdf, boundary=boundary).images
+    for start in range(0, len(targets), batch):
+        index = torch.arange(start, min(start + batch, len(targets)))
+        if method == "render":
+            yield index, render(height, albedo, targets32[index], brdf=brdf, boundary=boundary).images
+            continue
+        templates = (render(height, template_albedo, targets32[index], brdf=brdf, boundary=boundary).images
                      if method == "blockcopy" else None)
-        for m in range(start, stop):
+        out = torch.empty(len(index), c, *size)
+        for j, m in enumerate(index.tolist()):
             warped = warp_reference(images[refs.index[m]], refs.rotation[m], refs.mirrored[m], periodic=periodic)
             if method == "blockcopy":
-                warped = torch.stack([block_copy(templates[m - start], ref, block_sizes=block_sizes, align=align,
-                                                 search_radius=search_radius, periodic=periodic).output
-                                      for ref in warped])
-            out[m] = (refs.weight[m].to(warped.dtype)[:, None, None, None] * warped).sum(0)
-    return out, refs, warnings
+                template = templates[j]
+                copies = [block_copy(template, ref, block_sizes=block_sizes, align=align,
+                                     search_radius=search_radius, periodic=periodic).output for ref in warped]
+                warped = torch.stack([shade_by_template(cp, template if albedo is not None
+                                                        else template * _gain(cp, template))
+                                      if shading == "template" else cp for cp in copies])
+            out[j] = (refs.weight[m].to(warped.dtype)[:, None, None, None] * warped).sum(0)
+        yield index, out
+
+
+def _gain(copied: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
+    """The global scale of a white-albedo template to the copy's gray (the albedo left out)."""
+    return to_gray(copied).mean() / template.mean().clamp_min(1e-12)
+
+
+#: What ``method="auto"`` chooses among: (method, shading) pairs.
+AUTO_CANDIDATES = (("blockcopy", "template"), ("blockcopy", "reference"), ("blend", "template"),
+                   ("render", "template"))
+
+
+def select_method(images: torch.Tensor, configs: torch.Tensor, *, holdout: int = 6,
+                  candidates: tuple[tuple[str, str], ...] = AUTO_CANDIDATES, mode: str = "reconstruct",
+                  **options) -> tuple[tuple[str, str], dict[str, float]]:
+    """The (method, shading) that best predicts the samples themselves: each of ``holdout``
+    samples (evenly spread over the list) is left out in turn and predicted from the others
+    by every candidate; the highest PSNR (dB, peak 1) wins.
+
+    images (N, C, H, W), configs (N, 4) radians; options: those of :func:`synthesize`
+    (height, albedo, brdf, k, ...). In synthesize mode the candidates that cannot make a
+    new surface are skipped. The height and albedo were fitted to every sample, the one
+    left out included, so the scores favour the render and the template a little.
+    Returns the winner and the score of every candidate ("method/shading": dB).
+    """
+    n = len(images)
+    if n < 3:
+        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples to leave one out, got {n}")
+    pool = [c for c in candidates if mode == "reconstruct" or c[0] in ("blockcopy", "render")]
+    picks = torch.linspace(0, n - 1, min(holdout, n)).round().long().unique()
+    options = {**options, "k": min(options.get("k", 3), n - 1), "progress": False}
+    truth = images[picks].clamp(0, 1)
+    scores: dict[str, float] = {}
+    for method, shading in pool:
+        predicted = torch.empty_like(truth)
+        for j, i in enumerate(picks.tolist()):
+            keep = torch.arange(n) != i
+            predicted[j] = synthesize(configs[i:i + 1], images[keep], configs[keep], method=method,
+                                      shading=shading, **options)[0][0]
+        mse = (predicted.clamp(0, 1) - truth).square().mean().clamp_min(1e-12)
+        scores[f"{method}/{shading}"] = float(10 * torch.log10(1 / mse))
+    best = max(pool, key=lambda c: scores[f"{c[0]}/{c[1]}"])
+    log.info("btfsynth auto: %s (leave-one-out PSNR %s)", "/".join(best),
+             ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items()))
+    return best, scores

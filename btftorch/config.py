@@ -117,20 +117,34 @@ class HeightsynthConfig:
 
 @dataclass
 class BtfsynthConfig:
-    """BTF synthesis of the captured surface (btftorch.btfsynth.synthesize; see its parameters).
+    """BTF synthesis (btftorch.btfsynth.synthesize; see its parameters).
 
-    configs: the wanted configurations (as the top-level `configs`; None: those). method:
-    blockcopy | nearest | blend | render. k: references blended per image.
+    configs: the wanted configurations (as the top-level `configs`; None: those). mode:
+    reconstruct (the captured surface, from the hfs stage's height) | synthesize (the new
+    surface of the heightsynth stage). method: auto (the best of btfsynth.AUTO_CANDIDATES at
+    predicting left-out samples, `holdout` of them) | blockcopy | nearest | blend | render.
+    rotate: rotate references to the target (None: when the material is isotropic).
+    economy: synthesize only distinct (theta_l, theta_v, |phi_l - phi_v|) and rotate.
+    shard / num_shards: this job makes configurations shard, shard + n, shard + 2n, ...
+    previews: also write PNG previews (sRGB) beside the EXR images.
     """
 
     configs: Optional[str] = None
-    method: str = "blockcopy"
+    mode: str = "reconstruct"
+    method: str = "auto"
+    shading: str = "template"
     k: int = 3
+    rotate: Optional[bool] = None
+    economy: bool = False
     block_sizes: List[int] = field(default_factory=lambda: [16, 8, 4])
     search_radius: Optional[int] = 16
     align: str = "meanstd"
     max_distance: float = 0.5
     batch: int = 8
+    holdout: int = 4
+    shard: int = 0
+    num_shards: int = 1
+    previews: bool = False
 
 
 @dataclass
@@ -151,5 +165,6 @@ class Config:
     btfsynth: BtfsynthConfig = field(default_factory=BtfsynthConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
-    stages: List[str] = field(default_factory=lambda: ["dataset", "hfs"])
+    stages: List[str] = field(default_factory=lambda: ["dataset", "hfs", "btfsynth"])
+    from_run: Optional[str] = None
     threads: int = 0

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from .errors import BtfInputError
 from .geometry import config_directions
-from .metrics import height_slopes, normals_from_height
+from .metrics import normals_from_height
 from .render import Brdf, ggx_lobe, render
 
 log = logging.getLogger(__name__)

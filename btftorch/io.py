@@ -14,6 +14,7 @@ import json
 import math
 import os
 import secrets
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -542,36 +543,97 @@ def write_sampleset(
         raise BtfInputError(f"unknown sample-set image extension '{ext}' (use one of {', '.join(IMAGE_EXTS)})")
     if suffix in (".jpg", ".jpeg"):
         bits = 8
-    degrees = samples.configs_degrees().tolist()
+    names = sample_names(samples.configs, ext)
+    for name, image in zip(names, samples.images):
+        write_any(folder / name, image, bits=bits, srgb=True)
+    if samples.mask is not None:
+        write_image(folder / MASK_NAME, samples.mask[None].float(), bits=8, srgb=False)
+    c, h, w = samples.images.shape[1:]
+    write_manifest(folder, names, samples.configs, size=(c, h, w), space=samples.space,
+                   light_intensity=samples.light_intensity, meta={**samples.meta, **(meta or {})})
+
+
+def sample_names(configs: torch.Tensor, ext: str) -> list[str]:
+    """The writer's canonical file names of configurations (N, 4) radians (phi modulo 360).
+
+    Two configurations with the same name (same angles) raise ValueError.
+
+    >>> sample_names(torch.deg2rad(torch.tensor([[45.0, 90, 0, 360]], dtype=torch.float64)), "exr")
+    ['tl045_pl090_tv000_pv000.exr']
+    """
+    ext = ext.lower().lstrip(".")
     # Names from degrees rounded to 1e-9 so that 7.5 rad->deg->7.499999999 still reads "7.5".
-    names = [
-        canonical_name(round(tl, 9), round(pl % 360.0, 9), round(tv, 9), round(pv % 360.0, 9), ext)
-        for tl, pl, tv, pv in degrees
-    ]
+    names = [canonical_name(round(tl, 9), round(pl % 360.0, 9), round(tv, 9), round(pv % 360.0, 9), ext)
+             for tl, pl, tv, pv in torch.rad2deg(configs.double()).tolist()]
     seen: dict[str, int] = {}
     for i, name in enumerate(names):
         if name in seen:
             raise ValueError(f"samples {seen[name]} and {i} have the same file name '{name}' (same angles)")
         seen[name] = i
+    return names
 
-    for name, image in zip(names, samples.images):
-        write_any(folder / name, image, bits=bits, srgb=True)
-    if samples.mask is not None:
-        write_image(folder / MASK_NAME, samples.mask[None].float(), bits=8, srgb=False)
 
+def write_manifest(folder: str | os.PathLike, names: list[str], configs: torch.Tensor, *,
+                   size: tuple[int, int, int], space: str = "rectified",
+                   light_intensity: torch.Tensor | None = None, meta: dict | None = None) -> None:
+    """``manifest.json`` of images already in ``folder`` (names, configs (N, 4) radians, size
+    (C, H, W)); the colour space follows the files' extension. Written atomically."""
     entries = []
-    for i, (name, row) in enumerate(zip(names, degrees)):
+    for i, (name, row) in enumerate(zip(names, torch.rad2deg(configs.double()).tolist())):
         entry = {"file": name, **dict(zip(CONFIG_KEYS, map(float, row)))}
-        if samples.light_intensity is not None:
-            entry["light_intensity"] = [float(v) for v in samples.light_intensity[i]]
+        if light_intensity is not None:
+            entry["light_intensity"] = [float(v) for v in light_intensity[i]]
         entries.append(entry)
-    c, h, w = samples.images.shape[1:]
+    c, h, w = size
+    linear = all(Path(n).suffix.lower() in EXR_EXTS for n in names)
     manifest = {
         "format": MANIFEST_FORMAT,
-        "color_space": "linear" if suffix in EXR_EXTS else "srgb",
-        "space": samples.space,
+        "color_space": "linear" if linear else "srgb",
+        "space": space,
         "samples": entries,
-        "meta": {**samples.meta, "width": w, "height": h, "channels": c, **(meta or {})},
+        "meta": {"width": w, "height": h, "channels": c, **(meta or {})},
     }
-    with atomic_write(folder / MANIFEST_NAME) as tmp:
+    with atomic_write(Path(folder) / MANIFEST_NAME) as tmp:
         Path(tmp).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+
+
+def merge_samplesets(folders: list[str | os.PathLike], out: str | os.PathLike) -> int:
+    """Join sample-set folders with manifests (e.g. the shards of one BTF) into ``out``.
+
+    The image files are copied as they are (no re-encoding) and one manifest lists them
+    all, in the order of the folders; the first folder's meta is kept. Folders must agree
+    in image size, channels, colour space and image space; a configuration present twice
+    is an error. Returns the number of images.
+    """
+    out = Path(out)
+    entries: list[dict] = []
+    first: dict | None = None
+    seen: dict[str, Path] = {}
+    for folder in map(Path, folders):
+        path = folder / MANIFEST_NAME
+        if not path.is_file():
+            raise BtfInputError(f"{folder}: no {MANIFEST_NAME}: not a finished sample set or BTF folder")
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        keys = ("color_space", "space")
+        shape = tuple(manifest.get("meta", {}).get(k) for k in ("width", "height", "channels"))
+        if first is None:
+            first = manifest
+        elif any(manifest.get(k) != first.get(k) for k in keys) or shape != tuple(
+                first.get("meta", {}).get(k) for k in ("width", "height", "channels")):
+            raise BtfInputError(f"{folder}: its images (size, channels, colour or image space) differ from "
+                                f"those of {folders[0]}")
+        for entry in manifest["samples"]:
+            if entry["file"] in seen:
+                raise BtfInputError(f"{entry['file']} is in both {seen[entry['file']]} and {folder}")
+            seen[entry["file"]] = folder
+            entries.append(entry)
+    if first is None:
+        raise BtfInputError("merge: no folders given")
+    out.mkdir(parents=True, exist_ok=True)
+    for entry in entries:
+        source = seen[entry["file"]] / entry["file"]
+        with atomic_write(out / entry["file"]) as tmp:
+            shutil.copyfile(source, tmp)
+    with atomic_write(out / MANIFEST_NAME) as tmp:
+        Path(tmp).write_text(json.dumps({**first, "samples": entries}, indent=1), encoding="utf-8")
+    return len(entries)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import platform
 import time
@@ -32,7 +33,21 @@ from .datasets import (
 from .errors import BtfInputError
 from .heightsynth import check_synthesis, synthesize
 from .hfs import HfsOptions, HfsResult, baseline, solve
-from .io import SampleSet, atomic_write, read_height, write_albedo, write_exr, write_height, write_sampleset
+from .io import (
+    SampleSet,
+    atomic_write,
+    read_albedo,
+    read_exr,
+    read_height,
+    read_sampleset,
+    sample_names,
+    write_albedo,
+    write_exr,
+    write_height,
+    write_image,
+    write_manifest,
+    write_sampleset,
+)
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, texture_metrics
 from .render import Brdf, render
 from .viz import contact_sheet, energy_plot, height_panels
@@ -124,10 +139,14 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
     Leaves the Dataset in context["dataset"] for the stages after it.
     """
     ds = cfg.dataset
-    configs_deg = parse_configs(cfg.configs) if ds.kind != "folder" and cfg.output.ground_truth else None
+    configs_deg = None
+    if ds.kind != "folder" and cfg.output.ground_truth:
+        # A btfsynth job is scored on its own shard: the truth renders only those configurations.
+        configs_deg = btfsynth_targets(cfg)[0] if "btfsynth" in cfg.stages else parse_configs(cfg.configs)
     t0 = time.perf_counter()
     data = build_dataset(ds, configs_deg=configs_deg, render_cfg=cfg.render)
     context["dataset"] = data
+    context["periodic"] = data.truth is not None and data.truth.boundary == "periodic"
     figures: dict = {"samples": len(data.samples), "image_size": list(data.samples.images.shape[-2:]),
                      "time_samples_s": time.perf_counter() - t0}
     provenance = {"btftorch": __version__, "dataset": _plain(ds)}
@@ -144,7 +163,7 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
         gt = out / "ground_truth"
         write_height(gt / "height.exr", truth.height)
         write_albedo(gt / "albedo.exr", truth.albedo)
-        write_sampleset(gt / "btf", btf, ext="exr", meta={"provenance": provenance, "configs": cfg.configs})
+        write_sampleset(gt / "btf", btf, ext="exr", meta={"provenance": provenance})
         context["ground_truth_btf"] = btf
         with atomic_write(gt / "material.json") as tmp:
             Path(tmp).write_text(json.dumps({"brdf": asdict(truth.brdf), "boundary": truth.boundary,
@@ -267,9 +286,9 @@ def run_heightsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     figures["statistics"] = texture_metrics(result.height, exemplar)
     figures["warning"] = check_synthesis(result.height, exemplar)
     figures["time_metrics_s"] = time.perf_counter() - t1
-    context["synthesized"] = result
     # CONVENTIONS: synthetic height maps are zero-mean (the library keeps exemplar values).
     figures["mean_removed"] = result.height.mean().item()
+    context["synthesized"] = (result.height - figures["mean_removed"], result.extra)
     folder = out / "heightsynth"
     write_height(folder / "height_synth.exr", result.height - figures["mean_removed"])
     if result.extra is not None:
@@ -279,44 +298,149 @@ def run_heightsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     return figures
 
 
+def shard_configs(targets: torch.Tensor, shard: int, num_shards: int) -> torch.Tensor:
+    """The rows of targets (M, 4) that shard `shard` of `num_shards` makes: shard, shard + n, ..."""
+    if isinstance(num_shards, bool) or not isinstance(num_shards, int) or num_shards < 1:
+        raise BtfInputError(f"btfsynth.num_shards must be a positive integer, got {num_shards!r}")
+    if isinstance(shard, bool) or not isinstance(shard, int) or not 0 <= shard < num_shards:
+        raise BtfInputError(f"btfsynth.shard must be an integer in [0, {num_shards}), got {shard!r}")
+    return targets[shard::num_shards]
+
+
+def btfsynth_targets(cfg: Config) -> tuple[torch.Tensor, str]:
+    """The configurations (degrees) this job's btfsynth stage makes (its shard) and their spec."""
+    bc = cfg.btfsynth
+    spec = bc.configs or cfg.configs
+    targets = parse_configs(spec, key="btfsynth.configs" if bc.configs else "configs")
+    return shard_configs(targets, bc.shard, bc.num_shards), spec
+
+
 def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
-    """The BTF of the captured surface at btfsynth.configs; scored against the truth when known."""
-    if "dataset" not in context or "recovered" not in context:
-        raise BtfInputError("stages: 'btfsynth' needs the 'dataset' and 'hfs' stages before it")
+    """The BTF at btfsynth.configs (this shard's), written image by image into btfsynth/btf.
+
+    Images already in that folder (a killed or repeated run) are read back, not made again.
+    Scored against the ground truth's BTF when the dataset stage rendered the same configurations.
+    """
     bc: BtfsynthConfig = cfg.btfsynth
+    if "dataset" not in context or "recovered" not in context:
+        raise BtfInputError("stages: 'btfsynth' needs the 'dataset' and 'hfs' stages before it (or from_run)")
     data: Dataset = context["dataset"]
     recovered: HfsResult = context["recovered"]
-    spec = bc.configs or cfg.configs
-    targets_deg = parse_configs(spec, key="btfsynth.configs" if bc.configs else "configs")
+    if bc.mode == "synthesize":
+        if "synthesized" not in context:
+            raise BtfInputError("btfsynth.mode=synthesize needs the 'heightsynth' stage before it (or from_run)")
+        height, albedo = context["synthesized"]
+        if albedo is None:  # an exemplar file without albedo: the recovered mean colour, uniform
+            albedo = recovered.albedo.mean((1, 2), keepdim=True).expand(-1, *height.shape)
+        periodic = True
+    elif bc.mode == "reconstruct":
+        height, albedo, periodic = recovered.height, recovered.albedo, context.get("periodic", False)
+    else:
+        raise BtfInputError(f"btfsynth.mode must be reconstruct or synthesize, got '{bc.mode}'")
+    targets_deg, spec = btfsynth_targets(cfg)
     targets = torch.deg2rad(targets_deg.double())
+    samples = data.samples
+    options = dict(height=height, albedo=albedo, brdf=recovered.brdf, k=bc.k, isotropic=data.isotropic,
+                   rotate=bc.rotate, periodic=periodic, block_sizes=tuple(bc.block_sizes),
+                   search_radius=bc.search_radius, align=bc.align, max_distance=bc.max_distance, batch=bc.batch)
+    figures: dict = {"mode": bc.mode, "configs": len(targets), "shard": [bc.shard, bc.num_shards]}
+    folder = out / "btfsynth" / "btf"
+    names = sample_names(targets, "exr")
+    todo = torch.tensor([not (folder / n).is_file() for n in names], dtype=torch.bool)
+    figures["resumed"] = int((~todo).sum())
+    method, shading = bc.method, bc.shading
     t0 = time.perf_counter()
-    images, refs, warnings = btfsynth.synthesize(
-        targets, data.samples.images, data.samples.configs, height=recovered.height, albedo=recovered.albedo,
-        brdf=recovered.brdf, method=bc.method, k=bc.k, isotropic=data.isotropic,
-        periodic=data.truth is not None and data.truth.boundary == "periodic", block_sizes=tuple(bc.block_sizes),
-        search_radius=bc.search_radius, align=bc.align, max_distance=bc.max_distance, batch=bc.batch,
-        progress=True)
+    if method == "auto":
+        (method, shading), figures["auto_scores_db"] = btfsynth.select_method(
+            samples.images, samples.configs, holdout=bc.holdout, mode=bc.mode, **options)
+        figures["time_select_s"] = time.perf_counter() - t0
+    figures["method"], figures["shading"] = method, shading
+    if todo.any():
+        positions = todo.nonzero().squeeze(1)
+
+        def write(index: torch.Tensor, batch: torch.Tensor) -> None:
+            for i, image in zip(positions[index].tolist(), batch):
+                _write_btf_image(folder, names[i], image, previews=bc.previews)
+
+        _, refs, warnings = btfsynth.synthesize(targets[todo], samples.images, samples.configs, method=method,
+                                                mode=bc.mode, shading=shading, economy=bc.economy, write=write,
+                                                progress=True, **options)
+        figures["warnings"] = warnings
+        figures["nearest_distance_max"] = refs.distance[:, 0].max().item()
     elapsed = time.perf_counter() - t0
-    figures: dict = {"method": bc.method, "configs": len(targets), "time_synthesis_s": elapsed,
-                     "time_per_image_s": elapsed / len(targets), "warnings": warnings,
-                     "nearest_distance_max": refs.distance[:, 0].max().item()}
-    folder = out / "btfsynth"
-    btf = SampleSet(images=images, configs=targets)
-    write_sampleset(folder / "btf", btf, ext="exr", meta={"method": bc.method, "configs": spec})
-    if cfg.output.contact_sheet:
-        contact_sheet(folder / "contact_sheet.png", images, targets_deg,
-                      title=f"synthesized BTF ({bc.method}, {len(targets)} configurations)",
-                      max_images=cfg.output.contact_max)
+    figures["time_synthesis_s"] = elapsed
+    figures["time_per_image_s"] = elapsed / max(1, int(todo.sum()))
+    size = tuple(height.shape) if method in ("blockcopy", "render") else tuple(samples.images.shape[-2:])
+    write_manifest(folder, names, targets, size=(samples.images.shape[1], *size),
+                   meta={"method": method, "shading": shading, "mode": bc.mode, "configs": spec,
+                         "shard": [bc.shard, bc.num_shards], "btftorch": __version__})
     truth = context.get("ground_truth_btf")
-    if truth is not None and torch.allclose(truth.configs, targets, atol=1e-9):
-        figures["accuracy"] = btf_accuracy(images, truth.images)
+    scored = (truth is not None and bc.mode == "reconstruct" and truth.configs.shape == targets.shape
+              and torch.allclose(truth.configs, targets, atol=1e-9))
+    shown = torch.linspace(0, len(names) - 1, min(len(names), cfg.output.contact_max)).round().long().unique()
+    sheet, sse, ssim_sum = [], 0.0, 0.0
+    # Read back in chunks: a dense BTF need not fit in memory.
+    for start in range(0, len(names), 64):
+        index = range(start, min(start + 64, len(names)))
+        chunk = torch.stack([read_exr(folder / names[i]) for i in index])
+        sheet += [chunk[i - start] for i in index if i in set(shown.tolist())]
+        if scored:
+            a, b = chunk.clamp(0, 1), truth.images[start:start + len(index)].clamp(0, 1)
+            sse += float((a - b).double().square().mean()) * len(index)
+            ssim_sum += ssim(a, b) * len(index)
+    if cfg.output.contact_sheet:
+        contact_sheet(out / "btfsynth" / "contact_sheet.png", torch.stack(sheet), targets_deg[shown],
+                      title=f"synthesized BTF ({method}, {bc.mode}, {len(targets)} configurations)",
+                      max_images=cfg.output.contact_max)
+    if scored:
+        figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sse / len(names), 1e-12)),
+                               "ssim": ssim_sum / len(names)}
     return figures
 
 
-def btf_accuracy(images: torch.Tensor, truth: torch.Tensor) -> dict:
-    """PSNR (dB) and SSIM (kornia, 7 x 7) of BTF images (M, C, H, W) against the truth's."""
-    return {"psnr_db": psnr(images.clamp(0, 1), truth.clamp(0, 1)),
-            "ssim": ssim(images.clamp(0, 1), truth.clamp(0, 1))}
+def _write_btf_image(folder: Path, name: str, image: torch.Tensor, *, previews: bool) -> None:
+    """One BTF image (linear EXR, and an sRGB PNG preview when asked), each written atomically."""
+    write_exr(folder / name, image)
+    if previews:
+        write_image(folder.parent / "previews" / Path(name).with_suffix(".png"), image.clamp(0, 1), bits=8)
+
+
+def load_run(run_dir: str | os.PathLike, cfg: Config, context: dict) -> list[str]:
+    """Fill context with the outputs of an earlier run for the stages this job does not run.
+
+    samples/ (and ground_truth/btf when btfsynth runs) for 'dataset', hfs/ for 'hfs',
+    heightsynth/ for 'heightsynth'; returns what was loaded.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise BtfInputError(f"from_run: '{run_dir}' is not a folder")
+    loaded = []
+    if "dataset" not in cfg.stages:
+        if not (run_dir / "samples" / "manifest.json").is_file():
+            raise BtfInputError(f"from_run: '{run_dir}' has no samples/ (a folder dataset writes none): "
+                                "list 'dataset' in stages")
+        samples = read_sampleset(run_dir / "samples")
+        ds = samples.meta.get("provenance", {}).get("dataset", {})
+        context["dataset"] = Dataset(samples=samples, isotropic=bool(ds.get("isotropic", True)))
+        context["periodic"] = ds.get("kind") != "folder" and ds.get("boundary", "periodic") == "periodic"
+        truth = run_dir / "ground_truth" / "btf"
+        if "btfsynth" in cfg.stages and (truth / "manifest.json").is_file():
+            context["ground_truth_btf"] = read_sampleset(truth)
+        loaded.append("dataset")
+    if "hfs" not in cfg.stages and (run_dir / "hfs" / "height.exr").is_file():
+        metrics = run_dir / "metrics.json"
+        brdf = json.loads(metrics.read_text())["stages"].get("hfs", {}).get("brdf", {}) if metrics.is_file() else {}
+        height = read_height(run_dir / "hfs" / "height.exr")
+        context["recovered"] = HfsResult(height=height, albedo=read_albedo(run_dir / "hfs" / "albedo.exr"),
+                                         classes=torch.zeros(0), weights=torch.zeros(0), residual=torch.zeros(0),
+                                         brdf=Brdf(**brdf))
+        loaded.append("hfs")
+    synth = run_dir / "heightsynth" / "height_synth.exr"
+    if "heightsynth" not in cfg.stages and synth.is_file():
+        albedo = run_dir / "heightsynth" / "albedo_synth.exr"
+        context["synthesized"] = (read_height(synth), read_albedo(albedo) if albedo.is_file() else None)
+        loaded.append("heightsynth")
+    return loaded
 
 
 STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage,
@@ -334,6 +458,8 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
     metrics: dict = {"machine": machine_info(), "stages": {}}
     start = time.perf_counter()
     context: dict = {}
+    if cfg.from_run:
+        metrics["from_run"] = {"folder": str(cfg.from_run), "loaded": load_run(cfg.from_run, cfg, context)}
     for stage in cfg.stages:
         t0 = time.perf_counter()
         log.info("stage %s", stage)

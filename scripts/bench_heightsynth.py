@@ -427,7 +427,7 @@ def main(argv=None) -> None:
               f"{r['spectrum_dist']:.3f} | {r['autocorr_dist']:.3f} | {r['coherence']:.3f} | "
               f"{r['completeness']:.3f} | {r['largest_copy']:.3f} | "
               f"{_cell(r['src_largest_copy'], '.3f')} | {r['warning']} |")
-    print(f"\n| family | size | time s | peak MiB | ws MiB | hist W1 | spectrum | autocorr | copy src |")
+    print("\n| family | size | time s | peak MiB | ws MiB | hist W1 | spectrum | autocorr | copy src |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in large:
         print(f"| {r['family']} | {r['size']} | {r['time_median_s']:.2f} | {r['peak_rss_mib']:.0f} | "

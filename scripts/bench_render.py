@@ -365,7 +365,7 @@ def main(argv=None) -> None:
                 r["equal_accuracy"] = r is eq
             mm["equal_accuracy"] = True
             ratio = mm["mpix_per_s"] / eq["mpix_per_s"]
-            note = "" if reached else (f" (no step in the sweep reaches the max-mipmap's shadow "
+            note = "" if reached else (" (no step in the sweep reaches the max-mipmap's shadow "
                                        f"agreement; finest step used)")
             summaries.append(
                 f"{fam}: maxmip {mm['mpix_per_s']:.2f} Mpix/s, fixed@{eq['step']:g} "

@@ -13,7 +13,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from btftorch import app, config, pipeline
-from btftorch.io import SampleSet, read_sampleset, write_height, write_sampleset
+from btftorch.io import SampleSet, merge_samplesets, read_sampleset, write_height, write_sampleset
 
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
 
@@ -32,7 +32,7 @@ def test_default_config_is_the_embedded_synthetic_material():
     cfg = app.to_config(_compose())
     assert isinstance(cfg, config.Config)
     assert isinstance(cfg.dataset, config.SyntheticDataset)
-    assert cfg.stages == ["dataset", "hfs"] and cfg.dataset.family == "stones"
+    assert cfg.stages == ["dataset", "hfs", "btfsynth"] and cfg.dataset.family == "stones"
     assert isinstance(cfg.solver, config.SolverConfig) and cfg.solver.method == "hfs"
 
 
@@ -73,7 +73,7 @@ def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
 def test_hfs_beats_the_baseline_on_the_default_material_and_needs_the_dataset(tmp_path):
     figures = {}
     for method in ("hfs", "baseline"):
-        cfg = app.to_config(_compose(["dataset.size=[64,64]", "dataset.samples.count=8",
+        cfg = app.to_config(_compose(["stages=[dataset,hfs]", "dataset.size=[64,64]", "dataset.samples.count=8",
                                       "dataset.samples.max_theta_v=0", "output.ground_truth=false",
                                       "output.contact_sheet=false", "solver.heldout=0", f"solver={method}"]))
         figures[method] = pipeline.run(cfg, tmp_path / method)["stages"]["hfs"]["accuracy"]
@@ -239,3 +239,56 @@ def test_btfsynth_stage_needs_the_recovered_height(tmp_path):
     cfg = app.to_config(_compose(TINY + ["stages=[dataset,btfsynth]"]))
     with pytest.raises(pipeline.BtfInputError, match="btfsynth"):
         pipeline.run(cfg, tmp_path)
+
+
+def _btf_job(*extra):
+    return app.to_config(_compose(TINY + ["solver.max_iter=5", "solver.stages=1", "output.contact_sheet=false",
+                                          "btfsynth.method=blockcopy", "btfsynth.block_sizes=[8,4]", *extra]))
+
+
+def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
+    whole = pipeline.run(_btf_job(), tmp_path / "whole")["stages"]["btfsynth"]
+    assert whole["resumed"] == 0
+    reference = read_sampleset(tmp_path / "whole" / "btfsynth" / "btf")
+    # A killed run: one image is missing and another is half-written under a temporary name.
+    folder = tmp_path / "whole" / "btfsynth" / "btf"
+    (folder / reference.files[4]).unlink()
+    (folder / "manifest.json").unlink()
+    (folder / "tl045_pl000_tv000_pv000.tmp-1-ab12.exr").write_bytes(b"partial")
+    again = pipeline.run(_btf_job(), tmp_path / "whole")["stages"]["btfsynth"]
+    assert again["resumed"] == 8 and again["accuracy"] == pytest.approx(whole["accuracy"])
+    torch.testing.assert_close(read_sampleset(folder).images, reference.images)
+    shards = []
+    for i in range(3):
+        run = tmp_path / f"shard{i}"
+        figures = pipeline.run(_btf_job(f"btfsynth.shard={i}", "btfsynth.num_shards=3"), run)["stages"]
+        assert figures["btfsynth"]["configs"] == 3 and figures["dataset"]["ground_truth_configs"] == 3
+        shards.append(run / "btfsynth" / "btf")
+    assert merge_samplesets(shards, tmp_path / "merged") == 9
+    merged = read_sampleset(tmp_path / "merged")
+    order = [merged.files.index(f) for f in reference.files]
+    torch.testing.assert_close(merged.images[order], reference.images)
+    with pytest.raises(pipeline.BtfInputError, match="shard"):
+        pipeline.run(_btf_job("btfsynth.shard=3", "btfsynth.num_shards=3"), tmp_path / "bad")
+
+
+def test_btfsynth_starts_from_an_earlier_run_and_synthesizes_a_new_surface(tmp_path):
+    pipeline.run(_btf_job("stages=[dataset,hfs]"), tmp_path / "first")
+    later = pipeline.run(_btf_job("stages=[heightsynth,btfsynth]", f"from_run={tmp_path / 'first'}",
+                                  "btfsynth.mode=synthesize", "heightsynth.size=[48,40]"), tmp_path / "later")
+    assert later["from_run"]["loaded"] == ["dataset", "hfs"]
+    btf = read_sampleset(tmp_path / "later" / "btfsynth" / "btf")
+    assert btf.images.shape == (9, 3, 48, 40) and torch.isfinite(btf.images).all()
+    assert "accuracy" not in later["stages"]["btfsynth"]  # a new surface has no truth
+    cfg = _btf_job("stages=[btfsynth]", f"from_run={tmp_path / 'first'}", "btfsynth.mode=synthesize")
+    with pytest.raises(pipeline.BtfInputError, match="heightsynth"):
+        pipeline.run(cfg, tmp_path / "no_height")
+
+
+def test_btfsynth_auto_picks_a_method_and_rotation_of_anisotropic_data_is_an_error(tmp_path):
+    figures = pipeline.run(_btf_job("btfsynth.method=auto", "btfsynth.holdout=3"), tmp_path / "auto")
+    chosen = figures["stages"]["btfsynth"]
+    assert f"{chosen['method']}/{chosen['shading']}" == max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get)
+    cfg = _btf_job("dataset.family=grooves", "dataset.isotropic=false", "btfsynth.rotate=true")
+    with pytest.raises(pipeline.BtfInputError, match="anisotropic"):
+        pipeline.run(cfg, tmp_path / "aniso")

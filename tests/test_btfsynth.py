@@ -125,3 +125,72 @@ def test_blockcopy_beats_the_nearest_sample_on_a_held_out_light(stones):
                                        block_sizes=(4, 2, 1))
     nearest, _, _ = btfsynth.synthesize(target, images, configs, method="nearest", isotropic=False)
     assert psnr(copied, truth) > psnr(nearest, truth) + 3
+
+
+def test_bad_modes_and_rotation_of_anisotropic_samples_are_clear_errors(stones):
+    images = torch.zeros(2, 3, 48, 48)
+    configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
+    with pytest.raises(BtfInputError, match="anisotropic"):
+        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, rotate=True)
+    with pytest.raises(BtfInputError, match="anisotropic"):
+        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, economy=True)
+    with pytest.raises(BtfInputError, match="new one"):
+        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, method="blend", mode="synthesize")
+
+
+def _bump(n=32):
+    """A round bump centred on the image centre: symmetric under quarter turns and mirrors."""
+    r = torch.arange(n, dtype=torch.float32) - (n - 1) / 2
+    return 4.0 * torch.exp(-(r[:, None] ** 2 + r[None] ** 2) / 40.0)
+
+
+def test_isotropic_economy_rotates_one_image_per_class_exactly_on_a_symmetric_surface():
+    height, albedo = _bump(), torch.full((3, 32, 32), 0.6)
+    targets = deg(*[[50, 30 + q, 40, q] for q in (0, 90, 180, 270)], *[[50, q - 30, 40, q] for q in (0, 90)],
+                  [35, 0, 0, 0], [35, 90, 0, 0])
+    assert len(btfsynth.canonical_configs(targets)[0]) == 2
+    direct, _, _ = btfsynth.synthesize(targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo,
+                                       method="render", k=1)
+    economy, _, _ = btfsynth.synthesize(targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo,
+                                        method="render", k=1, economy=True)
+    torch.testing.assert_close(economy, direct, atol=2e-4, rtol=0)
+
+
+def test_written_batches_equal_the_returned_images(stones):
+    configs = deg([30, 0, 0, 0], [60, 45, 0, 0], [45, 200, 20, 90])
+    albedo = torch.full((3, 48, 48), 0.5)
+    images = render(stones, albedo, configs.float()).images
+    targets = deg([40, 10, 0, 0], [55, 100, 10, 30], [20, 300, 30, 200])
+    kept, _, _ = btfsynth.synthesize(targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4),
+                                     batch=2)
+    written = torch.zeros_like(kept)
+    out, _, _ = btfsynth.synthesize(targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4),
+                                    batch=2, write=lambda i, x: written.index_copy_(0, i, x))
+    assert out.numel() == 0
+    torch.testing.assert_close(written, kept)
+
+
+def test_template_shading_gives_the_template_gray_and_keeps_the_copy_colour():
+    copied = torch.rand(3, 8, 8, generator=torch.Generator().manual_seed(0)) + 0.1
+    template = torch.rand(1, 8, 8, generator=torch.Generator().manual_seed(1))
+    out = btfsynth.shade_by_template(copied, template)
+    torch.testing.assert_close(btfsynth.to_gray(out), template)
+    torch.testing.assert_close(out / out.sum(0), copied / copied.sum(0))
+
+
+def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_when_it_does_not(stones):
+    albedo = torch.full((3, 48, 48), 0.5)
+    configs = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (20, 45, 65) for p in (0, 120, 240)],
+                                         dtype=torch.float64))
+    images = render(stones, albedo, configs.float()).images
+    options = dict(k=2, isotropic=False, block_sizes=(8, 4), holdout=3)
+    right, scores = btfsynth.select_method(images, configs, height=stones, albedo=albedo, **options)
+    # Exact height and albedo: the render, and blocks shaded by its template, are exact.
+    assert right[1] == "template" and scores["render/template"] > 60 and scores["blend/template"] < 40
+    # A flat height map cannot explain shadows and shading: with dense samples, copying them wins.
+    dense = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)],
+                                       dtype=torch.float64))
+    images = render(stones, albedo, dense.float()).images
+    wrong, scores = btfsynth.select_method(images, dense, height=torch.zeros(48, 48), albedo=albedo, **options)
+    assert wrong[1] == "reference" or wrong[0] == "blend"
+    assert scores["render/template"] < max(scores.values()) - 3

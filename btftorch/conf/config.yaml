@@ -15,9 +15,12 @@ defaults:
 # ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of
 # theta_l, phi_l, theta_v, phi_v rows in degrees.
 configs: ubo81:41
-# dataset, hfs, heightsynth, btfsynth (in this order; heightsynth alone needs heightsynth.exemplar;
-# btfsynth needs dataset and hfs)
-stages: [dataset, hfs]
+# dataset, hfs, heightsynth, btfsynth, in this order. A stage not listed can come from an
+# earlier run: from_run=RUN_FOLDER loads its samples/ (with ground_truth/), hfs/ and heightsynth/.
+# heightsynth needs heightsynth.exemplar or hfs; btfsynth needs dataset and hfs (mode=synthesize
+# also heightsynth).
+stages: [dataset, hfs, btfsynth]
+from_run: null
 # torch threads; 0 keeps torch's default.
 threads: 0
 

@@ -1,15 +1,27 @@
-# BTF synthesis (stage btfsynth): the captured surface's image at every wanted configuration,
-# from the nearest samples (rotated and mirrored for isotropic materials), block-copied where
-# they match the gray template rendered from the recovered height map, blended by distance.
+# BTF synthesis (stage btfsynth): the material's image at every wanted configuration, from
+# the nearest samples (rotated and mirrored for isotropic materials), block-copied where they
+# match the gray template rendered from the height map, blended by distance.
 defaults:
   - btfsynth_schema
   - _self_
 
 # the wanted configurations, as the top-level `configs` (null: those)
 configs: null
-# blockcopy (the method) | nearest | blend (weighted warped samples) | render (height + albedo + lobe)
-method: blockcopy
+# reconstruct: the captured surface (the hfs stage's height) | synthesize: the new surface of
+# the heightsynth stage, at its size
+mode: reconstruct
+# auto: whichever of blockcopy (template or reference shading), blend and render best predicts
+#   `holdout` samples left out in turn | blockcopy (the method) | nearest | blend | render
+method: auto
+holdout: 4
+# template: copied blocks keep their colour and take the template's shading | reference: verbatim
+shading: template
 k: 3
+# rotate references to the target: null follows dataset.isotropic; true on anisotropic data is an error
+rotate: null
+# isotropic economy: make each distinct (theta_l, theta_v, |phi_l - phi_v|) once and rotate it to
+# the other azimuths (rotated copies: same statistics, not the same texels)
+economy: false
 block_sizes: [16, 8, 4]
 # texels a copied block may come from around its own place (null: anywhere)
 search_radius: 16
@@ -17,5 +29,10 @@ search_radius: 16
 align: meanstd
 # warn when a wanted configuration has no sample within this distance
 max_distance: 0.5
-# templates rendered together
+# templates rendered (and images written) together
 batch: 8
+# this job makes configurations shard, shard + num_shards, ... (multirun: btfsynth.shard=range(4))
+shard: 0
+num_shards: 1
+# PNG previews (sRGB, 8 bit) beside the linear EXR images
+previews: false
