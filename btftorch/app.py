@@ -75,5 +75,24 @@ def main() -> None:
     _main()
 
 
+def merge_main(argv: list[str] | None = None) -> int:
+    """``btftorch-merge OUT FOLDER...``: join BTF folders (the shards of a multirun) into one."""
+    import argparse  # noqa: PLC0415
+
+    from .io import merge_samplesets  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(prog="btftorch-merge", description=merge_main.__doc__.split(": ", 1)[1])
+    parser.add_argument("out", help="the folder to write (created)")
+    parser.add_argument("folders", nargs="+", help="BTF or sample-set folders with a manifest.json")
+    args = parser.parse_args(argv)
+    try:
+        count = merge_samplesets(args.folders, args.out)
+    except BtfInputError as err:
+        print(f"btftorch-merge: {err}", file=sys.stderr)
+        return 2
+    print(f"{count} images from {len(args.folders)} folders in {args.out}")
+    return 0
+
+
 if __name__ == "__main__":
     main()

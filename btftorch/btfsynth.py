@@ -214,7 +214,8 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     "render" (see the module docstring).
 
     mode: "reconstruct" (the captured surface: height and samples the same size, H' = H) or
-    "synthesize" (a new surface, any size; blockcopy and render only).
+    "synthesize" (a new surface, any size; blockcopy and render only; blocks are searched
+    over the whole reference, search_radius is not used).
     isotropic and rotate: references are rotated (and mirrored) to the target when
     ``rotate`` (None: when isotropic); rotating anisotropic samples is an error.
     economy (isotropic only): synthesize each distinct (theta_l, theta_v, |phi_l - phi_v|)
@@ -256,6 +257,8 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     if method == "render" and albedo is None:
         raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
     size = tuple(height.shape) if needs_height else (h, w)
+    if mode == "synthesize":
+        search_radius = None  # a new surface's texels have no place in the samples: search them all
     made = targets
     if economy:
         made, inverse, rotation, mirrored = canonical_configs(targets)
@@ -329,36 +332,43 @@ AUTO_CANDIDATES = (("blockcopy", "template"), ("blockcopy", "reference"), ("blen
                    ("render", "template"))
 
 
-def select_method(images: torch.Tensor, configs: torch.Tensor, *, holdout: int = 6,
+def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(kept, held out) indices of N samples (N, 4): `count` (at most N - 2) held out, evenly
+    spread over the list, for choosing a method by how well it predicts them.
+
+    >>> holdout_split(torch.zeros(6, 4), 2)
+    (tensor([1, 2, 3, 4]), tensor([0, 5]))
+    """
+    n = len(configs)
+    if n < 3 or count < 1:
+        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples and holdout >= 1, got {n} and {count}")
+    held = torch.linspace(0, n - 1, min(count, n - 2)).round().long().unique()
+    keep = torch.ones(n, dtype=torch.bool)
+    keep[held] = False
+    return keep.nonzero().squeeze(1), held
+
+
+def select_method(images: torch.Tensor, configs: torch.Tensor, truth: torch.Tensor, truth_configs: torch.Tensor, *,
                   candidates: tuple[tuple[str, str], ...] = AUTO_CANDIDATES, mode: str = "reconstruct",
                   **options) -> tuple[tuple[str, str], dict[str, float]]:
-    """The (method, shading) that best predicts the samples themselves: each of ``holdout``
-    samples (evenly spread over the list) is left out in turn and predicted from the others
-    by every candidate; the highest PSNR (dB, peak 1) wins.
+    """The (method, shading) that best predicts held-out samples truth (H, C, H', W') at
+    truth_configs (H, 4) radians from the kept ones, images (N, C, H', W') at configs (N, 4):
+    the highest PSNR (dB, peak 1) wins.
 
-    images (N, C, H, W), configs (N, 4) radians; options: those of :func:`synthesize`
-    (height, albedo, brdf, k, ...). In synthesize mode the candidates that cannot make a
-    new surface are skipped. The height and albedo were fitted to every sample, the one
-    left out included, so the scores favour the render and the template a little.
+    options: those of :func:`synthesize` (height, albedo, brdf, k, ...). For a fair choice
+    the height and albedo must be recovered WITHOUT the held-out samples (see
+    :func:`holdout_split`): fitted to them, the render and the template look better than
+    they are. In synthesize mode the candidates that cannot make a new surface are skipped.
     Returns the winner and the score of every candidate ("method/shading": dB).
     """
-    n = len(images)
-    if n < 3:
-        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples to leave one out, got {n}")
     pool = [c for c in candidates if mode == "reconstruct" or c[0] in ("blockcopy", "render")]
-    picks = torch.linspace(0, n - 1, min(holdout, n)).round().long().unique()
-    options = {**options, "k": min(options.get("k", 3), n - 1), "progress": False}
-    truth = images[picks].clamp(0, 1)
+    options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False, "write": None}
     scores: dict[str, float] = {}
     for method, shading in pool:
-        predicted = torch.empty_like(truth)
-        for j, i in enumerate(picks.tolist()):
-            keep = torch.arange(n) != i
-            predicted[j] = synthesize(configs[i:i + 1], images[keep], configs[keep], method=method,
-                                      shading=shading, **options)[0][0]
-        mse = (predicted.clamp(0, 1) - truth).square().mean().clamp_min(1e-12)
+        predicted = synthesize(truth_configs, images, configs, method=method, shading=shading, **options)[0]
+        mse = (predicted.clamp(0, 1) - truth.clamp(0, 1)).square().mean().clamp_min(1e-12)
         scores[f"{method}/{shading}"] = float(10 * torch.log10(1 / mse))
     best = max(pool, key=lambda c: scores[f"{c[0]}/{c[1]}"])
-    log.info("btfsynth auto: %s (leave-one-out PSNR %s)", "/".join(best),
+    log.info("btfsynth auto: %s (held-out PSNR %s)", "/".join(best),
              ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items()))
     return best, scores

@@ -350,10 +350,17 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     figures["resumed"] = int((~todo).sum())
     method, shading = bc.method, bc.shading
     t0 = time.perf_counter()
-    if method == "auto":
-        (method, shading), figures["auto_scores_db"] = btfsynth.select_method(
-            samples.images, samples.configs, holdout=bc.holdout, mode=bc.mode, **options)
+    if method == "auto" and len(samples) < 4:
+        method = "blockcopy"
+        figures["auto_skipped"] = f"{len(samples)} samples: too few to hold any out; blockcopy used"
+        log.warning("btfsynth.method=auto: %s", figures["auto_skipped"])
+    if method == "auto" and todo.any():
+        (method, shading), figures["auto_scores_db"] = choose_method(samples, cfg, options)
         figures["time_select_s"] = time.perf_counter() - t0
+    elif method == "auto":  # nothing left to make: the earlier run's choice stands
+        meta = json.loads((folder / "manifest.json").read_text()).get("meta", {}) if (
+            folder / "manifest.json").is_file() else {}
+        method, shading = meta.get("method", "blockcopy"), meta.get("shading", shading)
     figures["method"], figures["shading"] = method, shading
     if todo.any():
         positions = todo.nonzero().squeeze(1)
@@ -396,6 +403,24 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
         figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sse / len(names), 1e-12)),
                                "ssim": ssim_sum / len(names)}
     return figures
+
+
+def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple[str, str], dict]:
+    """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
+    others with the same solver, and take the candidate that predicts the held-out ones best.
+
+    The choice is made on the captured surface in both modes (in synthesize mode among the
+    candidates that can make a new surface).
+    """
+    # The solver needs 3 samples of its own.
+    keep, held = btfsynth.holdout_split(samples.configs, min(cfg.btfsynth.holdout, len(samples) - 3))
+    kept = SampleSet(images=samples.images[keep], configs=samples.configs[keep],
+                     light_intensity=None if samples.light_intensity is None else samples.light_intensity[keep],
+                     mask=samples.mask)
+    fit = recover(kept, cfg.solver)
+    trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
+    return btfsynth.select_method(kept.images, kept.configs, samples.images[held], samples.configs[held],
+                                  mode=cfg.btfsynth.mode, **trial)
 
 
 def _write_btf_image(folder: Path, name: str, image: torch.Tensor, *, previews: bool) -> None:

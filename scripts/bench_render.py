@@ -366,7 +366,7 @@ def main(argv=None) -> None:
             mm["equal_accuracy"] = True
             ratio = mm["mpix_per_s"] / eq["mpix_per_s"]
             note = "" if reached else (" (no step in the sweep reaches the max-mipmap's shadow "
-                                       f"agreement; finest step used)")
+                                       "agreement; finest step used)")
             summaries.append(
                 f"{fam}: maxmip {mm['mpix_per_s']:.2f} Mpix/s, fixed@{eq['step']:g} "
                 f"{eq['mpix_per_s']:.2f} Mpix/s at equal accuracy, ratio {ratio:.1f}, peak RSS "

@@ -292,3 +292,17 @@ def test_btfsynth_auto_picks_a_method_and_rotation_of_anisotropic_data_is_an_err
     cfg = _btf_job("dataset.family=grooves", "dataset.isotropic=false", "btfsynth.rotate=true")
     with pytest.raises(pipeline.BtfInputError, match="anisotropic"):
         pipeline.run(cfg, tmp_path / "aniso")
+
+
+def test_merge_command_joins_folders_and_refuses_an_unfinished_one(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0]], dtype=torch.float64))
+    write_sampleset(a, SampleSet(images=torch.rand(2, 3, 8, 8), configs=configs))
+    write_sampleset(b, SampleSet(images=torch.rand(1, 3, 8, 8), configs=configs[:1] + 0.1))
+    assert app.merge_main([str(tmp_path / "m"), str(a), str(b)]) == 0
+    assert len(read_sampleset(tmp_path / "m")) == 3
+    assert app.merge_main([str(tmp_path / "again"), str(a), str(a)]) == 2
+    assert "is in both" in capsys.readouterr().err
+    (b / "manifest.json").unlink()
+    assert app.merge_main([str(tmp_path / "n"), str(a), str(b)]) == 2
+    assert "not a finished" in capsys.readouterr().err and not (tmp_path / "n").exists()

@@ -183,14 +183,20 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
     configs = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (20, 45, 65) for p in (0, 120, 240)],
                                          dtype=torch.float64))
     images = render(stones, albedo, configs.float()).images
-    options = dict(k=2, isotropic=False, block_sizes=(8, 4), holdout=3)
-    right, scores = btfsynth.select_method(images, configs, height=stones, albedo=albedo, **options)
+    keep, held = btfsynth.holdout_split(configs, 3)
+    options = dict(k=2, isotropic=False, block_sizes=(8, 4))
+    right, scores = btfsynth.select_method(images[keep], configs[keep], images[held], configs[held], height=stones,
+                                           albedo=albedo, **options)
     # Exact height and albedo: the render, and blocks shaded by its template, are exact.
     assert right[1] == "template" and scores["render/template"] > 60 and scores["blend/template"] < 40
     # A flat height map cannot explain shadows and shading: with dense samples, copying them wins.
     dense = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)],
                                        dtype=torch.float64))
     images = render(stones, albedo, dense.float()).images
-    wrong, scores = btfsynth.select_method(images, dense, height=torch.zeros(48, 48), albedo=albedo, **options)
+    keep, held = btfsynth.holdout_split(dense, 3)
+    wrong, scores = btfsynth.select_method(images[keep], dense[keep], images[held], dense[held],
+                                           height=torch.zeros(48, 48), albedo=albedo, **options)
     assert wrong[1] == "reference" or wrong[0] == "blend"
     assert scores["render/template"] < max(scores.values()) - 3
+    with pytest.raises(BtfInputError, match="holdout"):
+        btfsynth.holdout_split(dense, 0)
