@@ -39,6 +39,7 @@ def register_configs() -> None:
     cs.store(group="output", name="output_schema", node=schemas.OutputConfig)
     cs.store(group="heightsynth", name="heightsynth_schema", node=schemas.HeightsynthConfig)
     cs.store(group="btfsynth", name="btfsynth_schema", node=schemas.BtfsynthConfig)
+    cs.store(group="scene", name="scene_schema", node=schemas.SceneConfig)
     if not OmegaConf.has_resolver("btf_pid"):
         # Run folders carry the process id beside the microsecond time, so two runs started
         # at the same moment never share a folder.
@@ -62,6 +63,12 @@ def _main(cfg: DictConfig) -> dict | None:
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             return None
         sys.exit(2)
+    except Exception:
+        # Hydra drops the traceback of a failing sweep job; keep it in the job's log.
+        log.exception("the run failed (metrics.json records the stage)")
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            return None
+        raise
     log.info("run folder: %s", out)
     return metrics
 

@@ -180,14 +180,16 @@ def canonical_configs(targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     return canonical[first], inverse, rotation, mirrored
 
 
-def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, floor: float = 1e-3) -> torch.Tensor:
+def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, specular: torch.Tensor | None = None,
+                      floor: float = 1e-3) -> torch.Tensor:
     """Copied colour blocks (C, H, W) given the template's shading (1, H, W): each pixel keeps
     its chromaticity (colour over gray) and takes the template's gray value.
 
     Copying verbatim keeps the shading of the reference's own light and view; where that is
     far from the target (sparse samples), this is the render's shading with copied detail.
-    Pixels darker than ``floor`` in the copy have no chromaticity to keep and take the
-    template's value in every channel.
+    specular (1, H, W): the template's glossy part, which is white (the lobe has no albedo):
+    only the rest takes the copy's colour. Pixels darker than ``floor`` in the copy have no
+    chromaticity to keep and take the template's value in every channel.
 
     >>> out = shade_by_template(torch.tensor([[[0.2]], [[0.1]], [[0.1]]]), torch.tensor([[[0.5]]]))
     >>> [round(v, 4) for v in out.flatten().tolist()], round(float(to_gray(out)), 4)
@@ -195,7 +197,9 @@ def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, floor: fl
     """
     gray = to_gray(copied)
     chroma = torch.where(gray > floor, copied / gray.clamp_min(floor), torch.ones_like(copied))
-    return chroma * template
+    if specular is None:
+        return chroma * template
+    return chroma * (template - specular) + specular
 
 
 def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tensor, *,
@@ -306,8 +310,13 @@ def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, b
         if method == "render":
             yield index, render(height, albedo, targets32[index], brdf=brdf, boundary=boundary).images
             continue
-        templates = (render(height, template_albedo, targets32[index], brdf=brdf, boundary=boundary).images
-                     if method == "blockcopy" else None)
+        templates = glossy = None
+        if method == "blockcopy":
+            # A second channel of zero albedo renders the lobe alone, in the same march.
+            both = render(height, torch.cat((template_albedo, torch.zeros(1, *size))), targets32[index],
+                          brdf=brdf, boundary=boundary).images
+            templates = both[:, :1]
+            glossy = both[:, 1:] if shading == "template" and brdf.specular > 0 else None
         out = torch.empty(len(index), c, *size)
         for j, m in enumerate(index.tolist()):
             warped = warp_reference(images[refs.index[m]], refs.rotation[m], refs.mirrored[m], periodic=periodic)
@@ -315,9 +324,13 @@ def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, b
                 template = templates[j]
                 copies = [block_copy(template, ref, block_sizes=block_sizes, align=align,
                                      search_radius=search_radius, periodic=periodic).output for ref in warped]
-                warped = torch.stack([shade_by_template(cp, template if albedo is not None
-                                                        else template * _gain(cp, template))
-                                      if shading == "template" else cp for cp in copies])
+                if shading == "template":
+                    spec = None if glossy is None else glossy[j]
+                    diffuse = template if spec is None else template - spec
+                    # Without an albedo the white template's diffuse part is scaled to each copy.
+                    copies = [shade_by_template(cp, (diffuse if albedo is not None else diffuse * _gain(cp, diffuse))
+                                                + (0 if spec is None else spec), specular=spec) for cp in copies]
+                warped = torch.stack(copies)
             out[j] = (refs.weight[m].to(warped.dtype)[:, None, None, None] * warped).sum(0)
         yield index, out
 

@@ -148,6 +148,29 @@ class BtfsynthConfig:
 
 
 @dataclass
+class SceneConfig:
+    """The scene stage (btftorch.scene): each shape pictured geometrically and with the BTF.
+
+    shapes: plane | sphere | cylinder. size: picture [H, W]. tolerance_deg: the quantisation
+    of the configurations the pictures need. texels_per_unit: table texels per world unit.
+    light: [theta, phi] degrees in the world frame (camera on +z, x right, y up). camera:
+    distance from the origin on +z, fov_deg, orthographic (then `width` world units across).
+    The BTF is made with the btfsynth settings (method auto: the btfsynth stage's choice).
+    """
+
+    shapes: List[str] = field(default_factory=lambda: ["sphere", "cylinder", "plane"])
+    size: List[int] = field(default_factory=lambda: [192, 192])
+    tolerance_deg: float = 10.0
+    texels_per_unit: float = 64.0
+    radius: float = 1.0
+    light: List[float] = field(default_factory=lambda: [50.0, 30.0])
+    distance: float = 5.0
+    fov_deg: float = 30.0
+    orthographic: bool = False
+    width: float = 2.4
+
+
+@dataclass
 class OutputConfig:
     sample_ext: str = "exr"
     bits: int = 16
@@ -163,6 +186,7 @@ class Config:
     solver: SolverConfig = field(default_factory=SolverConfig)
     heightsynth: HeightsynthConfig = field(default_factory=HeightsynthConfig)
     btfsynth: BtfsynthConfig = field(default_factory=BtfsynthConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
     stages: List[str] = field(default_factory=lambda: ["dataset", "hfs", "btfsynth"])

@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 
 from . import __version__
-from . import btfsynth
-from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, SolverConfig
+from . import btfsynth, scene, surfaces
+from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, SceneConfig, SolverConfig
 from .datasets import (
     Dataset,
     folder_dataset,
@@ -50,7 +50,7 @@ from .io import (
 )
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, texture_metrics
 from .render import Brdf, render
-from .viz import contact_sheet, energy_plot, height_panels
+from .viz import contact_sheet, energy_plot, height_panels, scene_panels
 
 log = logging.getLogger(__name__)
 
@@ -362,6 +362,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
             folder / "manifest.json").is_file() else {}
         method, shading = meta.get("method", "blockcopy"), meta.get("shading", shading)
     figures["method"], figures["shading"] = method, shading
+    context["btfsynth_choice"] = (method, shading)
     if todo.any():
         positions = todo.nonzero().squeeze(1)
 
@@ -423,6 +424,68 @@ def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple
                                   mode=cfg.btfsynth.mode, **trial)
 
 
+def run_scene_stage(cfg: Config, out: Path, context: dict) -> dict:
+    """Each scene shape pictured by ray casting its relief and with the BTF, side by side.
+
+    The relief is the true height (synthetic data) or the recovered one; the BTF is made
+    from the samples for the union of the configurations the pictures need.
+    """
+    sc: SceneConfig = cfg.scene
+    if "dataset" not in context or "recovered" not in context:
+        raise BtfInputError("stages: 'scene' needs the 'dataset' and 'hfs' stages before it (or from_run)")
+    data: Dataset = context["dataset"]
+    recovered: HfsResult = context["recovered"]
+    truth = data.truth
+    table, albedo, brdf = ((truth.height, truth.albedo, truth.brdf) if truth is not None
+                           else (recovered.height, recovered.albedo, recovered.brdf))
+    try:
+        lod = surfaces.build_lod(table, scale=sc.texels_per_unit, amplitude=1.0 / sc.texels_per_unit)
+        theta, phi = (math.radians(a) for a in sc.light)
+        light = (math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta))
+        camera = surfaces.Camera(position=(0.0, 0.0, sc.distance), fov=math.radians(sc.fov_deg),
+                                 orthographic=sc.orthographic, width=sc.width)
+        size = tuple(sc.size)
+        needs = {shape: scene.scene_configs(shape, lod, camera, light, size=size,
+                                            tolerance=math.radians(sc.tolerance_deg), radius=sc.radius)
+                 for shape in sc.shapes}
+    except ValueError as err:
+        raise BtfInputError(f"scene: {err}") from None
+    every = torch.cat([n.configs for n in needs.values()])
+    union, inverse = scene.quantize_configs(every, math.radians(sc.tolerance_deg))
+    bc = cfg.btfsynth
+    method, shading = context.get("btfsynth_choice", (bc.method, bc.shading))
+    method = "blockcopy" if method == "auto" else method
+    t0 = time.perf_counter()
+    btf, _, warnings = btfsynth.synthesize(
+        union, data.samples.images, data.samples.configs, height=recovered.height, albedo=recovered.albedo,
+        brdf=recovered.brdf, method=method, shading=shading, k=bc.k, isotropic=data.isotropic, rotate=bc.rotate,
+        periodic=True, block_sizes=tuple(bc.block_sizes), search_radius=bc.search_radius, align=bc.align,
+        max_distance=bc.max_distance, batch=bc.batch, progress=True)
+    figures: dict = {"method": method, "shading": shading, "tolerance_deg": sc.tolerance_deg,
+                     "configs_union": len(union), "configs_full_ubo81": 81 * 81,
+                     "time_synthesis_s": time.perf_counter() - t0, "warnings": warnings, "shapes": {}}
+    panels, start = [], 0
+    for shape, need in needs.items():
+        index = torch.where(need.index >= 0, inverse[start:start + len(need.configs)][need.index.clamp_min(0)], -1)
+        start += len(need.configs)
+        t1 = time.perf_counter()
+        picture = scene.shade(need._replace(index=index), btf)
+        t_shade = time.perf_counter() - t1
+        quadric = {"plane": surfaces.plane, "sphere": surfaces.sphere, "cylinder": surfaces.cylinder}[shape]
+        t2 = time.perf_counter()
+        geo = surfaces.render_geometric(quadric() if shape == "plane" else quadric(sc.radius), lod, camera, light,
+                                        albedo=albedo, brdf=brdf, size=size)
+        t_geo = time.perf_counter() - t2
+        a, b = picture.clamp(0, 1)[None], geo.images.clamp(0, 1)[None]
+        figures["shapes"][shape] = {"configs_needed": len(need.configs), "psnr_db": psnr(a, b), "ssim": ssim(a, b),
+                                    "time_geometric_s": t_geo, "time_btf_shading_s": t_shade}
+        panels.append((shape, geo.images, picture))
+    scene_panels(out / "scene" / "scenes.png", panels,
+                 title=f"geometric (ray cast relief) | BTF ({method}, {len(union)} configurations at "
+                       f"{sc.tolerance_deg:g} deg) | |difference| x 4")
+    return figures
+
+
 def _write_btf_image(folder: Path, name: str, image: torch.Tensor, *, previews: bool) -> None:
     """One BTF image (linear EXR, and an sRGB PNG preview when asked), each written atomically."""
     write_exr(folder / name, image)
@@ -469,7 +532,7 @@ def load_run(run_dir: str | os.PathLike, cfg: Config, context: dict) -> list[str
 
 
 STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage,
-          "btfsynth": run_btfsynth_stage}
+          "btfsynth": run_btfsynth_stage, "scene": run_scene_stage}
 
 
 def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
@@ -488,11 +551,22 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
     for stage in cfg.stages:
         t0 = time.perf_counter()
         log.info("stage %s", stage)
-        figures = STAGES[stage](cfg, out, context)
+        try:
+            figures = STAGES[stage](cfg, out, context)
+        except Exception as err:
+            # The run's record says where and why it stopped (a sweep's report lists it).
+            metrics["failure"] = {"stage": stage, "type": type(err).__name__, "message": str(err)}
+            metrics["time_total_s"] = time.perf_counter() - start
+            _write_metrics(out, metrics)
+            raise
         figures["time_s"] = time.perf_counter() - t0
         metrics["stages"][stage] = figures
         log.info("stage %s done in %.2f s", stage, figures["time_s"])
     metrics["time_total_s"] = time.perf_counter() - start
+    _write_metrics(out, metrics)
+    return metrics
+
+
+def _write_metrics(out: Path, metrics: dict) -> None:
     with atomic_write(out / "metrics.json") as tmp:
         Path(tmp).write_text(json.dumps(metrics, indent=2))
-    return metrics

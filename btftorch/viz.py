@@ -77,6 +77,21 @@ def height_panels(path: str | os.PathLike, maps: list, titles: list[str], *, tit
     _save(fig, path)
 
 
+def scene_panels(path: str | os.PathLike, rows: list, *, title: str = "") -> None:
+    """One row per (name, geometric (C, H, W), btf (C, H, W)): the two pictures and 4 x their
+    absolute difference, sRGB-encoded."""
+    fig, axes = plt.subplots(len(rows), 3, figsize=(9, 3 * len(rows)), squeeze=False)
+    for ax_row, (name, geometric, btf) in zip(axes, rows):
+        for ax, image, label in zip(ax_row, (geometric, btf, (geometric - btf).abs() * 4),
+                                    (f"{name}: geometric", f"{name}: BTF", "|difference| x 4")):
+            ax.imshow(display(image).numpy())
+            ax.set_title(label, fontsize=9)
+            ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def _save(fig, path: str | os.PathLike) -> None:
     fig.tight_layout()
     with atomic_write(path) as tmp:

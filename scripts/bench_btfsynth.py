@@ -94,7 +94,7 @@ def predict(label: str, targets, samples, configs, *, rec, isotropic: bool, peri
     t0 = time.perf_counter()
     if VARIANTS[label] is None:  # as the pipeline's method=auto: the height refitted without the held-out
         keep, held = btfsynth.holdout_split(configs, 4)
-        fit = hfs.solve(samples[keep], configs[keep].float(), opts=hfs_opts)
+        fit = hfs.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
         trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
         (method, shading), _ = btfsynth.select_method(samples[keep], configs[keep], samples[held], configs[held],
                                                       **trial)
@@ -242,8 +242,9 @@ def part_sweep(args) -> list[dict]:
     rows = []
     _, _, cfg_in, samples, rec, _, targets, ref = family_case("stones", args.size, args.inputs, args.sweep_heldout,
                                                               args.seed)
-    grid = [(label, k, bs) for label in ("blockcopy/template", "blockcopy/reference")
-            for k in (1, 3, 5) for bs in ((32, 16, 8), (16, 8, 4), (8, 4))]
+    grid = [(label, k, (16, 8, 4)) for label in ("blockcopy/template", "blockcopy/reference") for k in (1, 3, 5)]
+    grid += [(label, 3, bs) for label in ("blockcopy/template", "blockcopy/reference")
+             for bs in ((32, 16, 8), (8, 4))]
     grid += [(label, k, (16, 8, 4)) for label in ("blend",) for k in (1, 3, 5)] + [("render", 1, (16, 8, 4))]
     for label, k, bs in grid:
         out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, k=k, isotropic=True,

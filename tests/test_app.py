@@ -306,3 +306,26 @@ def test_merge_command_joins_folders_and_refuses_an_unfinished_one(tmp_path, cap
     (b / "manifest.json").unlink()
     assert app.merge_main([str(tmp_path / "n"), str(a), str(b)]) == 2
     assert "not a finished" in capsys.readouterr().err and not (tmp_path / "n").exists()
+
+
+def test_scene_stage_pictures_each_shape_both_ways(tmp_path):
+    cfg = _btf_job("stages=[dataset,hfs,scene]", "dataset.size=[32,32]", "scene.size=[24,24]",
+                   "scene.shapes=[plane,sphere]", "scene.tolerance_deg=20", "scene.texels_per_unit=16")
+    figures = pipeline.run(cfg, tmp_path)["stages"]["scene"]
+    assert set(figures["shapes"]) == {"plane", "sphere"}
+    # A distant light and a perspective camera: the plane needs a few configurations, the sphere more.
+    assert figures["shapes"]["plane"]["configs_needed"] < figures["shapes"]["sphere"]["configs_needed"]
+    assert figures["configs_union"] <= sum(s["configs_needed"] for s in figures["shapes"].values())
+    assert all(s["psnr_db"] > 10 for s in figures["shapes"].values())
+    assert (tmp_path / "scene" / "scenes.png").stat().st_size > 1000
+    with pytest.raises(pipeline.BtfInputError, match="scene"):
+        pipeline.run(_btf_job("stages=[dataset,hfs,scene]", "scene.shapes=[torus]"), tmp_path / "bad")
+
+
+def test_a_failing_stage_is_recorded_in_the_metrics(tmp_path):
+    cfg = _btf_job("stages=[dataset,hfs,btfsynth]", "btfsynth.k=0")
+    with pytest.raises(pipeline.BtfInputError, match="btfsynth.k"):
+        pipeline.run(cfg, tmp_path)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["failure"]["stage"] == "btfsynth" and "btfsynth.k" in saved["failure"]["message"]
+    assert "hfs" in saved["stages"] and "btfsynth" not in saved["stages"]

@@ -8,6 +8,7 @@ defaults:
   - solver: hfs
   - heightsynth: default
   - btfsynth: default
+  - scene: default
   - output: default
   - _self_
 
@@ -15,7 +16,7 @@ defaults:
 # ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of
 # theta_l, phi_l, theta_v, phi_v rows in degrees.
 configs: ubo81:41
-# dataset, hfs, heightsynth, btfsynth, in this order. A stage not listed can come from an
+# dataset, hfs, heightsynth, btfsynth, scene, in this order. A stage not listed can come from an
 # earlier run: from_run=RUN_FOLDER loads its samples/ (with ground_truth/), hfs/ and heightsynth/.
 # heightsynth needs heightsynth.exemplar or hfs; btfsynth needs dataset and hfs (mode=synthesize
 # also heightsynth).
