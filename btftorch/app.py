@@ -44,6 +44,16 @@ def register_configs() -> None:
         # Run folders carry the process id beside the microsecond time, so two runs started
         # at the same moment never share a folder.
         OmegaConf.register_new_resolver("btf_pid", os.getpid)
+    if not OmegaConf.has_resolver("btf_conf"):
+        # ${btf_conf:suite/x.exr}: a file shipped beside the packaged configs (btftorch/conf).
+        OmegaConf.register_new_resolver("btf_conf", _conf_path)
+
+
+def _conf_path(relative: str = "") -> str:
+    """The absolute path of `relative` inside the packaged config folder btftorch/conf."""
+    from . import conf  # noqa: PLC0415
+
+    return os.path.join(os.path.dirname(os.path.abspath(conf.__file__)), str(relative))
 
 
 def to_config(cfg: DictConfig) -> schemas.Config:

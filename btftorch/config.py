@@ -180,6 +180,25 @@ class OutputConfig:
 
 
 @dataclass
+class SuiteConfig:
+    """What a job is in the benchmark suite; set by conf/suite and conf/preset, read by
+    scripts/report.py and scripts/regress.py, never by the pipeline.
+
+    entry: the suite entry (conf/suite/ENTRY.yaml). family: the row group of the report's
+    per-family table. variant: e.g. diffuse, glossy_noisy, capture. note: what the entry is
+    (shown beside a skip). requires: paths that must exist (real captures); when one is
+    absent the job is a skip, not a failure. preset: the preset applied (conf/preset).
+    """
+
+    entry: Optional[str] = None
+    family: Optional[str] = None
+    variant: Optional[str] = None
+    note: str = ""
+    requires: List[str] = field(default_factory=list)
+    preset: Optional[str] = None
+
+
+@dataclass
 class Config:
     dataset: Any = MISSING
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -192,3 +211,4 @@ class Config:
     stages: List[str] = field(default_factory=lambda: ["dataset", "hfs", "btfsynth"])
     from_run: Optional[str] = None
     threads: int = 0
+    suite: SuiteConfig = field(default_factory=SuiteConfig)

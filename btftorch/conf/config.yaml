@@ -11,6 +11,13 @@ defaults:
   - scene: default
   - output: default
   - _self_
+  # a suite entry (conf/suite: dataset, material, stages; btftorch --multirun suite=a,b) and a
+  # preset (fast | balanced | best: resolution, solver and btfsynth settings together); both
+  # optional, after _self_ so they override the defaults above (the command line still wins)
+  - optional suite: null
+  - optional preset: null
+  # the preset's resolution, for datasets that have one (conf/preset_dataset/PRESET_DATASET.yaml)
+  - optional preset_dataset@dataset: ${preset}_${dataset}
 
 # Configurations of every dense set a stage makes (ground-truth BTF, synthesized BTF):
 # ubo81 (81 x 81), ubo81:K (every K-th of those), or a .json / .csv file of

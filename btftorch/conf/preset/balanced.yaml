@@ -1,0 +1,15 @@
+# @package _global_
+# Preset balanced: the defaults, stated together (128 x 128; height from shading from the
+# baseline start, 3 continuation stages of 40 L-BFGS iterations; btfsynth.method=auto picks
+# the best of block copying, blend and render on 4 held-out samples; k 3, blocks 16/8/4).
+solver:
+  levels: 1
+  stages: 3
+  max_iter: 40
+btfsynth:
+  method: auto
+  holdout: 4
+  k: 3
+  block_sizes: [16, 8, 4]
+suite:
+  preset: balanced

@@ -1,0 +1,19 @@
+# @package _global_
+# Suite entry item1: a real RTI capture (a painted wooden door, 487 x 439, 60 lights;
+# fixed camera). No ground truth: metrics.json has the times and the held-out scores of
+# btfsynth.method=auto. The folder is looked up under $BTFTORCH_DATA (default
+# ../shared/data, relative to the folder you run in); when it is absent the job is listed as a skip with the note below, not a failed sweep.
+defaults:
+  - override /dataset: folder
+  - override /solver: hfs_photo
+dataset:
+  path: ${oc.env:BTFTORCH_DATA,../shared/data}/rti/item1
+  mask: null
+  isotropic: true
+stages: [dataset, hfs, btfsynth]
+suite:
+  entry: item1
+  family: item1
+  variant: capture
+  note: "real RTI capture (wooden door, painted: 487 x 439, 60 lights); needs $BTFTORCH_DATA/rti/item1 (default ../shared/data)"
+  requires: ["${dataset.path}"]

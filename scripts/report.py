@@ -1,0 +1,679 @@
+"""One self-contained HTML report of a sweep: every job's metrics.json and overrides together.
+
+    scripts/report.py MULTIRUN_FOLDER [MORE_FOLDERS...] [--out DIR] [--stability CSV|none] [--thumb PX]
+
+A job is any folder below the given ones holding metrics.json or .hydra/ (a Hydra multirun's
+numbered job folders, a scripts/regress.py run folder, single runs). Written into --out
+(default MULTIRUN_FOLDER/report):
+
+* report.html: the page, with every figure and thumbnail embedded as a base64 PNG data URI
+  (no server, no network, no external script or style sheet: open it from disk or mail it);
+* pareto.png: total time against the held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db)
+  of every job, coloured by preset, with the Pareto front (no other job is both faster and
+  more accurate) marked, for all jobs and per family;
+* stage_times.png: each job's time split over its stages (stacked shares, total beside);
+* jobs.csv: one row per job (entry, family, preset, settings, status, accuracy, times,
+  whether it is on the Pareto front);
+* the stability CSVs found (scripts/bench_hfs.py --part stability) copied beside the page.
+
+Per-family table (normal error, height RMSE, relighting and BTF PSNR/SSIM, the method
+btfsynth.method=auto chose, height-synthesis statistics and scene PSNR when present, times),
+failures (stage, type, message), skips (a suite entry whose data is absent, with its note),
+jobs without metrics.json (killed or still running), and thumbnails of each job's pictures.
+
+Run:  cd /work/main && .venv/bin/python scripts/report.py outputs/multirun/DATE/TIME
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import csv
+import datetime as _dt
+import html
+import io
+import json
+import math
+import os
+import re
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "scripts") not in sys.path:
+    sys.path.insert(0, str(ROOT / "scripts"))
+
+from _bench import write_bytes, write_csv  # noqa: E402
+
+#: The pictures shown per job, in order: (caption, path in the job folder). EXR maps are
+#: shown as gray images scaled to their own range.
+THUMBNAILS = [
+    ("samples", "contact_sheet.png"),
+    ("hfs height", "hfs/height.exr"),
+    ("hfs classes", "hfs/classes.png"),
+    ("hfs residual", "hfs/residual.png"),
+    ("hfs energy", "hfs/energy.png"),
+    ("heightsynth", "heightsynth/exemplar_vs_synth.png"),
+    ("btfsynth", "btfsynth/contact_sheet.png"),
+    ("scene", "scene/scenes.png"),
+]
+#: Where scripts/bench_hfs.py --part stability writes its CSV (searched when --stability is not given).
+STABILITY_PLACES = ["outputs/bench_hfs/bench_hfs_stability.csv", "docs/benchmarks/bench_hfs_stability.csv"]
+STAGE_ORDER = ["dataset", "hfs", "heightsynth", "btfsynth", "scene"]
+STAGE_COLORS = {"dataset": "#8da0cb", "hfs": "#66c2a5", "heightsynth": "#e5c494", "btfsynth": "#fc8d62",
+                "scene": "#a6d854"}
+PRESET_COLORS = {"fast": "#1b9e77", "balanced": "#7570b3", "best": "#d95f02", "none": "#666666"}
+HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra")
+
+# --------------------------------------------------------------------------- collecting
+
+
+def _load_yaml(path: Path):
+    """A YAML file as plain Python (None when absent or unreadable)."""
+    if not path.is_file():
+        return None
+    try:
+        from omegaconf import OmegaConf  # noqa: PLC0415
+
+        return OmegaConf.to_container(OmegaConf.load(path), resolve=False)
+    except Exception:  # noqa: BLE001 - a broken file is reported as missing, not a crash
+        return None
+
+
+def _resolve_paths(config: dict | None, paths: list) -> list[str]:
+    """suite.requires of a saved config, with its interpolations (${dataset.path}, ${oc.env:...}) resolved."""
+    if not paths:
+        return []
+    try:
+        from omegaconf import OmegaConf  # noqa: PLC0415
+
+        try:
+            from btftorch import app  # noqa: PLC0415
+
+            app.register_configs()  # the btf_conf resolver
+        except Exception:  # noqa: BLE001
+            pass
+        node = OmegaConf.create(config)
+        return [str(p) for p in OmegaConf.to_container(node.suite.requires, resolve=True)]
+    except Exception:  # noqa: BLE001 - fall back to the text as saved
+        return [str(p) for p in paths]
+
+
+def find_jobs(folders: list[Path], skip: Path | None = None) -> list[Path]:
+    """Job folders below `folders` (holding metrics.json or .hydra/), not descending into a job."""
+    jobs: list[Path] = []
+    for top in folders:
+        for here, dirs, files in os.walk(top):
+            path = Path(here)
+            if skip is not None and path.resolve() == skip.resolve():
+                dirs[:] = []
+                continue
+            if "metrics.json" in files or ".hydra" in dirs:
+                jobs.append(path)
+                dirs[:] = []
+            else:
+                dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+    return sorted(set(jobs), key=lambda p: (str(p.parent), _natural(p.name)))
+
+
+def _natural(name: str):
+    return (0, int(name), "") if name.isdigit() else (1, 0, name)
+
+
+def _get(d, *keys, default=None):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return default
+        d = d[k]
+    return d
+
+
+def read_job(path: Path, base: Path | None = None) -> dict:
+    """Everything the report shows about one job folder."""
+    metrics = None
+    if (path / "metrics.json").is_file():
+        try:
+            metrics = json.loads((path / "metrics.json").read_text())
+        except (OSError, ValueError):
+            metrics = None
+    overrides = _load_yaml(path / ".hydra" / "overrides.yaml") or []
+    config = _load_yaml(path / ".hydra" / "config.yaml") or {}
+    choices = _get(_load_yaml(path / ".hydra" / "hydra.yaml") or {}, "hydra", "runtime", "choices", default={}) or {}
+    suite = config.get("suite") or {}
+    dataset = config.get("dataset") or {}
+    entry = suite.get("entry") or choices.get("suite") or _override_value(overrides, "suite")
+    preset = suite.get("preset") or choices.get("preset") or _override_value(overrides, "preset") or "none"
+    family = suite.get("family") or dataset.get("family") or (
+        Path(str(dataset.get("path") or dataset.get("height") or "")).name or dataset.get("kind")) or "?"
+    overrides = [_unescape(str(o)) for o in overrides]
+    settings = [o for o in overrides if not o.startswith(HIDDEN_OVERRIDE_PREFIXES)]
+    try:
+        name = str(path.relative_to(base)) if base is not None else path.name
+    except ValueError:
+        name = str(path)
+    job = {"path": path, "name": name if name != "." else path.name, "overrides": [str(o) for o in overrides],
+           "settings": " ".join(str(s) for s in settings), "entry": entry or "-", "family": str(family),
+           "variant": suite.get("variant") or "", "preset": str(preset), "note": suite.get("note") or "",
+           "metrics": metrics, "status": "ok", "failure": None, "skip": None}
+    requires = _resolve_paths(config, suite.get("requires") or [])
+    missing = [p for p in requires if not Path(p).exists()]
+    if metrics is None:
+        job["status"] = "no metrics"
+        job["log_tail"] = _log_tail(path)
+        if missing:
+            job["status"], job["skip"] = "skipped", {"note": job["note"], "missing": missing}
+    elif metrics.get("skipped"):
+        # (a pipeline that checks suite.requires itself writes "skipped": {"reason", "missing"})
+        skipped = metrics["skipped"] if isinstance(metrics["skipped"], dict) else {"reason": str(metrics["skipped"])}
+        job["status"] = "skipped"
+        job["skip"] = {"note": skipped.get("reason") or job["note"], "missing": skipped.get("missing") or missing}
+    elif metrics.get("failure"):
+        failure = metrics["failure"]
+        # Absent data of a suite entry (real captures): a skip with the entry's note, not a failure.
+        message = str(failure.get("message", ""))
+        # (the paths are resolved here and now; the job may have run elsewhere or with another
+        # $BTFTORCH_DATA, so a dataset stage that says its folder does not exist counts too)
+        absent = missing or (requires if "not exist" in message else [])
+        if absent and failure.get("stage") == "dataset":
+            job["status"], job["skip"] = "skipped", {"note": job["note"], "missing": absent, "message": message}
+        else:
+            job["status"], job["failure"] = "failed", failure
+    job["figures"] = figures_of(metrics or {})
+    return job
+
+
+def _unescape(override: str) -> str:
+    """An override as typed: Hydra saves configs=ubo81:729 as configs=ubo81\\:729."""
+    return re.sub(r"\\([:=,()\[\]{} \\'\"])", r"\1", override)
+
+
+def _override_value(overrides: list, key: str) -> str | None:
+    for o in overrides:
+        if str(o).startswith(key + "="):
+            return str(o).split("=", 1)[1]
+    return None
+
+
+def _log_tail(path: Path, lines: int = 4) -> str:
+    logs = sorted(path.glob("*.log"))
+    if not logs:
+        return ""
+    try:
+        return "\n".join(logs[0].read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def figures_of(metrics: dict) -> dict:
+    """The figures the tables, charts and CSV use, from one metrics.json (absent ones missing)."""
+    stages = metrics.get("stages") or {}
+    f: dict = {}
+    if "time_total_s" in metrics:
+        f["time_total_s"] = metrics["time_total_s"]
+    for stage, figures in stages.items():
+        if isinstance(figures, dict) and isinstance(figures.get("time_s"), (int, float)):
+            f[f"time_{stage}_s"] = figures["time_s"]
+    hfs = stages.get("hfs") or {}
+    for key in ("normal_mean_deg", "normal_median_deg", "height_rmse", "relight_psnr_db"):
+        if key in (hfs.get("accuracy") or {}):
+            f[key] = hfs["accuracy"][key]
+    btf = stages.get("btfsynth") or {}
+    for key, name in (("psnr_db", "btf_psnr_db"), ("ssim", "btf_ssim")):
+        if key in (btf.get("accuracy") or {}):
+            f[name] = btf["accuracy"][key]
+    if "method" in btf:
+        f["btf_method"] = f"{btf['method']}/{btf.get('shading', '')}".rstrip("/")
+    scores = btf.get("auto_scores_db") or {}
+    if scores:
+        f["auto_best_db"] = max(scores.values())
+    if "time_per_image_s" in btf:
+        f["btf_time_per_image_s"] = btf["time_per_image_s"]
+    stats = (stages.get("heightsynth") or {}).get("statistics") or {}
+    for key in ("hist_w1", "spectrum_dist", "autocorr_dist", "coherence", "completeness", "largest_copy"):
+        if key in stats:
+            f[f"synth_{key}"] = stats[key]
+    if (stages.get("heightsynth") or {}).get("warning"):
+        f["synth_warning"] = stages["heightsynth"]["warning"]
+    shapes = (stages.get("scene") or {}).get("shapes") or {}
+    values = [s["psnr_db"] for s in shapes.values() if isinstance(s, dict) and "psnr_db" in s]
+    if values:
+        f["scene_psnr_db"] = sum(values) / len(values)
+        f["scene_configs"] = stages["scene"].get("configs_union")
+    return f
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points (time, psnr) no other point beats in both (less time, more PSNR).
+
+    >>> pareto_front([(1, 10), (2, 12), (3, 11), (4, 15), (2, 9)])
+    [0, 1, 3]
+    """
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], -points[i][1]))
+    front, best = [], -math.inf
+    for i in order:
+        if points[i][1] > best:
+            front.append(i)
+            best = points[i][1]
+    return sorted(front)
+
+
+# --------------------------------------------------------------------------- charts
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _label(job: dict, width: int = 48) -> str:
+    text = f"{job['name']}: {job['entry'] if job['entry'] != '-' else job['family']} [{job['preset']}]"
+    if job["settings"]:
+        text += " " + job["settings"]
+    return text if len(text) <= width else text[: width - 1] + "\u2026"
+
+
+def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
+    """Time against BTF PSNR, all jobs then per family, fronts marked; None when no job has a PSNR."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    scored = [j for j in jobs if "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
+    if not scored:
+        return None
+    families = sorted({j["family"] for j in scored})
+    groups = [("all jobs", scored)] + ([(f, [j for j in scored if j["family"] == f]) for f in families]
+                                       if len(families) > 1 else [])
+    cols = min(3, len(groups))
+    rows = math.ceil(len(groups) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.0 * rows), squeeze=False)
+    for ax, (name, group) in zip(axes.flat, groups):
+        pts = [(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"]) for j in group]
+        front = pareto_front(pts)
+        for preset in sorted({j["preset"] for j in group}):
+            idx = [i for i, j in enumerate(group) if j["preset"] == preset]
+            ax.scatter([pts[i][0] for i in idx], [pts[i][1] for i in idx], s=28,
+                       color=PRESET_COLORS.get(preset, "#e7298a"), label=f"preset {preset}", zorder=3)
+        fx = [pts[i][0] for i in front]
+        fy = [pts[i][1] for i in front]
+        ax.step(fx, fy, where="post", color="black", lw=1, zorder=2, label="Pareto front")
+        ax.scatter(fx, fy, s=90, facecolors="none", edgecolors="black", zorder=4)
+        for i in front:
+            ax.annotate(group[i]["name"], pts[i], textcoords="offset points", xytext=(4, 4), fontsize=7)
+        if max(p[0] for p in pts) > 10 * max(min(p[0] for p in pts), 1e-9):
+            ax.set_xscale("log")
+        ax.set_xlabel("total time (s)")
+        ax.set_ylabel("held-out BTF PSNR (dB)")
+        ax.set_title(name, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    for ax in list(axes.flat)[len(groups):]:
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def stage_time_chart(jobs: list[dict], title: str) -> bytes | None:
+    """Each job's stage times as shares of its total (stacked bars), the total in seconds beside."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    timed = [j for j in jobs if any(k.startswith("time_") and k != "time_total_s" for k in j["figures"])]
+    if not timed:
+        return None
+    stages = [s for s in STAGE_ORDER if any(f"time_{s}_s" in j["figures"] for j in timed)]
+    stages += sorted({k[5:-2] for j in timed for k in j["figures"] if k.startswith("time_") and k.endswith("_s")
+                      and k not in ("time_total_s", "btf_time_per_image_s") and k[5:-2] not in stages})
+    fig, ax = plt.subplots(figsize=(9, 1.9 + 0.3 * len(timed)))
+    y = list(range(len(timed)))[::-1]
+    left = [0.0] * len(timed)
+    for s in stages:
+        shares = []
+        for j in timed:
+            total = sum(j["figures"].get(f"time_{t}_s", 0.0) for t in stages) or 1.0
+            shares.append(j["figures"].get(f"time_{s}_s", 0.0) / total)
+        ax.barh(y, shares, left=left, color=STAGE_COLORS.get(s, None), label=s, height=0.7)
+        left = [a + b for a, b in zip(left, shares)]
+    for yi, j in zip(y, timed):
+        total = j["figures"].get("time_total_s")
+        text = f"{total:.1f} s" if isinstance(total, (int, float)) else ""
+        if j["status"] != "ok":
+            text += f" ({j['status']})"
+        ax.text(1.01, yi, text, va="center", fontsize=7)
+    ax.set_yticks(y)
+    ax.set_yticklabels([_label(j) for j in timed], fontsize=7)
+    ax.set_ylim(-0.6, len(timed) - 0.4)
+    ax.set_xlim(0, 1.18)
+    ax.set_xticks([0, 0.25, 0.5, 0.75, 1.0])
+    ax.set_xlabel("share of the job's stage time (total beside the bar)")
+    ax.legend(fontsize=7, ncol=len(stages), loc="lower left", bbox_to_anchor=(0.0, 1.0), frameon=False)
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def thumbnail(path: Path, size: int) -> bytes | None:
+    """A downscaled PNG of a picture (PNG) or a map (EXR, gray, own range); None if unreadable."""
+    try:
+        import numpy as np  # noqa: PLC0415
+        from PIL import Image  # noqa: PLC0415
+
+        if path.suffix.lower() == ".exr":
+            from btftorch.io import read_exr  # noqa: PLC0415
+
+            data = read_exr(path).float()
+            data = data[:3].mean(0) if data.shape[0] >= 3 else data[0]
+            lo, hi = float(data.min()), float(data.max())
+            arr = ((data - lo) / max(hi - lo, 1e-12) * 255).clamp(0, 255).byte().numpy()
+            image = Image.fromarray(np.ascontiguousarray(arr), mode="L")
+        else:
+            image = Image.open(path)
+            image.load()
+            if image.mode not in ("RGB", "RGBA", "L"):
+                image = image.convert("RGB")
+        image.thumbnail((size, size))
+        if image.mode != "L":  # a 256-colour palette: a third of the bytes, no visible loss at this size
+            image = image.convert("RGB").quantize(256)
+        buf = io.BytesIO()
+        image.save(buf, format="PNG", optimize=True)
+        return buf.getvalue()
+    except Exception:  # noqa: BLE001 - a picture that cannot be read is left out, not fatal
+        return None
+
+
+# --------------------------------------------------------------------------- stability
+
+
+def find_stability(folders: list[Path], given: list[str] | None, skip: Path | None = None) -> list[Path]:
+    """Stability CSVs: those given ('none': no search), else any in the folders (not in `skip`,
+    the report's own folder), else the first of the usual places that exists."""
+    if given:
+        if any(g.lower() == "none" for g in given):
+            return []
+        return [Path(g) for g in given if Path(g).is_file()]
+    found: list[Path] = []
+    for top in folders:
+        found += sorted(p for p in top.rglob("*stability*.csv")
+                        if skip is None or skip.resolve() not in p.resolve().parents)
+    if not found:
+        for place in STABILITY_PLACES:
+            for base in (Path.cwd(), ROOT):
+                if (base / place).is_file():
+                    found.append(base / place)
+                    break
+            if found:
+                break
+    out, seen = [], set()
+    for p in found:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            out.append(p)
+    return out
+
+
+# --------------------------------------------------------------------------- HTML
+
+
+def esc(value) -> str:
+    """HTML text; a '://' in quoted messages is written as an entity so the page holds no link."""
+    return html.escape(str(value)).replace("://", ":&#47;&#47;")
+
+
+def _fmt(v, digits: int = 3) -> str:
+    if v is None or v == "":
+        return ""
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v) or math.isinf(v):
+            return str(v)
+        return f"{v:.{digits}g}" if abs(v) < 1e4 else f"{v:.0f}"
+    return str(v)
+
+
+def _img(data: bytes, alt: str, cls: str = "") -> str:
+    b64 = base64.b64encode(data).decode("ascii")
+    return f'<img class="{cls}" alt="{esc(alt)}" src="data:image/png;base64,{b64}">'
+
+
+def _table(header: list[str], rows: list[list], cls: str = "") -> str:
+    head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+FAMILY_COLUMNS = [
+    ("normal mean (deg)", "normal_mean_deg"), ("normal median (deg)", "normal_median_deg"),
+    ("height RMSE", "height_rmse"), ("relight PSNR (dB)", "relight_psnr_db"),
+    ("BTF PSNR (dB)", "btf_psnr_db"), ("BTF SSIM", "btf_ssim"), ("btfsynth method", "btf_method"),
+    ("auto best held-out (dB)", "auto_best_db"),
+    ("synth hist W1", "synth_hist_w1"), ("synth spectrum", "synth_spectrum_dist"),
+    ("synth coherence", "synth_coherence"), ("synth completeness", "synth_completeness"),
+    ("synth largest copy", "synth_largest_copy"), ("scene PSNR (dB)", "scene_psnr_db"),
+    ("total (s)", "time_total_s"),
+] + [(f"{s} (s)", f"time_{s}_s") for s in STAGE_ORDER] + [("s / BTF image", "btf_time_per_image_s")]
+
+CSV_FIELDS = ["job", "entry", "family", "variant", "preset", "settings", "status", "failure_stage",
+              "failure_type", "failure_message", "skip_note", "pareto"] + [k for _, k in FAMILY_COLUMNS] + [
+              "scene_configs", "synth_warning", "folder"]
+
+CSS = """
+body{font-family:sans-serif;margin:1.2em;color:#222;max-width:1600px}
+h1{font-size:1.4em}h2{font-size:1.15em;margin-top:1.6em;border-bottom:1px solid #ccc}
+h3{font-size:1em;margin:1em 0 .3em}
+table{border-collapse:collapse;font-size:12px;margin:.4em 0}
+th,td{border:1px solid #ccc;padding:2px 6px;text-align:left;vertical-align:top}
+th{background:#eee}tr.pareto td{background:#fff6d5}
+.num{font-variant-numeric:tabular-nums}
+.ok{color:#1b7a1b}.failed{color:#b00}.skipped{color:#a60}.nometrics{color:#666}
+img.chart{max-width:100%;border:1px solid #ddd}
+.thumbs{display:flex;flex-wrap:wrap;gap:6px}.thumbs figure{margin:0;font-size:11px;text-align:center}
+img.thumb{border:1px solid #ddd;display:block}
+pre{background:#f6f6f6;padding:4px;font-size:11px;white-space:pre-wrap;max-width:1200px}
+.note{color:#555;font-size:12px}
+"""
+
+
+def build_report(folders: list[Path], out: Path, *, stability: list[str] | None = None, thumb: int = 240,
+                 thumbnails: bool = True) -> dict:
+    """Write report.html, pareto.png, stage_times.png and jobs.csv into `out`; returns a summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    base = folders[0] if len(folders) == 1 else None
+    paths = find_jobs(folders, skip=out)
+    jobs = [read_job(p, base if base is not None else p.parent) for p in paths]
+    machines = sorted({(_get(j["metrics"], "machine", "cpu", default="?"), _get(j["metrics"], "machine", "cpu_count"),
+                        _get(j["metrics"], "machine", "torch_threads"), _get(j["metrics"], "machine", "torch"))
+                       for j in jobs if j["metrics"]}, key=str)
+    machine_text = "; ".join(f"{c}, {n} cores, {t} torch threads, torch {v}" for c, n, t, v in machines) or "unknown"
+    title = f"{', '.join(str(f) for f in folders)}\n{machine_text}"
+
+    scored = [j for j in jobs if "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
+    on_front = {id(scored[i]) for i in pareto_front([(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"])
+                                                     for j in scored])}
+    for j in jobs:
+        j["pareto"] = id(j) in on_front
+
+    charts = {}
+    for name, make in (("pareto.png", pareto_chart), ("stage_times.png", stage_time_chart)):
+        data = make(jobs, title)
+        if data is not None:
+            write_bytes(out / name, data)
+            charts[name] = data
+
+    rows = []
+    for j in jobs:
+        f = j["figures"]
+        rows.append({"job": j["name"], "entry": j["entry"], "family": j["family"], "variant": j["variant"],
+                     "preset": j["preset"], "settings": j["settings"], "status": j["status"],
+                     "failure_stage": _get(j["failure"], "stage", default=""),
+                     "failure_type": _get(j["failure"], "type", default=""),
+                     "failure_message": _get(j["failure"], "message", default=""),
+                     "skip_note": _get(j["skip"], "note", default=""), "pareto": j["pareto"],
+                     "folder": str(j["path"]), **f})
+    write_csv(out / "jobs.csv", CSV_FIELDS, rows)
+
+    stab = find_stability(folders, stability, skip=out)
+    counts = {s: sum(j["status"] == s for j in jobs) for s in ("ok", "failed", "skipped", "no metrics")}
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>btftorch report</title>"
+             f"<style>{CSS}</style></head><body>",
+             "<h1>btftorch sweep report</h1>",
+             f"<p>{esc(', '.join(str(f) for f in folders))}<br>{len(jobs)} jobs: {counts['ok']} ok, "
+             f"{counts['failed']} failed, {counts['skipped']} skipped, {counts['no metrics']} without metrics.json"
+             f"<br>machine: {esc(machine_text)}<br>written {esc(_dt.datetime.now().isoformat(timespec='seconds'))}"
+             f" by scripts/report.py; figures also in pareto.png, stage_times.png, jobs.csv beside this page.</p>"]
+
+    parts.append("<h2>Time against held-out BTF PSNR (Pareto front)</h2>")
+    if "pareto.png" in charts:
+        parts.append("<p class='note'>Each point a job (colour: preset); circled and joined: the Pareto front "
+                     "(no other job both faster and more accurate). Per-family panels follow the overall one. "
+                     "PSNR is stages.btfsynth.accuracy.psnr_db (synthetic and height-map data only).</p>")
+        parts.append(_img(charts["pareto.png"], "Pareto chart", "chart"))
+    else:
+        parts.append("<p>No job has a held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db): no Pareto chart.</p>")
+
+    parts.append("<h2>Stage time shares</h2>")
+    if "stage_times.png" in charts:
+        parts.append(_img(charts["stage_times.png"], "stage time shares", "chart"))
+    else:
+        parts.append("<p>No job recorded stage times.</p>")
+
+    parts.append("<h2>Per family</h2>")
+    present = [(h, k) for h, k in FAMILY_COLUMNS if any(k in j["figures"] for j in jobs)]
+    for family in sorted({j["family"] for j in jobs}):
+        members = [j for j in jobs if j["family"] == family]
+        parts.append(f"<h3>{esc(family)}</h3>")
+        header = ["job", "entry", "variant", "preset", "settings", "status"] + [h for h, _ in present]
+        body = []
+        for j in members:
+            cells = [esc(j["name"]), esc(j["entry"]), esc(j["variant"]), esc(j["preset"]), esc(j["settings"]),
+                     f"<span class='{j['status'].replace(' ', '')}'>{esc(j['status'])}</span>"]
+            cells += [f"<span class='num'>{esc(_fmt(j['figures'].get(k)))}</span>" for _, k in present]
+            body.append(cells)
+        parts.append(_table(header, body))
+        warnings = [(j["name"], j["figures"]["synth_warning"]) for j in members if j["figures"].get("synth_warning")]
+        for name, w in warnings:
+            parts.append(f"<p class='note'>{esc(name)} heightsynth warning: {esc(w)}</p>")
+
+    parts.append("<h2>Failures</h2>")
+    failed = [j for j in jobs if j["status"] == "failed"]
+    if failed:
+        parts.append(_table(["job", "entry", "preset", "settings", "stage", "type", "message"],
+                            [[esc(j["name"]), esc(j["entry"]), esc(j["preset"]), esc(j["settings"]),
+                              esc(j["failure"].get("stage", "")), esc(j["failure"].get("type", "")),
+                              f"<pre>{esc(str(j['failure'].get('message', ''))[:2000])}</pre>"] for j in failed]))
+        parts.append("<p class='note'>Re-running the sweep into the same folder (hydra.sweep.dir=...) repeats the "
+                     "failed jobs; btfsynth keeps the images it already wrote.</p>")
+    else:
+        parts.append("<p>No job failed.</p>")
+    nometrics = [j for j in jobs if j["status"] == "no metrics"]
+    if nometrics:
+        parts.append("<h3>Jobs without metrics.json (killed, still running, or stopped before the pipeline)</h3>")
+        parts.append(_table(["job", "entry", "settings", "log (last lines)"],
+                            [[esc(j["name"]), esc(j["entry"]), esc(j["settings"]),
+                              f"<pre>{esc(j.get('log_tail', ''))}</pre>"] for j in nometrics]))
+
+    parts.append("<h2>Skips</h2>")
+    skipped = [j for j in jobs if j["status"] == "skipped"]
+    if skipped:
+        parts.append(_table(["job", "entry", "note", "missing"],
+                            [[esc(j["name"]), esc(j["entry"]), esc(j["skip"].get("note", "")),
+                              esc(", ".join(j["skip"].get("missing", [])))] for j in skipped]))
+    else:
+        parts.append("<p>No job was skipped.</p>")
+
+    parts.append("<h2>Stability (height from shading)</h2>")
+    if stab:
+        for path in stab:
+            copy = out / path.name
+            png = path.with_suffix(".png")
+            if copy.resolve() != path.resolve():
+                shutil.copyfile(path, copy)
+                if png.is_file():
+                    shutil.copyfile(png, copy.with_suffix(".png"))
+            parts.append(f"<h3>{esc(path)}</h3><p class='note'>copied beside this page as "
+                         f"<a href='{esc(copy.name)}'>{esc(copy.name)}</a>"
+                         f"{' (chart: ' + esc(png.name) + ')' if png.is_file() else ' (no chart beside it)'}</p>")
+            if png.is_file():
+                parts.append(_img(png.read_bytes(), "stability chart", "chart"))
+            parts.append(_stability_table(path))
+    else:
+        parts.append("<p>No stability CSV found (none in the folders, none at "
+                     f"{esc(', '.join(STABILITY_PLACES))}): run <code>scripts/bench_hfs.py --part stability</code> "
+                     "and pass it with --stability.</p>")
+
+    if thumbnails:
+        parts.append(f"<h2>Pictures (downscaled to {thumb} px)</h2>")
+        for j in jobs:
+            figs = []
+            for caption, rel in THUMBNAILS:
+                p = j["path"] / rel
+                if p.is_file():
+                    data = thumbnail(p, thumb)
+                    if data:
+                        figs.append(f"<figure>{_img(data, caption, 'thumb')}<figcaption>{esc(caption)}"
+                                    "</figcaption></figure>")
+            if figs:
+                parts.append(f"<h3>{esc(_label(j, 200))}</h3><div class='thumbs'>{''.join(figs)}</div>")
+    parts.append("</body></html>")
+    page = "\n".join(parts)
+    write_bytes(out / "report.html", page.encode("utf-8"))
+    return {"jobs": len(jobs), **counts, "html": out / "report.html", "stability": [str(p) for p in stab],
+            "charts": sorted(charts)}
+
+
+def _stability_table(path: Path, limit: int = 200) -> str:
+    """The stability CSV as a table (the columns that say most), at most `limit` rows."""
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, csv.Error) as err:
+        return f"<p>could not read {esc(path)}: {esc(err)}</p>"
+    if not rows:
+        return "<p>(empty)</p>"
+    wanted = ["factor", "value", "method", "normal_mean_deg", "psnr_heldout_db", "time_s", "finite", "error"]
+    cols = [c for c in wanted if c in rows[0]] or list(rows[0])
+    body = [[esc(_fmt(_num(r.get(c, "")))) for c in cols] for r in rows[:limit]]
+    more = f"<p class='note'>{len(rows) - limit} more rows in the CSV</p>" if len(rows) > limit else ""
+    return _table(cols, body) + more
+
+
+def _num(text: str):
+    try:
+        return float(text) if any(ch in text for ch in ".eE") else int(text)
+    except (TypeError, ValueError):
+        return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", nargs="+", help="multirun folder(s) (or any folder holding run folders)")
+    p.add_argument("--out", help="where to write (default: FIRST_FOLDER/report)")
+    p.add_argument("--stability", action="append",
+                   help="a stability CSV (repeatable); 'none': no stability section search "
+                        f"(default: *stability*.csv in the folders, else {', '.join(STABILITY_PLACES)})")
+    p.add_argument("--thumb", type=int, default=240, help="thumbnail size (pixels, longer side)")
+    p.add_argument("--no-thumbnails", action="store_true", help="leave the job pictures out")
+    args = p.parse_args(argv)
+    folders = [Path(f) for f in args.folders]
+    for f in folders:
+        if not f.is_dir():
+            p.error(f"{f} is not a folder")
+    out = Path(args.out) if args.out else folders[0] / "report"
+    summary = build_report(folders, out, stability=args.stability, thumb=args.thumb,
+                           thumbnails=not args.no_thumbnails)
+    print(f"{summary['jobs']} jobs ({summary['ok']} ok, {summary['failed']} failed, {summary['skipped']} skipped, "
+          f"{summary['no metrics']} without metrics.json); wrote {summary['html']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
