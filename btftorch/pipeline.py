@@ -354,6 +354,11 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
         method = "blockcopy"
         figures["auto_skipped"] = f"{len(samples)} samples: too few to hold any out; blockcopy used"
         log.warning("btfsynth.method=auto: %s", figures["auto_skipped"])
+    if method == "auto" and bc.mode == "synthesize":
+        # A new surface has no held-out truth; verbatim copies keep the samples' statistics
+        # best (BENCHMARKS.md, synthesize mode), the template's shading keeps only the render's.
+        method, shading = "blockcopy", "reference"
+        figures["auto_rule"] = "synthesize mode: blockcopy with verbatim (reference) shading"
     if method == "auto" and todo.any():
         (method, shading), figures["auto_scores_db"] = choose_method(samples, cfg, options)
         figures["time_select_s"] = time.perf_counter() - t0
@@ -546,6 +551,14 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
     metrics: dict = {"machine": machine_info(), "stages": {}}
     start = time.perf_counter()
     context: dict = {}
+    # A suite entry on data this machine lacks (real captures) is a skip, not a failure.
+    missing = [str(path) for path in (cfg.suite.requires or []) if not Path(path).exists()]
+    if missing:
+        metrics["skipped"] = {"reason": cfg.suite.note or "required data absent", "missing": missing}
+        metrics["time_total_s"] = time.perf_counter() - start
+        _write_metrics(out, metrics)
+        log.warning("skipped: %s absent (%s)", ", ".join(missing), cfg.suite.note)
+        return metrics
     if cfg.from_run:
         metrics["from_run"] = {"folder": str(cfg.from_run), "loaded": load_run(cfg.from_run, cfg, context)}
     for stage in cfg.stages:

@@ -275,8 +275,10 @@ def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
 def test_btfsynth_starts_from_an_earlier_run_and_synthesizes_a_new_surface(tmp_path):
     pipeline.run(_btf_job("stages=[dataset,hfs]"), tmp_path / "first")
     later = pipeline.run(_btf_job("stages=[heightsynth,btfsynth]", f"from_run={tmp_path / 'first'}",
-                                  "btfsynth.mode=synthesize", "heightsynth.size=[48,40]"), tmp_path / "later")
+                                  "btfsynth.mode=synthesize", "btfsynth.method=auto", "heightsynth.size=[48,40]"),
+                         tmp_path / "later")
     assert later["from_run"]["loaded"] == ["dataset", "hfs"]
+    assert (later["stages"]["btfsynth"]["method"], later["stages"]["btfsynth"]["shading"]) == ("blockcopy", "reference")
     btf = read_sampleset(tmp_path / "later" / "btfsynth" / "btf")
     assert btf.images.shape == (9, 3, 48, 40) and torch.isfinite(btf.images).all()
     assert "accuracy" not in later["stages"]["btfsynth"]  # a new surface has no truth
@@ -329,3 +331,11 @@ def test_a_failing_stage_is_recorded_in_the_metrics(tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["failure"]["stage"] == "btfsynth" and "btfsynth.k" in saved["failure"]["message"]
     assert "hfs" in saved["stages"] and "btfsynth" not in saved["stages"]
+
+
+def test_a_suite_entry_on_absent_data_is_a_recorded_skip(tmp_path):
+    cfg = app.to_config(_compose(["suite=item1", f"dataset.path={tmp_path / 'absent'}",
+                                  f"suite.requires=[{tmp_path / 'absent'}]"]))
+    metrics = pipeline.run(cfg, tmp_path / "run")
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["skipped"]["missing"] == [str(tmp_path / "absent")] and metrics["stages"] == {}

@@ -11,7 +11,8 @@ configs: null
 # the heightsynth stage, at its size
 mode: reconstruct
 # auto: whichever of blockcopy (template or reference shading), blend and render best predicts
-#   `holdout` samples left out in turn | blockcopy (the method) | nearest | blend | render
+#   `holdout` held-out samples from a height recovered without them (synthesize mode: blockcopy
+#   with reference shading) | blockcopy (the method) | nearest | blend | render
 method: auto
 holdout: 4
 # template: copied blocks keep their colour and take the template's shading | reference: verbatim
