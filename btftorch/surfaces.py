@@ -23,7 +23,12 @@ lowest point of the relief (not its mean, unlike the reference plane of CONVENTI
 the displaced surface is base + amplitude * perturbation along the base normal, inside a
 shell between the base and its offset by amplitude * max.
 
-Angles are radians, directions unit vectors; tensors are float32 unless said otherwise.
+Ray casting (:func:`render_geometric`) marches through that shell, skipping what the LOD
+bounds clear, and refines crossings by bisection; :func:`trace_base` gives the per-pixel BTF
+lookup (texel and local light and view directions) on the bare base surface.
+
+Angles are radians, directions unit vectors. The quadric functions keep their inputs' dtype;
+camera rays are float64, pictures and LOD maps float32.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import torch.nn.functional as F
 
 from .conventions import angles
 from .metrics import height_slopes
+# The Catmull-Rom weights of the heightfield renderer, so that both interpolate alike.
 from .render import Brdf, _catmull_rom, shade
 
 KINDS = ("general", "plane", "sphere", "cylinder", "ellipsoid", "paraboloid")
@@ -611,7 +617,8 @@ class BaseTrace(NamedTuple):
     point: (3, H, W) world hit points. configs: (H, W, 4) radians (theta_l, phi_l, theta_v,
     phi_v) of the light and view directions in the local tangent frame (tangent = x,
     bitangent = y, normal = z). Where mask is False every value is 0. theta_l >= pi / 2
-    where the surface faces away from the light (attached shadow: shade black).
+    where the surface faces away from the light (attached shadow: shade black); theta_v >
+    pi / 2 only where the camera sees the surface from behind (a plane from below).
     """
 
     mask: torch.Tensor
@@ -937,10 +944,13 @@ def _march(g: _Relief, base_q: Quadric, origins: torch.Tensor, directions: torch
         reach = _START_TEXELS / (g.scale * g.step * across.to(torch.float32).clamp_min(1e-12))
         k0 = torch.floor(torch.log2(reach.clamp_min(1))).clamp_max(rays[_KMAX])
     state = torch.stack((zeros, zeros, k0, zeros, zeros, zeros))
-    final, work = _drive(_lod_step if method == "lod" else _fixed_step, g._replace(any_hit=shadow), rays, state)
-    hit = (final[_STATUS] == 1).nonzero().squeeze(1)
+    # Inference mode trims the dispatcher's work per operation, which is most of a small batch's.
+    with torch.inference_mode():
+        final, work = _drive(_lod_step if method == "lod" else _fixed_step, g._replace(any_hit=shadow), rays, state)
+        hit = (final[_STATUS] == 1).nonzero().squeeze(1)
+        t_hit = _bisect(g, rays[:, hit], final[_LO, hit], final[_HI, hit], refine)
     t = torch.full((n,), math.inf, dtype=torch.float64)
-    t[hit] = _bisect(g, rays[:, hit], final[_LO, hit], final[_HI, hit], refine).to(torch.float64)
+    t[hit] = t_hit.to(torch.float64)
     result[idx] = t
     return result, rebased, work
 
@@ -1015,7 +1025,7 @@ def _shade_hits(quadric: Quadric, lod: LodHeight, slopes: torch.Tensor, point: t
 
 def render_geometric(quadric: Quadric, lod: LodHeight, camera: Camera, light_dir, *, albedo=0.8,
                      brdf: Brdf = Brdf(), method: str = "lod", step: float = 0.05, shadows: bool = True,
-                     size: tuple[int, int] = (256, 256), interpolation: str = "bilinear", refine: int = 12,
+                     size: tuple[int, int] = (256, 256), interpolation: str = "bilinear", refine: int = 8,
                      chunk: int = 1 << 18) -> GeometricRender:
     """Ray-cast picture of a base surface displaced by amplitude * perturbation along its normal.
 
@@ -1040,8 +1050,8 @@ def render_geometric(quadric: Quadric, lod: LodHeight, camera: Camera, light_dir
     scale). The lod marcher's cost grows with log(1 / step), the fixed one's with 1 / step.
     shadows: a second march from each lit hit toward the light (for "lod", any crossing
     found at any level ends it). interpolation: of the table between texels ("bicubic"
-    bounds are looser). refine: bisection iterations. chunk: rays per batch (bounds the
-    memory, about 0.5 kB a ray).
+    bounds are looser). refine: bisection iterations (hits to within step / 2^refine).
+    chunk: rays per batch (bounds the memory, about 0.5 kB a ray).
     Returns a :class:`GeometricRender`.
 
     >>> lod = build_lod(torch.zeros(4, 4), scale=1.0, amplitude=1.0)

@@ -156,11 +156,12 @@ def test_parameterization_frames(kind):
     torch.testing.assert_close(basis @ basis.transpose(1, 2), eye)
     # tangent and bitangent are the directions of dp/du and dp/dv.
     if kind != "plane":
-        eps = 1e-6
-        du = {"sphere": lambda: r * torch.stack((lat.cos() * (lon + eps / r).sin(), lat.sin(),
-                                                   lat.cos() * (lon + eps / r).cos()), 1),
-              "cylinder": lambda: torch.stack((r * (lon + eps / r).sin(), lat * 3, r * (lon + eps / r).cos()), 1)}[kind]()
-        torch.testing.assert_close(unit(du - p), f.tangent, atol=1e-5, rtol=0)
+        ahead = lon + 1e-6 / r  # u a little larger
+        if kind == "sphere":
+            moved = r * torch.stack((lat.cos() * ahead.sin(), lat.sin(), lat.cos() * ahead.cos()), 1)
+        else:
+            moved = torch.stack((r * ahead.sin(), lat * 3, r * ahead.cos()), 1)
+        torch.testing.assert_close(unit(moved - p), f.tangent, atol=1e-5, rtol=0)
     # Off-surface points map to their foot along the normal.
     torch.testing.assert_close(S.parameterize(q, p + 0.3 * f.normal).u, f.u)
 
