@@ -413,11 +413,8 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
 
 def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple[str, str], dict]:
     """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
-    others with the same solver, and take the candidate that predicts the held-out ones best.
-
-    The choice is made on the captured surface in both modes (in synthesize mode among the
-    candidates that can make a new surface).
-    """
+    others with the same solver, and take the candidate that predicts the held-out ones best
+    (reconstruct mode; a new surface has no held-out truth and follows a fixed rule)."""
     # The solver needs 3 samples of its own.
     keep, held = btfsynth.holdout_split(samples.configs, min(cfg.btfsynth.holdout, len(samples) - 3))
     kept = SampleSet(images=samples.images[keep], configs=samples.configs[keep],
@@ -425,8 +422,7 @@ def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple
                      mask=samples.mask)
     fit = recover(kept, cfg.solver)
     trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
-    return btfsynth.select_method(kept.images, kept.configs, samples.images[held], samples.configs[held],
-                                  mode=cfg.btfsynth.mode, **trial)
+    return btfsynth.select_method(kept.images, kept.configs, samples.images[held], samples.configs[held], **trial)
 
 
 def run_scene_stage(cfg: Config, out: Path, context: dict) -> dict:
