@@ -81,6 +81,11 @@ def blend_weights(distance: torch.Tensor, k: int) -> torch.Tensor:
     return torch.where(total > 0, raw / total.clamp_min(1e-30), torch.full_like(raw, 1.0 / k))
 
 
+def _check_targets(targets: torch.Tensor) -> None:
+    if targets.ndim != 2 or targets.shape[1] != 4 or len(targets) == 0:
+        raise BtfInputError(f"btfsynth.configs: need a non-empty (M, 4) list of directions, got {tuple(targets.shape)}")
+
+
 def reference_set(targets: torch.Tensor, samples: torch.Tensor, *, k: int = 3, isotropic: bool = True,
                   weight_light: float = 1.0, weight_view: float = 1.0) -> References:
     """The k nearest samples (N, 4 radians) of each target (M, 4 radians) and how to warp them.
@@ -90,8 +95,7 @@ def reference_set(targets: torch.Tensor, samples: torch.Tensor, *, k: int = 3, i
     >>> ref.index.tolist(), round(ref.rotation.item(), 6)
     ([[0]], 1.0)
     """
-    if targets.ndim != 2 or targets.shape[1] != 4 or len(targets) == 0:
-        raise BtfInputError(f"btfsynth.configs: need a non-empty (M, 4) list of directions, got {tuple(targets.shape)}")
+    _check_targets(targets)
     n = samples.shape[0]
     if not 1 <= k <= n:
         raise BtfInputError(f"btfsynth.k must be between 1 and the {n} samples, got {k}")
@@ -232,7 +236,7 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     matching wrap); otherwise borders reflect or clamp.
     write: called as write(indices (b,), images (b, C, H, W)) for every batch as it is made;
     the images are then not kept (the returned tensor is empty): memory stays bounded for
-    large BTFs.
+    large BTFs (under the economy by the canonical images, which the rotations read).
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -246,8 +250,7 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     if (rotate or economy) and not isotropic:
         raise BtfInputError("btfsynth: the material is anisotropic (dataset.isotropic=false): its samples "
                             "cannot be rotated (set btfsynth.rotate and btfsynth.economy to false)")
-    if targets.ndim != 2 or targets.shape[1] != 4 or len(targets) == 0:
-        raise BtfInputError(f"btfsynth.configs: need a non-empty (M, 4) list of directions, got {tuple(targets.shape)}")
+    _check_targets(targets)
     n, c, h, w = images.shape
     needs_height = method in ("blockcopy", "render")
     if needs_height and height is None:
@@ -375,7 +378,7 @@ def select_method(images: torch.Tensor, configs: torch.Tensor, truth: torch.Tens
     Returns the winner and the score of every candidate ("method/shading": dB).
     """
     pool = [c for c in candidates if mode == "reconstruct" or c[0] in ("blockcopy", "render")]
-    options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False, "write": None}
+    options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False}
     scores: dict[str, float] = {}
     for method, shading in pool:
         predicted = synthesize(truth_configs, images, configs, method=method, shading=shading, **options)[0]

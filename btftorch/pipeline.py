@@ -391,12 +391,13 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     scored = (truth is not None and bc.mode == "reconstruct" and truth.configs.shape == targets.shape
               and torch.allclose(truth.configs, targets, atol=1e-9))
     shown = torch.linspace(0, len(names) - 1, min(len(names), cfg.output.contact_max)).round().long().unique()
+    on_sheet = set(shown.tolist())
     sheet, sse, ssim_sum = [], 0.0, 0.0
     # Read back in chunks: a dense BTF need not fit in memory.
     for start in range(0, len(names), 64):
         index = range(start, min(start + 64, len(names)))
         chunk = torch.stack([read_exr(folder / names[i]) for i in index])
-        sheet += [chunk[i - start] for i in index if i in set(shown.tolist())]
+        sheet += [chunk[i - start] for i in index if i in on_sheet]
         if scored:
             a, b = chunk.clamp(0, 1), truth.images[start:start + len(index)].clamp(0, 1)
             sse += float((a - b).double().square().mean()) * len(index)
