@@ -67,6 +67,7 @@ class FolderDataset:
     path: str = MISSING
     mask: Optional[str] = None
     isotropic: bool = True
+    downsample: int = 1
 
 
 @dataclass
@@ -123,6 +124,8 @@ class BtfsynthConfig:
     reconstruct (the captured surface, from the hfs stage's height) | synthesize (the new
     surface of the heightsynth stage). method: auto (the best of btfsynth.AUTO_CANDIDATES at
     predicting left-out samples, `holdout` of them) | blockcopy | nearest | blend | render.
+    select_crop: auto fits and scores on the central crop of at most this many texels a side
+    (None: the whole sample).
     rotate: rotate references to the target (None: when the material is isotropic).
     economy: synthesize only distinct (theta_l, theta_v, |phi_l - phi_v|) and rotate.
     shard / num_shards: this job makes configurations shard, shard + n, shard + 2n, ...
@@ -142,6 +145,7 @@ class BtfsynthConfig:
     max_distance: float = 0.5
     batch: int = 8
     holdout: int = 4
+    select_crop: Optional[int] = 64
     shard: int = 0
     num_shards: int = 1
     previews: bool = False
@@ -211,4 +215,5 @@ class Config:
     stages: List[str] = field(default_factory=lambda: ["dataset", "hfs", "btfsynth"])
     from_run: Optional[str] = None
     threads: int = 0
+    resume: bool = True
     suite: SuiteConfig = field(default_factory=SuiteConfig)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 from . import procedural
 from .conventions import CONFIG_KEYS, check_config_degrees, ubo81_degrees
@@ -212,7 +213,24 @@ def heightmap_truth(height_path: str, albedo_path: str | None = None, *, brdf: B
     return GroundTruth(height=height, albedo=albedo, brdf=brdf, boundary=boundary)
 
 
-def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True) -> Dataset:
-    """Captured samples from a folder (any form of CONVENTIONS.md); no ground truth."""
+def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True, downsample: int = 1) -> Dataset:
+    """Captured samples from a folder (any form of CONVENTIONS.md); no ground truth.
+
+    downsample: average each `downsample` x `downsample` block of texels into one (the edge
+    rows and columns that do not fill a block are dropped); a coarse texel is valid when all
+    of its fine texels are.
+    """
+    if isinstance(downsample, bool) or not isinstance(downsample, int) or downsample < 1:
+        raise BtfInputError(f"dataset.downsample must be a whole number of at least 1, got {downsample!r}")
     samples = read_sampleset(path, mask=mask)
+    if downsample > 1:
+        k = downsample
+        h, w = samples.images.shape[-2] // k, samples.images.shape[-1] // k
+        if min(h, w) < 8:
+            raise BtfInputError(f"{path}: dataset.downsample={k} leaves {h} x {w} texels; at least 8 x 8 needed")
+        samples.images = F.avg_pool2d(samples.images[..., :h * k, :w * k], k)
+        if samples.mask is not None:
+            fine = samples.mask[:h * k, :w * k].float()[None, None]
+            samples.mask = (-F.max_pool2d(-fine, k))[0, 0] > 0.5
+        samples.meta = {**samples.meta, "downsample": k}
     return Dataset(samples=samples, truth=None, isotropic=isotropic, meta={"source": str(path)})

@@ -6,6 +6,7 @@ caller can) and calls the stage functions; nothing here depends on Hydra.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -106,7 +107,7 @@ def render_options(rc, pixels: int) -> dict:
 def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, render_cfg=None) -> Dataset:
     """The Dataset a dataset config describes (synthetic, heightmap or folder)."""
     if ds.kind == "folder":
-        return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic)
+        return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample)
     brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
     if ds.kind == "synthetic":
         if len(ds.size) != 2 or min(ds.size) < 8:
@@ -346,7 +347,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     figures: dict = {"mode": bc.mode, "configs": len(targets), "shard": [bc.shard, bc.num_shards]}
     folder = out / "btfsynth" / "btf"
     names = sample_names(targets, "exr")
-    todo = torch.tensor([not (folder / n).is_file() for n in names], dtype=torch.bool)
+    todo = torch.tensor([not (context.get("resume") and (folder / n).is_file()) for n in names], dtype=torch.bool)
     figures["resumed"] = int((~todo).sum())
     method, shading = bc.method, bc.shading
     t0 = time.perf_counter()
@@ -415,15 +416,28 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
 def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple[str, str], dict]:
     """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
     others with the same solver, and take the candidate that predicts the held-out ones best
-    (reconstruct mode; a new surface has no held-out truth and follows a fixed rule)."""
+    (reconstruct mode; a new surface has no held-out truth and follows a fixed rule). All of
+    it on the central btfsynth.select_crop texels, where the sample is larger."""
     # The solver needs 3 samples of its own.
     keep, held = btfsynth.holdout_split(samples.configs, min(cfg.btfsynth.holdout, len(samples) - 3))
-    kept = SampleSet(images=samples.images[keep], configs=samples.configs[keep],
+    images, mask, periodic = samples.images, samples.mask, options["periodic"]
+    crop = cfg.btfsynth.select_crop
+    if crop is not None:
+        if crop < 16:
+            raise BtfInputError(f"btfsynth.select_crop must be at least 16 texels (or null), got {crop}")
+        h, w = images.shape[-2:]
+        top, left = max(0, (h - crop) // 2), max(0, (w - crop) // 2)
+        if (h, w) != (min(h, crop), min(w, crop)):
+            # A crop of a tile no longer wraps around.
+            window = (slice(top, top + crop), slice(left, left + crop))
+            images, periodic = images[..., window[0], window[1]], False
+            mask = None if mask is None else mask[window]
+    kept = SampleSet(images=images[keep], configs=samples.configs[keep],
                      light_intensity=None if samples.light_intensity is None else samples.light_intensity[keep],
-                     mask=samples.mask)
+                     mask=mask)
     fit = recover(kept, cfg.solver)
-    trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
-    return btfsynth.select_method(kept.images, kept.configs, samples.images[held], samples.configs[held], **trial)
+    trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf, "periodic": periodic}
+    return btfsynth.select_method(kept.images, kept.configs, images[held], samples.configs[held], **trial)
 
 
 def run_scene_stage(cfg: Config, out: Path, context: dict) -> dict:
@@ -545,9 +559,18 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
         raise BtfInputError(f"stages: unknown stage(s) {unknown}; known: {list(STAGES)}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    metrics: dict = {"machine": machine_info(), "stages": {}}
+    digest = config_digest(cfg)
+    done = _finished_metrics(out, digest) if cfg.resume else None
+    if done is not None:
+        log.info("%s already holds a finished run of this config (resume=false runs it again)", out)
+        return done
+    metrics: dict = {"machine": machine_info(), "config_sha256": digest, "stages": {}}
     start = time.perf_counter()
-    context: dict = {}
+    # Images an interrupted run left are kept only if that run had this same config.
+    marker = out / "config_sha256"
+    context: dict = {"resume": cfg.resume and marker.is_file() and marker.read_text() == digest}
+    with atomic_write(marker) as tmp:
+        Path(tmp).write_text(digest)
     # A suite entry on data this machine lacks (real captures) is a skip, not a failure.
     missing = [str(path) for path in (cfg.suite.requires or []) if not Path(path).exists()]
     if missing:
@@ -575,6 +598,24 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
     metrics["time_total_s"] = time.perf_counter() - start
     _write_metrics(out, metrics)
     return metrics
+
+
+def config_digest(cfg: Config) -> str:
+    """SHA-256 of the settings that decide a run's results (not threads or resume)."""
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "resume")}
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _finished_metrics(out: Path, digest: str) -> dict | None:
+    """The metrics of a finished run of the config `digest` in `out`, or None: absent,
+    unreadable, another config, failed, or skipped (its data may be present now)."""
+    try:
+        metrics = json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    finished = (metrics.get("config_sha256") == digest and "time_total_s" in metrics
+                and "failure" not in metrics and "skipped" not in metrics)
+    return metrics if finished else None
 
 
 def _write_metrics(out: Path, metrics: dict) -> None:

@@ -83,7 +83,7 @@ JOBS: dict[str, list[str]] = {
                                  "scene.texels_per_unit=16"],
     # a folder dataset (the samples the first job wrote, as captured photos) with solver=hfs_photo
     "folder_photo_fast": ["dataset=folder", "solver=hfs_photo", "preset=fast",
-                          "dataset.path={run}/stones_glossy_fast/samples", *TINY_SOLVER],
+                          "dataset.path={run}/stones_glossy_fast/samples", "dataset.downsample=1", *TINY_SOLVER],
 }
 
 #: (pattern on the dotted figure name, rule); the first match wins. Numbers only: strings,
@@ -115,8 +115,8 @@ DEFAULT_OTHER = {"direction": "same"}
 #: Verdicts that make the run fail.
 FAILING = ("regressed", "missing", "setting", "failed", "no job")
 MACHINE_KEYS = ("cpu", "cpu_count", "torch_threads")
-#: Config keys that are words about a job, not settings of it.
-SETTINGS_IGNORED = ("suite.note",)
+#: Config keys that are words about a job or how it runs, not settings that change its figures.
+SETTINGS_IGNORED = ("suite.note", "resume")
 
 
 # --------------------------------------------------------------------------- figures

@@ -114,6 +114,33 @@ def test_folder_dataset_reads_captures(tmp_path):
     assert (tmp_path / "run" / "contact_sheet.png").is_file()
 
 
+def test_folder_dataset_downsamples_by_block_averages(tmp_path):
+    images = torch.rand(2, 3, 17, 18)
+    mask = torch.ones(17, 18, dtype=torch.bool)
+    mask[3, 5] = False
+    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0]], dtype=torch.float64))
+    write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=configs, mask=mask))
+    data = pipeline.folder_dataset(str(tmp_path / "caps"), downsample=2)
+    assert data.samples.images.shape == (2, 3, 8, 9)
+    torch.testing.assert_close(data.samples.images[:, :, 1, 2], images[:, :, 2:4, 4:6].mean((-2, -1)))
+    assert not data.samples.mask[1, 2] and data.samples.mask.sum() == 8 * 9 - 1
+    for bad in (0, 1.5, 3 * 3):
+        with pytest.raises(pipeline.BtfInputError, match="downsample"):
+            pipeline.folder_dataset(str(tmp_path / "caps"), downsample=bad)
+
+
+def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
+    fitted = []
+    recover = pipeline.recover
+    monkeypatch.setattr(pipeline, "recover", lambda s, sc: fitted.append(s.images.shape[-2:]) or recover(s, sc))
+    job = _btf_job("dataset.size=[40,48]", "btfsynth.method=auto", "btfsynth.holdout=3", "btfsynth.select_crop=24")
+    chosen = pipeline.run(job, tmp_path)["stages"]["btfsynth"]
+    assert fitted == [(40, 48), (24, 24)]  # the hfs stage's whole fit, then auto's refit on the crop
+    assert f"{chosen['method']}/{chosen['shading']}" == max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get)
+    with pytest.raises(pipeline.BtfInputError, match="select_crop"):
+        pipeline.run(_btf_job("btfsynth.method=auto", "btfsynth.select_crop=8"), tmp_path / "bad")
+
+
 def _cli(args, cwd):
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
     return subprocess.run([sys.executable, "-m", "btftorch", *args], cwd=cwd, env=env,
@@ -255,6 +282,7 @@ def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
     (folder / reference.files[4]).unlink()
     (folder / "manifest.json").unlink()
     (folder / "tl045_pl000_tv000_pv000.tmp-1-ab12.exr").write_bytes(b"partial")
+    (tmp_path / "whole" / "metrics.json").unlink()  # written only when a run ends
     again = pipeline.run(_btf_job(), tmp_path / "whole")["stages"]["btfsynth"]
     assert again["resumed"] == 8 and again["accuracy"] == pytest.approx(whole["accuracy"])
     torch.testing.assert_close(read_sampleset(folder).images, reference.images)
@@ -270,6 +298,22 @@ def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
     torch.testing.assert_close(merged.images[order], reference.images)
     with pytest.raises(pipeline.BtfInputError, match="shard"):
         pipeline.run(_btf_job("btfsynth.shard=3", "btfsynth.num_shards=3"), tmp_path / "bad")
+
+
+def test_a_finished_run_of_the_same_config_is_not_run_again(tmp_path):
+    first = pipeline.run(_btf_job(), tmp_path)
+    assert len(first["config_sha256"]) == 64
+    assert pipeline.run(_btf_job(), tmp_path) == first  # returned as recorded, nothing recomputed
+    # threads do not change results, so they do not change the config's identity
+    assert pipeline.run(_btf_job("threads=1"), tmp_path) == first
+    image = tmp_path / "btfsynth" / "btf" / read_sampleset(tmp_path / "btfsynth" / "btf").files[0]
+    stamp = image.stat().st_mtime_ns
+    other = pipeline.run(_btf_job("btfsynth.k=1"), tmp_path)
+    assert other["config_sha256"] != first["config_sha256"] and other["time_total_s"] != first["time_total_s"]
+    assert other["stages"]["btfsynth"]["resumed"] == 0  # another config's images are not reused
+    # resume=false runs again from scratch: every image is made anew
+    fresh = pipeline.run(_btf_job("btfsynth.k=1", "resume=false"), tmp_path)
+    assert fresh["stages"]["btfsynth"]["resumed"] == 0 and image.stat().st_mtime_ns != stamp
 
 
 def test_btfsynth_starts_from_an_earlier_run_and_synthesizes_a_new_surface(tmp_path):

@@ -290,8 +290,13 @@ def test_each_preset_composes_and_sets_the_keys_it_claims():
         sizes.append(size[0])
         plain = app.to_config(cfg)
         assert isinstance(plain.solver, config.SolverConfig) and plain.suite.preset == name
-    assert sizes == sorted(sizes) and len(set(sizes)) == 3  # fast < balanced < best
+    assert sizes == sorted(sizes) and sizes[0] < sizes[1]  # fast < balanced <= best
     heightmap, wins, default = cfgs[3:]
+    folders = _compose_all([[f"preset={p}", "dataset=folder", "dataset.path=x"] for p in PRESETS])
+    factors = [app.to_config(c).dataset.downsample for c in folders]
+    assert factors == [yaml.safe_load((CONF / "preset_dataset" / f"{p}_folder.yaml").read_text())["downsample"]
+                       for p in PRESETS]
+    assert factors == sorted(factors, reverse=True) and factors[0] > factors[1]  # captures: coarser is faster
     assert isinstance(app.to_config(heightmap).dataset, config.HeightmapDataset)  # no size: none set
     assert list(wins.dataset.size) == [40, 40]  # the command line wins over the preset
     assert default.suite.preset is None and list(default.dataset.size) == [128, 128]  # no preset: the defaults

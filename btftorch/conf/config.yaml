@@ -31,6 +31,9 @@ stages: [dataset, hfs, btfsynth]
 from_run: null
 # torch threads; 0 keeps torch's default.
 threads: 0
+# a run folder whose metrics.json records this same config, finished, is not run again (a
+# re-run sweep with the same hydra.sweep.dir picks up where it stopped); false: always run
+resume: true
 
 hydra:
   run:

@@ -15,6 +15,10 @@ mode: reconstruct
 #   with reference shading) | blockcopy (the method) | nearest | blend | render
 method: auto
 holdout: 4
+# method=auto fits and scores on the central crop of at most this many texels a side (null: the
+# whole sample): the ranking needs a sample of the texture, not all of it, and the refit costs
+# in proportion to its texels
+select_crop: 64
 # template: copied blocks keep their colour and take the template's shading | reference: verbatim
 shading: template
 k: 3

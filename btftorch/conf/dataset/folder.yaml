@@ -5,3 +5,6 @@ defaults:
   - _self_
 path: ???
 mask: null
+# average each downsample x downsample block of texels into one (presets set it: a quick look
+# at a large capture)
+downsample: 1
