@@ -62,9 +62,14 @@ def psnr(images: torch.Tensor, reference: torch.Tensor, *, peak: float = 1.0) ->
     return kornia.metrics.psnr(images.float(), reference.float(), peak).item()
 
 
+def ssim_map(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0) -> torch.Tensor:
+    """Per-pixel SSIM (N, C, H, W) (kornia, Gaussian window) of images against a reference of the same shape."""
+    return kornia.metrics.ssim(images.float(), reference.float(), window, max_val=peak)
+
+
 def ssim(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0) -> float:
     """Mean SSIM (kornia, Gaussian window) of images (N, C, H, W) against a reference of the same shape."""
-    return kornia.metrics.ssim(images.float(), reference.float(), window, max_val=peak).mean().item()
+    return ssim_map(images, reference, window=window, peak=peak).mean().item()
 
 
 # ----------------------------------------------------------------------------- texture statistics

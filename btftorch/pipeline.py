@@ -49,7 +49,7 @@ from .io import (
     write_manifest,
     write_sampleset,
 )
-from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, texture_metrics
+from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, ssim_map, texture_metrics
 from .render import Brdf, render
 from .viz import contact_sheet, energy_plot, height_panels, scene_panels
 
@@ -158,7 +158,11 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
         t1 = time.perf_counter()
         truth = data.truth
         pixels = truth.height.numel() * len(configs_deg)
-        btf = render_samples(truth, configs_deg, **render_options(cfg.render, pixels))
+        rendered = render(truth.height, truth.albedo, torch.deg2rad(configs_deg), brdf=truth.brdf,
+                          boundary=truth.boundary, progress=True, **render_options(cfg.render, pixels))
+        btf = SampleSet(images=rendered.images, configs=torch.deg2rad(configs_deg))
+        # Where the truth is in cast shadow: the btfsynth stage scores those pixels apart.
+        context["ground_truth_shadow"] = rendered.shadow
         figures["time_ground_truth_s"] = time.perf_counter() - t1
         figures["ground_truth_configs"] = len(configs_deg)
         gt = out / "ground_truth"
@@ -393,7 +397,8 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
               and torch.allclose(truth.configs, targets, atol=1e-9))
     shown = torch.linspace(0, len(names) - 1, min(len(names), cfg.output.contact_max)).round().long().unique()
     on_sheet = set(shown.tolist())
-    sheet, sse, ssim_sum = [], 0.0, 0.0
+    shadow = context.get("ground_truth_shadow") if scored else None
+    sheet, sums = [], dict.fromkeys(("sse", "ssim", "sse_shadow", "ssim_shadow", "shadow_values"), 0.0)
     # Read back in chunks: a dense BTF need not fit in memory.
     for start in range(0, len(names), 64):
         index = range(start, min(start + 64, len(names)))
@@ -401,15 +406,29 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
         sheet += [chunk[i - start] for i in index if i in on_sheet]
         if scored:
             a, b = chunk.clamp(0, 1), truth.images[start:start + len(index)].clamp(0, 1)
-            sse += float((a - b).double().square().mean()) * len(index)
-            ssim_sum += ssim(a, b) * len(index)
+            error, similarity = (a - b).double().square(), ssim_map(a, b).double()
+            sums["sse"] += float(error.mean()) * len(index)
+            sums["ssim"] += float(similarity.mean()) * len(index)
+            if shadow is not None:
+                dark = shadow[start:start + len(index), None].expand_as(error)
+                sums["sse_shadow"] += float(error[dark].sum())
+                sums["ssim_shadow"] += float(similarity[dark].sum())
+                sums["shadow_values"] += int(dark.sum())
     if cfg.output.contact_sheet:
         contact_sheet(out / "btfsynth" / "contact_sheet.png", torch.stack(sheet), targets_deg[shown],
                       title=f"synthesized BTF ({method}, {bc.mode}, {len(targets)} configurations)",
                       max_images=cfg.output.contact_max)
     if scored:
-        figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sse / len(names), 1e-12)),
-                               "ssim": ssim_sum / len(names)}
+        figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sums["sse"] / len(names), 1e-12)),
+                               "ssim": sums["ssim"] / len(names)}
+        if shadow is not None:
+            # Pixels in the truth's cast shadow (attached shadow is shading): where the
+            # relief must be right, not only the shading.
+            values = sums["shadow_values"]
+            figures["accuracy"]["shadow_share"] = values / truth.images.numel()
+            if values:
+                figures["accuracy"]["psnr_shadow_db"] = 10 * math.log10(1 / max(sums["sse_shadow"] / values, 1e-12))
+                figures["accuracy"]["ssim_shadow"] = sums["ssim_shadow"] / values
     return figures
 
 

@@ -13,7 +13,9 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from btftorch import app, config, pipeline
-from btftorch.io import SampleSet, merge_samplesets, read_sampleset, write_height, write_sampleset
+from btftorch.io import (SampleSet, merge_samplesets, read_albedo, read_height, read_sampleset, write_height,
+                         write_sampleset)
+from btftorch.render import Brdf, render
 
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
 
@@ -250,8 +252,12 @@ def test_heightsynth_config_is_checked_against_its_schema():
 
 
 def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
+    # grazing lights among the wanted configurations, so that some texels are in cast shadow
+    (tmp_path / "configs.csv").write_text("".join(f"{t},{p},{v},0\n" for t in (0, 45, 80)
+                                                  for p, v in ((0, 0), (120, 30), (250, 60))))
     cfg = app.to_config(_compose(TINY + ["stages=[dataset,hfs,btfsynth]", "solver.max_iter=5", "solver.stages=1",
-                                         "btfsynth.method=nearest"]))
+                                         "btfsynth.method=nearest", "dataset.family=cracks",
+                                         f"configs={tmp_path / 'configs.csv'}"]))
     metrics = pipeline.run(cfg, tmp_path)
     btf = read_sampleset(tmp_path / "btfsynth" / "btf")
     truth = read_sampleset(tmp_path / "ground_truth" / "btf")
@@ -259,6 +265,17 @@ def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
     torch.testing.assert_close(btf.configs, truth.configs)
     figures = metrics["stages"]["btfsynth"]
     assert figures["configs"] == 9 and 0 < figures["accuracy"]["ssim"] <= 1
+    # the shadow figures, recomputed from the files: the truth's cast shadows rendered again
+    gt = tmp_path / "ground_truth"
+    material = json.loads((gt / "material.json").read_text())
+    shadow = render(read_height(gt / "height.exr"), read_albedo(gt / "albedo.exr"), truth.configs.float(),
+                    brdf=Brdf(**material["brdf"]), boundary=material["boundary"]).shadow
+    dark = shadow[:, None].expand_as(btf.images)
+    mse = (btf.images.clamp(0, 1) - truth.images.clamp(0, 1))[dark].double().square().mean()
+    accuracy = figures["accuracy"]
+    assert 0 < accuracy["shadow_share"] == pytest.approx(shadow.float().mean().item())
+    assert accuracy["psnr_shadow_db"] == pytest.approx(float(10 * torch.log10(1 / mse)), abs=1e-3)
+    assert -1 <= accuracy["ssim_shadow"] <= 1
     assert (tmp_path / "btfsynth" / "contact_sheet.png").stat().st_size > 0
 
 

@@ -11,7 +11,7 @@ dataset:
     specular: 0.4
     roughness: 0.25
   noise: 0.0
-stages: [dataset, hfs, btfsynth]
+stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: cracks_glossy
   family: cracks

@@ -13,7 +13,7 @@ dataset:
     specular: 0.15
     roughness: 0.3
   noise: 0.0
-stages: [dataset, hfs, btfsynth]
+stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: heightmap_dimples
   family: dimples

@@ -10,7 +10,7 @@ dataset:
   path: ${oc.env:BTFTORCH_DATA,../shared/data}/rti/item1
   mask: null
   isotropic: true
-stages: [dataset, hfs, btfsynth]
+stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: item1
   family: item1

@@ -11,7 +11,7 @@ dataset:
     specular: 0.0
     roughness: 0.3
   noise: 0.0
-stages: [dataset, hfs, btfsynth]
+stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: stones_diffuse
   family: stones
