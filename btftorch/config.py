@@ -68,6 +68,7 @@ class FolderDataset:
     mask: Optional[str] = None
     isotropic: bool = True
     downsample: int = 1
+    holdout: int = 0
 
 
 @dataclass

@@ -308,6 +308,14 @@ class SampleSet:
         """Configurations (N, 4) float64 in degrees."""
         return torch.rad2deg(self.configs)
 
+    def subset(self, index: torch.Tensor) -> "SampleSet":
+        """The samples at `index` (a LongTensor of positions), with the same mask and space."""
+        pick = index.tolist()
+        return SampleSet(images=self.images[index], configs=self.configs[index],
+                         light_intensity=None if self.light_intensity is None else self.light_intensity[index],
+                         mask=self.mask, space=self.space, files=[self.files[i] for i in pick] if self.files else [],
+                         meta=dict(self.meta))
+
 
 @dataclass
 class _Entry:

@@ -146,10 +146,19 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
         configs_deg = btfsynth_targets(cfg)[0] if "btfsynth" in cfg.stages else parse_configs(cfg.configs)
     t0 = time.perf_counter()
     data = build_dataset(ds, configs_deg=configs_deg, render_cfg=cfg.render)
+    if ds.kind == "folder" and ds.holdout:
+        if not 1 <= ds.holdout <= len(data.samples) - 3:
+            raise BtfInputError(f"dataset.holdout must be between 1 and {len(data.samples) - 3} (the solver needs "
+                                f"3 captures) for {len(data.samples)} captures in {ds.path}; got {ds.holdout}")
+        keep, held = btfsynth.holdout_split(data.samples.configs, ds.holdout)
+        context["heldout_captures"] = data.samples.subset(held)
+        data.samples = data.samples.subset(keep)
     context["dataset"] = data
     context["periodic"] = data.truth is not None and data.truth.boundary == "periodic"
     figures: dict = {"samples": len(data.samples), "image_size": list(data.samples.images.shape[-2:]),
                      "time_samples_s": time.perf_counter() - t0}
+    if "heldout_captures" in context:
+        figures["heldout_captures"] = len(context["heldout_captures"])
     provenance = {"btftorch": __version__, "dataset": _plain(ds)}
     if ds.kind != "folder":
         write_sampleset(out / "samples", data.samples, ext=cfg.output.sample_ext, bits=cfg.output.bits,
@@ -418,6 +427,13 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
         contact_sheet(out / "btfsynth" / "contact_sheet.png", torch.stack(sheet), targets_deg[shown],
                       title=f"synthesized BTF ({method}, {bc.mode}, {len(targets)} configurations)",
                       max_images=cfg.output.contact_max)
+    held = context.get("heldout_captures")
+    if held is not None and bc.mode == "reconstruct":
+        # Real data has no truth BTF: the captures kept out of every stage are predicted instead.
+        predicted = btfsynth.synthesize(held.configs, samples.images, samples.configs, method=method,
+                                        shading=shading, **options)[0].clamp(0, 1)
+        figures["accuracy"] = {"psnr_db": psnr(predicted, held.images.clamp(0, 1)),
+                               "ssim": ssim(predicted, held.images.clamp(0, 1)), "heldout_captures": len(held)}
     if scored:
         figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sums["sse"] / len(names), 1e-12)),
                                "ssim": sums["ssim"] / len(names)}
@@ -451,9 +467,8 @@ def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple
             window = (slice(top, top + crop), slice(left, left + crop))
             images, periodic = images[..., window[0], window[1]], False
             mask = None if mask is None else mask[window]
-    kept = SampleSet(images=images[keep], configs=samples.configs[keep],
-                     light_intensity=None if samples.light_intensity is None else samples.light_intensity[keep],
-                     mask=mask)
+    kept = SampleSet(images=images, configs=samples.configs, light_intensity=samples.light_intensity,
+                     mask=mask).subset(keep)
     fit = recover(kept, cfg.solver)
     trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf, "periodic": periodic}
     return btfsynth.select_method(kept.images, kept.configs, images[held], samples.configs[held], **trial)

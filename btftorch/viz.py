@@ -54,7 +54,8 @@ def energy_plot(path: str | os.PathLike, energy: list[dict]) -> None:
     for (level, stage), points in groups.items():
         xs, ys = zip(*points)
         ax.plot(xs, ys, marker=".", label=f"level {level}, stage {stage}")
-    ax.set_yscale("log")
+    if any(row["energy"] > 0 for row in energy):  # an exact fit (energy 0) has nothing to log-scale
+        ax.set_yscale("log")
     ax.set_xlabel("L-BFGS iteration (all stages)")
     ax.set_ylabel("energy")
     ax.legend(fontsize=7)

@@ -116,6 +116,24 @@ def test_folder_dataset_reads_captures(tmp_path):
     assert (tmp_path / "run" / "contact_sheet.png").is_file()
 
 
+def test_folder_captures_held_out_of_every_stage_score_the_btf(tmp_path):
+    # A flat Lambertian surface: the recovered height, albedo and render predict any light.
+    lights = torch.tensor([[t, p, 0, 0] for t in (20.0, 40, 60) for p in (0, 120, 240)], dtype=torch.float64)
+    flat = render(torch.zeros(24, 24), torch.full((3, 24, 24), 0.5), torch.deg2rad(lights).float(), brdf=Brdf(0.0))
+    write_sampleset(tmp_path / "caps", SampleSet(images=flat.images, configs=torch.deg2rad(lights)))
+    cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}", "dataset.holdout=3",
+                                  "btfsynth.method=render", "solver.max_iter=10", "solver.stages=1",
+                                  "configs=ubo81:729", "output.contact_sheet=false"]))
+    stages = pipeline.run(cfg, tmp_path / "run")["stages"]
+    assert stages["dataset"]["samples"] == 6 and stages["dataset"]["heldout_captures"] == 3
+    assert stages["hfs"]["images"] == 6
+    accuracy = stages["btfsynth"]["accuracy"]
+    assert accuracy["heldout_captures"] == 3 and accuracy["psnr_db"] > 35 and accuracy["ssim"] > 0.99
+    with pytest.raises(pipeline.BtfInputError, match="dataset.holdout"):
+        pipeline.run(app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}",
+                                             "dataset.holdout=7"])), tmp_path / "bad")
+
+
 def test_folder_dataset_downsamples_by_block_averages(tmp_path):
     images = torch.rand(2, 3, 17, 18)
     mask = torch.ones(17, 18, dtype=torch.bool)

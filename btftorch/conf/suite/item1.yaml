@@ -1,7 +1,7 @@
 # @package _global_
 # Suite entry item1: a real RTI capture (a painted wooden door, 487 x 439, 60 lights;
-# fixed camera). No ground truth: metrics.json has the times and the held-out scores of
-# btfsynth.method=auto. The folder is looked up under $BTFTORCH_DATA (default
+# fixed camera). No ground truth: 8 captures are held out of every stage and the BTF's
+# prediction of them is the job's accuracy. The folder is looked up under $BTFTORCH_DATA (default
 # ../shared/data, relative to the folder you run in); when it is absent the job is listed as a skip with the note below, not a failed sweep.
 defaults:
   - override /dataset: folder
@@ -10,6 +10,8 @@ dataset:
   path: ${oc.env:BTFTORCH_DATA,../shared/data}/rti/item1
   mask: null
   isotropic: true
+  # kept out of every stage and predicted by the BTF: the job's held-out PSNR
+  holdout: 8
 stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: item1
