@@ -62,7 +62,7 @@ from _bench import write_bytes, write_csv  # noqa: E402
 REFERENCE = ROOT / "benchmarks" / "regression_reference.json"
 
 #: Tiny sizes every synthetic job shares (synthetic only: heightmap and folder have no size or samples).
-TINY_SOLVER = ["configs=ubo81:729", "solver.max_iter=5", "solver.stages=1", "solver.heldout=4",
+TINY_SOLVER = ["configs=ubo81:729", "solver.max_iter=5", "solver.stages=1", "solver.heldout=4", "heightsynth.size=[32,32]",
                "btfsynth.block_sizes=[8,4]"]
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=6", *TINY_SOLVER]
 
@@ -102,6 +102,11 @@ RULES: list[tuple[str, dict]] = [
     ("*time*", {"direction": "time", "rel": 0.5, "abs": 2.0, "unit": "s"}),
     ("*psnr_db", {"direction": "higher", "abs": 0.5, "unit": "dB"}),
     ("*ssim", {"direction": "higher", "abs": 0.02}),
+    # fewer pixels than the whole image: looser
+    ("*psnr_shadow_db", {"direction": "higher", "abs": 1.0, "unit": "dB"}),
+    ("*ssim_shadow", {"direction": "higher", "abs": 0.03}),
+    # the sampler's self-check; its words carry figures compared on their own below
+    ("heightsynth.warning", {"direction": "info"}),
     ("*normal_*_deg", {"direction": "lower", "abs": 0.25, "rel": 0.1, "unit": "deg"}),
     ("*height_rmse", {"direction": "lower", "abs": 0.02, "rel": 0.1, "unit": "texels"}),
     ("heightsynth.statistics.*", {"direction": "lower", "abs": 0.02, "rel": 0.25}),
