@@ -23,13 +23,18 @@ class BrdfConfig:
 
 @dataclass
 class SamplingConfig:
-    """The sparse capture: `count` configurations of a `kind` (random, rti, ubo81)."""
+    """The sparse capture: `count` configurations of a `kind` (random, rti, ubo81).
+
+    calibration_deg: the images are made at the true lights, but each sample records its
+    light rotated by this angle (a random axis, seeded): a miscalibrated capture.
+    """
 
     kind: str = "random"
     count: int = 24
     seed: int = 0
     max_theta_l: float = 75.0
     max_theta_v: float = 60.0
+    calibration_deg: float = 0.0
 
 
 @dataclass

@@ -18,9 +18,9 @@ import torch
 import torch.nn.functional as F
 
 from . import procedural
-from .conventions import CONFIG_KEYS, check_config_degrees, ubo81_degrees
+from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degrees
 from .errors import BtfInputError
-from .geometry import all_pairs
+from .geometry import all_pairs, config_directions
 from .io import SampleSet, read_albedo, read_height, read_sampleset
 from .render import Brdf, render
 
@@ -139,6 +139,33 @@ def random_configs(count: int, *, seed: int, max_theta_l: float = 75.0, max_thet
     if fixed_view:
         tv, pv = torch.zeros_like(tv), torch.zeros_like(pv)
     return torch.stack((tl, pl, tv, pv), dim=1)
+
+
+def perturb_lights(configs: torch.Tensor, degrees: float, *, seed: int) -> torch.Tensor:
+    """Configurations (N, 4) radians with each light rotated by `degrees` about a random axis
+    perpendicular to it (seeded), kept above 89 deg from the normal: a calibration error.
+
+    >>> c = torch.tensor([[0.5, 1.0, 0.2, 0.0]], dtype=torch.float64)
+    >>> bool(torch.equal(perturb_lights(c, 0.0, seed=0), c))
+    True
+    >>> light = lambda x: config_directions(x)[0]
+    >>> round(math.degrees(float(torch.arccos((light(c) * light(perturb_lights(c, 3.0, seed=1))).sum()))), 6)
+    3.0
+    """
+    if degrees == 0:
+        return configs
+    g = torch.Generator().manual_seed(seed)
+    light, _ = config_directions(configs.double())
+    axis = torch.linalg.cross(light, torch.randn(light.shape, generator=g, dtype=torch.float64))
+    axis = axis / axis.norm(dim=1, keepdim=True)
+    a = math.radians(degrees)
+    rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
+    rotated[:, 2] = rotated[:, 2].clamp_min(math.cos(math.radians(89.0)))
+    rotated = rotated / rotated.norm(dim=1, keepdim=True)
+    theta, phi = angles(rotated)
+    out = configs.clone()
+    out[:, 0], out[:, 1] = theta.to(configs.dtype), phi.to(configs.dtype)
+    return out
 
 
 def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_theta_v: float,

@@ -24,6 +24,7 @@ from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, Sce
 from .datasets import (
     Dataset,
     folder_dataset,
+    perturb_lights,
     heightmap_truth,
     parse_configs,
     random_configs,
@@ -126,6 +127,9 @@ def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, render_cfg=Non
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
     options = render_options(render_cfg or RenderConfig(), pixels)
     samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2, **options)
+    if s.calibration_deg < 0:
+        raise BtfInputError(f"dataset.samples.calibration_deg must be >= 0, got {s.calibration_deg}")
+    samples.configs = perturb_lights(samples.configs, s.calibration_deg, seed=s.seed + 4)
     samples.meta = {"synthetic": ds.kind == "synthetic", "noise": ds.noise}
     return Dataset(samples=samples, truth=truth, isotropic=ds.isotropic)
 

@@ -76,9 +76,8 @@ import torch  # noqa: E402
 from _bench import ints, names, save_png, write_csv  # noqa: E402
 
 from btftorch import hfs  # noqa: E402
-from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
+from btftorch.datasets import perturb_lights, random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
-from btftorch.geometry import angles, config_directions  # noqa: E402
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height, psnr  # noqa: E402
 from btftorch.pipeline import cpu_name  # noqa: E402
 from btftorch.procedural import FAMILIES, add_noise  # noqa: E402
@@ -481,23 +480,6 @@ STAB_FIELDS = ["factor", "value", "method", "family", "size", "images", "normal_
                "torch_version"]
 
 
-def perturb_lights(configs: torch.Tensor, degrees: float, seed: int) -> torch.Tensor:
-    """Configs (K, 4) radians with each light rotated by `degrees` about a random perpendicular axis."""
-    if degrees == 0:
-        return configs
-    g = torch.Generator().manual_seed(seed)
-    light, _ = config_directions(configs.double())
-    axis = torch.linalg.cross(light, torch.randn(light.shape, generator=g, dtype=torch.float64))
-    axis = axis / axis.norm(dim=1, keepdim=True)
-    a = math.radians(degrees)
-    rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
-    rotated[:, 2] = rotated[:, 2].clamp_min(math.cos(math.radians(89.0)))
-    theta, phi = angles(rotated)
-    out = configs.clone()
-    out[:, 0], out[:, 1] = theta.float(), phi.float()
-    return out
-
-
 def _stability_case(factor: str, value: float, images: int) -> tuple[dict, int, float, float]:
     """(case parameters, image count, calibration error deg, albedo contrast) of one sweep point."""
     case, count, calib, contrast = dict(CASES["gentle"]), images, 0.0, 1.0
@@ -537,7 +519,7 @@ def run_stability(args, common: dict) -> tuple[list[dict], list[str]]:
             held = torch.deg2rad(random_configs(args.heldout, seed=args.seed + HELDOUT_SEED,
                                                 max_theta_l=case["max_theta_l"], fixed_view=True)).float()
             ref = render(truth.height, albedo, held, brdf=brdf).images
-            given = perturb_lights(cfg, calib, args.seed + 4)
+            given = perturb_lights(cfg, calib, seed=args.seed + 4)
             for method in ("baseline", "hfs"):
                 row = dict(common, factor=factor, value=value, method=method, family=fam, size=size, images=count,
                            error="", warnings="", finite=True)

@@ -14,6 +14,10 @@ numbered job folders, a scripts/regress.py run folder, single runs). Written int
 * stage_times.png: each job's time split over its stages (stacked shares, total beside);
 * jobs.csv: one row per job (entry, family, preset, settings, status, accuracy, times,
   whether it is on the Pareto front);
+* presets.png / presets.csv: each preset's median time and accuracy over the entries every
+  preset scored, how often it was the most accurate and the fastest;
+* stability_sweeps.png / .csv: for jobs that vary one stability factor (noise, highest light,
+  sample count, calibration error, specular strength), each stage's figure against it;
 * the stability CSVs found (scripts/bench_hfs.py --part stability) copied beside the page.
 
 Per-family table (normal error, height RMSE, relighting and BTF PSNR/SSIM, the method
@@ -64,7 +68,19 @@ STAGE_ORDER = ["dataset", "hfs", "heightsynth", "btfsynth", "scene"]
 STAGE_COLORS = {"dataset": "#8da0cb", "hfs": "#66c2a5", "heightsynth": "#e5c494", "btfsynth": "#fc8d62",
                 "scene": "#a6d854"}
 PRESET_COLORS = {"fast": "#1b9e77", "balanced": "#7570b3", "best": "#d95f02", "none": "#666666"}
-HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra")
+PRESET_ORDER = ["fast", "balanced", "best"]
+#: Settings a stability sweep varies one at a time (btftorch --multirun +experiment=stability_*):
+#: override key -> axis label.
+STABILITY_KEYS = {"dataset.noise": "sample noise (sigma)", "dataset.samples.max_theta_l": "highest light (deg from normal)",
+                  "dataset.samples.count": "samples (images)", "dataset.samples.calibration_deg": "light calibration error (deg)",
+                  "dataset.brdf.specular": "specular strength"}
+#: The figure of each stage a stability sweep charts: (figure key, label, stage).
+STABILITY_FIGURES = [("normal_mean_deg", "hfs: normal error, mean (deg)"),
+                     ("synth_coherence", "heightsynth: coherence"),
+                     ("btf_psnr_db", "btfsynth: held-out PSNR (dB)"),
+                     ("btf_psnr_shadow_db", "btfsynth: PSNR in cast shadow (dB)")]
+# (threads and resume change how a job runs, not its results)
+HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra", "threads=", "resume=")
 
 # --------------------------------------------------------------------------- collecting
 
@@ -219,7 +235,9 @@ def figures_of(metrics: dict) -> dict:
         if key in (hfs.get("accuracy") or {}):
             f[key] = hfs["accuracy"][key]
     btf = stages.get("btfsynth") or {}
-    for key, name in (("psnr_db", "btf_psnr_db"), ("ssim", "btf_ssim")):
+    for key, name in (("psnr_db", "btf_psnr_db"), ("ssim", "btf_ssim"), ("psnr_shadow_db", "btf_psnr_shadow_db"),
+                      ("ssim_shadow", "btf_ssim_shadow"), ("shadow_share", "btf_shadow_share"),
+                      ("heldout_captures", "btf_heldout_captures")):
         if key in (btf.get("accuracy") or {}):
             f[name] = btf["accuracy"][key]
     if "method" in btf:
@@ -316,6 +334,139 @@ def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
     for ax in list(axes.flat)[len(groups):]:
         ax.axis("off")
     fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _median(values: list[float]) -> float:
+    """
+    >>> _median([3.0, 1.0, 2.0]), _median([4.0, 1.0, 2.0, 3.0])
+    (2.0, 2.5)
+    """
+    v = sorted(values)
+    mid = len(v) // 2
+    return v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
+
+
+def preset_summary(jobs: list[dict]) -> list[dict]:
+    """Per preset, over the entries that every preset present has scored (so the rows compare
+    the same suite): medians and means of time and accuracy, and how often it is the most
+    accurate and the fastest."""
+    scored = [j for j in jobs if j["status"] == "ok" and not j["settings"] and j["preset"] in PRESET_ORDER
+              and "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
+    presets = [p for p in PRESET_ORDER if any(j["preset"] == p for j in scored)]
+    by_entry: dict = {}
+    for j in scored:
+        by_entry.setdefault(j["entry"], {})[j["preset"]] = j
+    entries = sorted(e for e, got in by_entry.items() if all(p in got for p in presets))
+    rows = []
+    for p in presets:
+        members = [by_entry[e][p]["figures"] for e in entries]
+        if not members:
+            continue
+        row = {"preset": p, "entries": len(members)}
+        for key in ("time_total_s", "btf_psnr_db", "btf_psnr_shadow_db", "btf_ssim", "normal_mean_deg"):
+            values = [f[key] for f in members if isinstance(f.get(key), (int, float)) and math.isfinite(f[key])]
+            if values:
+                row[f"median_{key}"] = _median(values)
+                row[f"mean_{key}"] = sum(values) / len(values)
+        row["most_accurate"] = sum(max(presets, key=lambda q: by_entry[e][q]["figures"]["btf_psnr_db"]) == p
+                                   for e in entries)
+        row["fastest"] = sum(min(presets, key=lambda q: by_entry[e][q]["figures"]["time_total_s"]) == p
+                             for e in entries)
+        rows.append(row)
+    return rows
+
+
+def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | None:
+    """Each entry's presets joined (thin), the presets' medians over the suite on top (large)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    if not summary:
+        return None
+    presets = [r["preset"] for r in summary]
+    by_entry: dict = {}
+    for j in jobs:
+        if j["status"] == "ok" and not j["settings"] and j["preset"] in presets and "btf_psnr_db" in j["figures"]:
+            by_entry.setdefault(j["entry"], {})[j["preset"]] = j["figures"]
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    for entry, got in sorted(by_entry.items()):
+        if all(p in got for p in presets):
+            ax.plot([got[p]["time_total_s"] for p in presets], [got[p]["btf_psnr_db"] for p in presets],
+                    color="#bbbbbb", lw=0.8, zorder=1)
+    for r in summary:
+        ax.scatter(r["median_time_total_s"], r["median_btf_psnr_db"], s=140, zorder=3,
+                   color=PRESET_COLORS.get(r["preset"], "#e7298a"), edgecolors="black",
+                   label=f"{r['preset']}: median {r['median_time_total_s']:.0f} s, {r['median_btf_psnr_db']:.1f} dB")
+    ax.plot([r["median_time_total_s"] for r in summary], [r["median_btf_psnr_db"] for r in summary],
+            color="black", lw=1.5, zorder=2)
+    ax.set_xscale("log")
+    ax.set_xlabel("total time per job (s, log)")
+    ax.set_ylabel("held-out BTF PSNR (dB)")
+    ax.set_title(f"presets over {summary[0]['entries']} suite entries (grey: one entry's presets joined)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _swept(job: dict) -> tuple[str, float] | None:
+    """(key, value) when the job's only setting beyond suite and preset is a stability factor."""
+    settings = job["settings"].split()
+    if len(settings) != 1 or "=" not in settings[0]:
+        return None
+    key, value = settings[0].split("=", 1)
+    try:
+        return (key, float(value)) if key in STABILITY_KEYS else None
+    except ValueError:
+        return None
+
+
+def stability_rows(jobs: list[dict]) -> list[dict]:
+    """One row per stability-sweep job: factor, value, entry, preset and the charted figures."""
+    rows = []
+    for j in jobs:
+        swept = _swept(j)
+        if swept is None or j["status"] != "ok":
+            continue
+        rows.append({"factor": swept[0], "value": swept[1], "entry": j["entry"], "preset": j["preset"],
+                     "job": j["name"], **{k: j["figures"].get(k) for k, _ in STABILITY_FIGURES},
+                     "time_total_s": j["figures"].get("time_total_s"), "btf_method": j["figures"].get("btf_method")})
+    return sorted(rows, key=lambda r: (r["factor"], r["entry"], r["preset"], r["value"]))
+
+
+def stability_chart(rows: list[dict], title: str) -> bytes | None:
+    """One row of panels per factor, one panel per stage's figure, a line per (entry, preset)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    factors = [k for k in STABILITY_KEYS if any(r["factor"] == k for r in rows)]
+    if not factors:
+        return None
+    cols = len(STABILITY_FIGURES)
+    fig, axes = plt.subplots(len(factors), cols, figsize=(4.0 * cols, 2.9 * len(factors)), squeeze=False)
+    for i, factor in enumerate(factors):
+        mine = [r for r in rows if r["factor"] == factor]
+        for c, (key, label) in enumerate(STABILITY_FIGURES):
+            ax = axes[i, c]
+            for line in sorted({(r["entry"], r["preset"]) for r in mine}):
+                pts = [(r["value"], r[key]) for r in mine if (r["entry"], r["preset"]) == line
+                       and isinstance(r[key], (int, float)) and math.isfinite(r[key])]
+                if pts:
+                    ax.plot(*zip(*pts), marker="o", ms=4, color=PRESET_COLORS.get(line[1], "#e7298a"),
+                            label=f"{line[0]} [{line[1]}]")
+            ax.set_xlabel(STABILITY_KEYS[factor], fontsize=8)
+            ax.set_title(label, fontsize=9)
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.legend(fontsize=6)
+    fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     return _png(fig)
 
@@ -454,7 +605,9 @@ def _table(header: list[str], rows: list[list], cls: str = "") -> str:
 FAMILY_COLUMNS = [
     ("normal mean (deg)", "normal_mean_deg"), ("normal median (deg)", "normal_median_deg"),
     ("height RMSE", "height_rmse"), ("relight PSNR (dB)", "relight_psnr_db"),
-    ("BTF PSNR (dB)", "btf_psnr_db"), ("BTF SSIM", "btf_ssim"), ("btfsynth method", "btf_method"),
+    ("BTF PSNR (dB)", "btf_psnr_db"), ("BTF SSIM", "btf_ssim"), ("shadow PSNR (dB)", "btf_psnr_shadow_db"),
+    ("shadow SSIM", "btf_ssim_shadow"), ("shadow share", "btf_shadow_share"),
+    ("held-out captures", "btf_heldout_captures"), ("btfsynth method", "btf_method"),
     ("auto best held-out (dB)", "auto_best_db"),
     ("synth hist W1", "synth_hist_w1"), ("synth spectrum", "synth_spectrum_dist"),
     ("synth coherence", "synth_coherence"), ("synth completeness", "synth_completeness"),
@@ -465,6 +618,10 @@ FAMILY_COLUMNS = [
 CSV_FIELDS = ["job", "entry", "family", "variant", "preset", "settings", "status", "failure_stage",
               "failure_type", "failure_message", "skip_note", "pareto"] + [k for _, k in FAMILY_COLUMNS] + [
               "scene_configs", "synth_warning", "folder"]
+
+PRESET_FIELDS = ["preset", "entries"] + [f"{stat}_{key}" for key in (
+    "time_total_s", "btf_psnr_db", "btf_psnr_shadow_db", "btf_ssim", "normal_mean_deg")
+    for stat in ("median", "mean")] + ["most_accurate", "fastest"]
 
 CSS = """
 body{font-family:sans-serif;margin:1.2em;color:#222;max-width:1600px}
@@ -509,6 +666,21 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
             write_bytes(out / name, data)
             charts[name] = data
 
+    summary = preset_summary(jobs)
+    if summary:
+        write_csv(out / "presets.csv", PRESET_FIELDS, summary)
+        data = preset_chart(jobs, summary, title)
+        if data is not None:
+            write_bytes(out / "presets.png", data)
+            charts["presets.png"] = data
+    swept = stability_rows(jobs)
+    if swept:
+        write_csv(out / "stability_sweeps.csv", list(swept[0]), swept)
+        data = stability_chart(swept, title)
+        if data is not None:
+            write_bytes(out / "stability_sweeps.png", data)
+            charts["stability_sweeps.png"] = data
+
     rows = []
     for j in jobs:
         f = j["figures"]
@@ -539,6 +711,22 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
         parts.append(_img(charts["pareto.png"], "Pareto chart", "chart"))
     else:
         parts.append("<p>No job has a held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db): no Pareto chart.</p>")
+
+    parts.append("<h2>Presets</h2>")
+    if summary:
+        parts.append("<p class='note'>Over the suite entries every preset scored (jobs without other settings). "
+                     "Read it as the price of each step up: the black line joins the presets' medians; a grey "
+                     "line is one entry. Most accurate / fastest: on how many entries that preset won.</p>")
+        if "presets.png" in charts:
+            parts.append(_img(charts["presets.png"], "presets on the time-accuracy curve", "chart"))
+        cols = [("preset", "preset"), ("entries", "entries"), ("median total (s)", "median_time_total_s"),
+                ("mean total (s)", "mean_time_total_s"), ("median PSNR (dB)", "median_btf_psnr_db"),
+                ("mean PSNR (dB)", "mean_btf_psnr_db"), ("mean shadow PSNR (dB)", "mean_btf_psnr_shadow_db"),
+                ("mean SSIM", "mean_btf_ssim"), ("mean normal error (deg)", "mean_normal_mean_deg"),
+                ("most accurate", "most_accurate"), ("fastest", "fastest")]
+        parts.append(_table([h for h, _ in cols], [[esc(_fmt(r.get(k))) for _, k in cols] for r in summary]))
+    else:
+        parts.append("<p>No suite entry was scored at every preset present.</p>")
 
     parts.append("<h2>Stage time shares</h2>")
     if "stage_times.png" in charts:
@@ -589,6 +777,17 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
                               esc(", ".join(j["skip"].get("missing", [])))] for j in skipped]))
     else:
         parts.append("<p>No job was skipped.</p>")
+
+    parts.append("<h2>Stability of each stage (sweeps)</h2>")
+    if "stability_sweeps.png" in charts:
+        parts.append("<p class='note'>Jobs whose only setting beyond suite and preset is one of "
+                     f"{esc(', '.join(STABILITY_KEYS))} (btftorch --multirun +experiment=stability_*): each row of "
+                     "panels one factor, each panel one stage's figure (hfs normal error, heightsynth coherence, "
+                     "btfsynth PSNR overall and in cast shadow). Figures also in stability_sweeps.csv.</p>")
+        parts.append(_img(charts["stability_sweeps.png"], "stability sweeps", "chart"))
+    else:
+        parts.append("<p>No stability sweep among these jobs (a job varying one of "
+                     f"{esc(', '.join(STABILITY_KEYS))}).</p>")
 
     parts.append("<h2>Stability (height from shading)</h2>")
     if stab:

@@ -13,6 +13,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from btftorch import app, config, pipeline
+from btftorch.geometry import config_directions
 from btftorch.io import (SampleSet, merge_samplesets, read_albedo, read_height, read_sampleset, write_height,
                          write_sampleset)
 from btftorch.render import Brdf, render
@@ -114,6 +115,21 @@ def test_folder_dataset_reads_captures(tmp_path):
     metrics = pipeline.run(cfg, tmp_path / "run")
     assert metrics["stages"]["dataset"]["samples"] == 3
     assert (tmp_path / "run" / "contact_sheet.png").is_file()
+
+
+def test_a_calibration_error_moves_the_recorded_lights_not_the_images(tmp_path):
+    runs = {}
+    for angle in (0, 2):
+        cfg = app.to_config(_compose(["stages=[dataset]", "dataset.size=[16,16]", "dataset.samples.count=6",
+                                      "output.ground_truth=false", f"dataset.samples.calibration_deg={angle}"]))
+        pipeline.run(cfg, tmp_path / str(angle))
+        runs[angle] = read_sampleset(tmp_path / str(angle) / "samples")
+    torch.testing.assert_close(runs[2].images, runs[0].images)
+    true_l = config_directions(runs[0].configs)[0]
+    given_l = config_directions(runs[2].configs)[0]
+    error = torch.rad2deg(torch.arccos((true_l * given_l).sum(1).clamp(-1, 1)))
+    torch.testing.assert_close(error, torch.full((6,), 2.0, dtype=error.dtype), atol=1e-3, rtol=0)
+    torch.testing.assert_close(runs[2].configs[:, 2:], runs[0].configs[:, 2:])  # views as they were
 
 
 def test_folder_captures_held_out_of_every_stage_score_the_btf(tmp_path):

@@ -251,6 +251,38 @@ def test_report_is_one_self_contained_page_with_figures_failures_and_skips(tmp_p
     assert rows["2"]["settings"] == "btfsynth.k=5" and rows["1"]["preset"] == "best"
 
 
+def test_report_places_each_preset_and_charts_the_stability_sweeps(tmp_path):
+    mr = tmp_path / "multirun"
+    suite = lambda entry, preset: {"suite": {"entry": entry, "family": entry, "preset": preset},  # noqa: E731
+                                   "dataset": {"kind": "synthetic", "family": entry}}
+    # (entry, preset) -> (total s, PSNR dB); entry c lacks 'best', so it is left out of the comparison
+    runs = {("a", "fast"): (10, 20), ("a", "balanced"): (40, 26), ("a", "best"): (90, 27),
+            ("b", "fast"): (12, 24), ("b", "balanced"): (60, 30), ("b", "best"): (70, 29),
+            ("c", "fast"): (11, 40), ("c", "balanced"): (50, 41)}
+    for i, ((entry, preset), (total, db)) in enumerate(runs.items()):
+        _job(mr / str(i), [f"suite={entry}", f"preset={preset}", "threads=1"], suite(entry, preset), _metrics(total, db))
+    for i, noise in enumerate((0.0, 0.02, 0.05)):
+        metrics = _metrics(20.0, 30.0 - 100 * noise)
+        metrics["stages"]["btfsynth"]["accuracy"]["psnr_shadow_db"] = 25.0 - 100 * noise
+        _job(mr / f"s{i}", ["suite=a", "preset=fast", f"dataset.noise={noise}", "threads=1"], suite("a", "fast"),
+             metrics)
+    out = tmp_path / "rep"
+    assert report.main([str(mr), "--out", str(out), "--stability", "none", "--no-thumbnails"]) == 0
+    rows = {r["preset"]: r for r in __import__("csv").DictReader(open(out / "presets.csv"))}
+    assert [rows[p]["entries"] for p in ("fast", "balanced", "best")] == ["2", "2", "2"]
+    assert float(rows["fast"]["median_time_total_s"]) == 11 and float(rows["balanced"]["median_btf_psnr_db"]) == 28
+    assert float(rows["best"]["mean_btf_psnr_db"]) == 28
+    assert [rows[p]["most_accurate"] for p in ("fast", "balanced", "best")] == ["0", "1", "1"]
+    assert rows["fast"]["fastest"] == "2"
+    swept = list(__import__("csv").DictReader(open(out / "stability_sweeps.csv")))
+    assert [(r["factor"], float(r["value"]), float(r["btf_psnr_shadow_db"])) for r in swept] == [
+        ("dataset.noise", 0.0, 25.0), ("dataset.noise", 0.02, 23.0), ("dataset.noise", 0.05, 20.0)]
+    for name in ("presets.png", "stability_sweeps.png"):
+        assert (out / name).stat().st_size > 100
+    page = (out / "report.html").read_text()
+    assert "Stability of each stage (sweeps)" in page and "most accurate" in page
+
+
 def test_report_says_when_there_is_no_stability_csv(tmp_path):
     mr = _fake_multirun(tmp_path)
     out = tmp_path / "rep"
@@ -325,3 +357,20 @@ def test_every_suite_entry_composes_with_the_schema():
     families = {app.to_config(c).dataset.family for c in cfgs if c.dataset.kind == "synthetic"}
     assert families == {"stones", "bumps", "cracks", "weave", "grooves"}
     assert {app.to_config(c).dataset.kind for c in cfgs} == {"synthetic", "heightmap", "folder"}
+
+
+def test_each_stability_sweep_varies_one_charted_factor_that_composes():
+    sweeps = sorted((ROOT / "conf" / "experiment").glob("stability_*.yaml"))
+    assert len(sweeps) == 5
+    factors = set()
+    for path in sweeps:
+        params = dict(yaml.safe_load(path.read_text())["hydra"]["sweeper"]["params"])
+        assert params.pop("suite") in SUITE and params.pop("preset") in PRESETS
+        (key, values), = params.items()
+        assert key in report.STABILITY_KEYS, path.name
+        factors.add(key)
+        values = str(values).split(",")
+        assert len(values) >= 4
+        cfg, = _compose_all([[f"{key}={values[-1]}"]])
+        assert float(OmegaConf.select(cfg, key)) == float(values[-1])
+    assert factors == set(report.STABILITY_KEYS)  # every factor the report charts has its sweep

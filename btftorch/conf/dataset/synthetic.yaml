@@ -17,3 +17,5 @@ samples:
   seed: 0
   max_theta_l: 75
   max_theta_v: 60
+  # each sample records its light this many degrees off the true one (a calibration error)
+  calibration_deg: 0.0
