@@ -67,9 +67,31 @@ def ssim_map(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, 
     return kornia.metrics.ssim(images.float(), reference.float(), window, max_val=peak)
 
 
-def ssim(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0) -> float:
-    """Mean SSIM (kornia, Gaussian window) of images (N, C, H, W) against a reference of the same shape."""
-    return ssim_map(images, reference, window=window, peak=peak).mean().item()
+def ssim(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0,
+         mask: torch.Tensor | None = None) -> float:
+    """Mean SSIM (kornia, Gaussian window) of images (N, C, H, W) against a reference of the same shape.
+
+    mask: (H, W) bool, the valid texels; the mean is then over the texels whose whole window
+    is valid (a window that reaches an invalid texel would carry its values in).
+    """
+    values = ssim_map(images, reference, window=window, peak=peak)
+    if mask is None:
+        return values.mean().item()
+    inside = -torch.nn.functional.max_pool2d(-mask.float()[None, None], window, stride=1, padding=window // 2)
+    return values[(inside[0, 0] > 0.5).expand_as(values)].mean().item()
+
+
+def masked_psnr(images: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor, *, peak: float = 1.0) -> float:
+    """PSNR (dB) over the texels of mask (H, W) or (N, H, W) bool, all channels of images (N, C, H, W).
+
+    >>> a = torch.zeros(1, 3, 4, 4); b = a.clone(); b[..., 0] = 1.0
+    >>> mask = torch.ones(4, 4, dtype=torch.bool); mask[:, 0] = False
+    >>> masked_psnr(a, b, mask)
+    120.0
+    """
+    m = (mask[None] if mask.ndim == 2 else mask)[:, None].expand_as(images)
+    mse = (images - reference)[m].double().square().mean().clamp_min(1e-12)
+    return float(10 * torch.log10(peak ** 2 / mse))
 
 
 # ----------------------------------------------------------------------------- texture statistics

@@ -24,9 +24,9 @@ from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, Sce
 from .datasets import (
     Dataset,
     folder_dataset,
-    perturb_lights,
     heightmap_truth,
     parse_configs,
+    perturb_lights,
     random_configs,
     render_samples,
     sample_configs,
@@ -50,7 +50,8 @@ from .io import (
     write_manifest,
     write_sampleset,
 )
-from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr, ssim, ssim_map, texture_metrics
+from .metrics import (height_rmse, masked_psnr, normal_error_stats, normals_from_height, psnr, ssim, ssim_map,
+                      texture_metrics)
 from .render import Brdf, render
 from .viz import contact_sheet, energy_plot, height_panels, scene_panels
 
@@ -436,8 +437,10 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
         # Real data has no truth BTF: the captures kept out of every stage are predicted instead.
         predicted = btfsynth.synthesize(held.configs, samples.images, samples.configs, method=method,
                                         shading=shading, **options)[0].clamp(0, 1)
-        figures["accuracy"] = {"psnr_db": psnr(predicted, held.images.clamp(0, 1)),
-                               "ssim": ssim(predicted, held.images.clamp(0, 1)), "heldout_captures": len(held)}
+        captured, mask = held.images.clamp(0, 1), held.mask
+        figures["accuracy"] = {"psnr_db": psnr(predicted, captured) if mask is None else masked_psnr(
+                                   predicted, captured, mask),
+                               "ssim": ssim(predicted, captured, mask=mask), "heldout_captures": len(held)}
     if scored:
         figures["accuracy"] = {"psnr_db": 10 * math.log10(1 / max(sums["sse"] / len(names), 1e-12)),
                                "ssim": sums["ssim"] / len(names)}

@@ -136,7 +136,12 @@ def test_folder_captures_held_out_of_every_stage_score_the_btf(tmp_path):
     # A flat Lambertian surface: the recovered height, albedo and render predict any light.
     lights = torch.tensor([[t, p, 0, 0] for t in (20.0, 40, 60) for p in (0, 120, 240)], dtype=torch.float64)
     flat = render(torch.zeros(24, 24), torch.full((3, 24, 24), 0.5), torch.deg2rad(lights).float(), brdf=Brdf(0.0))
-    write_sampleset(tmp_path / "caps", SampleSet(images=flat.images, configs=torch.deg2rad(lights)))
+    # texels outside the mask hold junk, which must not count
+    mask = torch.ones(24, 24, dtype=torch.bool)
+    mask[:, :4] = False
+    images = flat.images.clone()
+    images[..., ~mask] = torch.rand(9, 3, 24, 4).flatten(2)
+    write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=torch.deg2rad(lights), mask=mask))
     cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}", "dataset.holdout=3",
                                   "btfsynth.method=render", "solver.max_iter=10", "solver.stages=1",
                                   "configs=ubo81:729", "output.contact_sheet=false"]))
