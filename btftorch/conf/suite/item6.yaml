@@ -1,8 +1,9 @@
 # @package _global_
 # Suite entry item6: a real RTI capture (a canvas painting with cracks, 321 x 321, 48 lights;
 # fixed camera). No ground truth: 8 captures are held out of every stage and the BTF's
-# prediction of them is the job's accuracy. The folder is looked up under $BTFTORCH_DATA (default
-# ../shared/data, relative to the folder you run in); when it is absent the job is listed as a skip with the note below, not a failed sweep.
+# prediction of them is the job's accuracy. The folder is looked up under $BTFTORCH_DATA
+# (default ../shared/data, relative to the folder you run in); when it is absent the job is
+# listed as a skip with the note below, not a failed sweep.
 defaults:
   - override /dataset: folder
   - override /solver: hfs_photo
@@ -12,6 +13,10 @@ dataset:
   isotropic: true
   # kept out of every stage and predicted by the BTF: the job's held-out PSNR
   holdout: 8
+# A captured object, not a rectified tile: its lights are absolute, so a sample rotated to
+# another azimuth shows the wrong image (isotropy holds for the material, not the object).
+btfsynth:
+  rotate: false
 stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: item6
