@@ -9,8 +9,8 @@ numbered job folders, a scripts/regress.py run folder, single runs). Written int
 * report.html: the page, with every figure and thumbnail embedded as a base64 PNG data URI
   (no server, no network, no external script or style sheet: open it from disk or mail it);
 * pareto.png: total time against the held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db)
-  of every job, coloured by preset, with the Pareto front (no other job is both faster and
-  more accurate) marked, for all jobs and per family;
+  of every job, coloured by preset, each entry's jobs joined and its Pareto front (no job of
+  the same entry is both faster and more accurate) circled, for all jobs and per family;
 * stage_times.png: each job's time split over its stages (stacked shares, total beside);
 * jobs.csv: one row per job (entry, family, preset, settings, status, accuracy, times,
   whether it is on the Pareto front);
@@ -296,7 +296,8 @@ def _label(job: dict, width: int = 48) -> str:
 
 
 def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
-    """Time against BTF PSNR, all jobs then per family, fronts marked; None when no job has a PSNR."""
+    """Time against BTF PSNR, all jobs then per family; each entry's jobs joined and its Pareto
+    front circled (job["pareto"]); None when no job has a PSNR."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -313,17 +314,20 @@ def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.0 * rows), squeeze=False)
     for ax, (name, group) in zip(axes.flat, groups):
         pts = [(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"]) for j in group]
-        front = pareto_front(pts)
+        for entry in sorted({j["entry"] for j in group}):
+            # one entry's jobs joined from fastest to slowest (the same data: comparable PSNR)
+            line = sorted(p for p, j in zip(pts, group) if j["entry"] == entry)
+            ax.plot(*zip(*line), color="#cccccc", lw=0.8, zorder=1)
         for preset in sorted({j["preset"] for j in group}):
             idx = [i for i, j in enumerate(group) if j["preset"] == preset]
             ax.scatter([pts[i][0] for i in idx], [pts[i][1] for i in idx], s=28,
                        color=PRESET_COLORS.get(preset, "#e7298a"), label=f"preset {preset}", zorder=3)
-        fx = [pts[i][0] for i in front]
-        fy = [pts[i][1] for i in front]
-        ax.step(fx, fy, where="post", color="black", lw=1, zorder=2, label="Pareto front")
-        ax.scatter(fx, fy, s=90, facecolors="none", edgecolors="black", zorder=4)
-        for i in front:
-            ax.annotate(group[i]["name"], pts[i], textcoords="offset points", xytext=(4, 4), fontsize=7)
+        front = [i for i, j in enumerate(group) if j.get("pareto")]
+        ax.scatter([pts[i][0] for i in front], [pts[i][1] for i in front], s=90, facecolors="none",
+                   edgecolors="black", zorder=4, label="on its entry's Pareto front")
+        if len(group) <= 12:
+            for i in front:
+                ax.annotate(group[i]["name"], pts[i], textcoords="offset points", xytext=(4, 4), fontsize=7)
         if max(p[0] for p in pts) > 10 * max(min(p[0] for p in pts), 1e-9):
             ax.set_xscale("log")
         ax.set_xlabel("total time (s)")
@@ -350,8 +354,9 @@ def _median(values: list[float]) -> float:
 
 def preset_summary(jobs: list[dict]) -> list[dict]:
     """Per preset, over the entries that every preset present has scored (so the rows compare
-    the same suite): medians and means of time and accuracy, and how often it is the most
-    accurate and the fastest."""
+    the same suite): medians and means of time and accuracy, the PSNR gain and time ratio
+    against the same entry at the reference preset (balanced when present), and how often it
+    is the most accurate and the fastest."""
     scored = [j for j in jobs if j["status"] == "ok" and not j["settings"] and j["preset"] in PRESET_ORDER
               and "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
     presets = [p for p in PRESET_ORDER if any(j["preset"] == p for j in scored)]
@@ -359,6 +364,7 @@ def preset_summary(jobs: list[dict]) -> list[dict]:
     for j in scored:
         by_entry.setdefault(j["entry"], {})[j["preset"]] = j
     entries = sorted(e for e, got in by_entry.items() if all(p in got for p in presets))
+    reference = "balanced" if "balanced" in presets else (presets[0] if presets else None)
     rows = []
     for p in presets:
         members = [by_entry[e][p]["figures"] for e in entries]
@@ -370,6 +376,13 @@ def preset_summary(jobs: list[dict]) -> list[dict]:
             if values:
                 row[f"median_{key}"] = _median(values)
                 row[f"mean_{key}"] = sum(values) / len(values)
+        # Entries differ by many dB among themselves: the steps between presets are read per entry.
+        gains = [by_entry[e][p]["figures"]["btf_psnr_db"] - by_entry[e][reference]["figures"]["btf_psnr_db"]
+                 for e in entries]
+        ratios = [by_entry[e][p]["figures"]["time_total_s"] / by_entry[e][reference]["figures"]["time_total_s"]
+                  for e in entries]
+        row.update(reference=reference, median_gain_db=_median(gains), mean_gain_db=sum(gains) / len(gains),
+                   min_gain_db=min(gains), max_gain_db=max(gains), median_time_ratio=_median(ratios))
         row["most_accurate"] = sum(max(presets, key=lambda q: by_entry[e][q]["figures"]["btf_psnr_db"]) == p
                                    for e in entries)
         row["fastest"] = sum(min(presets, key=lambda q: by_entry[e][q]["figures"]["time_total_s"]) == p
@@ -379,7 +392,8 @@ def preset_summary(jobs: list[dict]) -> list[dict]:
 
 
 def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | None:
-    """Each entry's presets joined (thin), the presets' medians over the suite on top (large)."""
+    """Each entry's presets joined (thin, PSNR as the gain over its own reference-preset job),
+    the presets' medians on top (large, with the range of the gains)."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -387,7 +401,7 @@ def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | N
 
     if not summary:
         return None
-    presets = [r["preset"] for r in summary]
+    presets, reference = [r["preset"] for r in summary], summary[0]["reference"]
     by_entry: dict = {}
     for j in jobs:
         if j["status"] == "ok" and not j["settings"] and j["preset"] in presets and "btf_psnr_db" in j["figures"]:
@@ -395,18 +409,25 @@ def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | N
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
     for entry, got in sorted(by_entry.items()):
         if all(p in got for p in presets):
-            ax.plot([got[p]["time_total_s"] for p in presets], [got[p]["btf_psnr_db"] for p in presets],
+            base = got[reference]["btf_psnr_db"]
+            ax.plot([got[p]["time_total_s"] for p in presets], [got[p]["btf_psnr_db"] - base for p in presets],
                     color="#bbbbbb", lw=0.8, zorder=1)
     for r in summary:
-        ax.scatter(r["median_time_total_s"], r["median_btf_psnr_db"], s=140, zorder=3,
+        low, high = r["median_gain_db"] - r["min_gain_db"], r["max_gain_db"] - r["median_gain_db"]
+        ax.errorbar(r["median_time_total_s"], r["median_gain_db"], yerr=[[low], [high]], fmt="none",
+                    ecolor=PRESET_COLORS.get(r["preset"], "#e7298a"), elinewidth=1.2, capsize=4, zorder=2)
+        ax.scatter(r["median_time_total_s"], r["median_gain_db"], s=140, zorder=3,
                    color=PRESET_COLORS.get(r["preset"], "#e7298a"), edgecolors="black",
-                   label=f"{r['preset']}: median {r['median_time_total_s']:.0f} s, {r['median_btf_psnr_db']:.1f} dB")
-    ax.plot([r["median_time_total_s"] for r in summary], [r["median_btf_psnr_db"] for r in summary],
+                   label=f"{r['preset']}: median {r['median_time_total_s']:.0f} s, "
+                         f"{r['median_gain_db']:+.2f} dB (mean {r['mean_gain_db']:+.2f})")
+    ax.plot([r["median_time_total_s"] for r in summary], [r["median_gain_db"] for r in summary],
             color="black", lw=1.5, zorder=2)
+    ax.axhline(0, color="black", lw=0.5)
     ax.set_xscale("log")
     ax.set_xlabel("total time per job (s, log)")
-    ax.set_ylabel("held-out BTF PSNR (dB)")
-    ax.set_title(f"presets over {summary[0]['entries']} suite entries (grey: one entry's presets joined)", fontsize=9)
+    ax.set_ylabel(f"BTF PSNR minus the same entry's at {reference} (dB)")
+    ax.set_title(f"presets over {summary[0]['entries']} suite entries (grey: one entry; bars: range over "
+                 "entries)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(title, fontsize=8)
@@ -621,7 +642,8 @@ CSV_FIELDS = ["job", "entry", "family", "variant", "preset", "settings", "status
 
 PRESET_FIELDS = ["preset", "entries"] + [f"{stat}_{key}" for key in (
     "time_total_s", "btf_psnr_db", "btf_psnr_shadow_db", "btf_ssim", "normal_mean_deg")
-    for stat in ("median", "mean")] + ["most_accurate", "fastest"]
+    for stat in ("median", "mean")] + ["reference", "median_gain_db", "mean_gain_db", "min_gain_db", "max_gain_db",
+                                       "median_time_ratio", "most_accurate", "fastest"]
 
 CSS = """
 body{font-family:sans-serif;margin:1.2em;color:#222;max-width:1600px}
@@ -654,8 +676,12 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
     title = f"{', '.join(str(f) for f in folders)}\n{machine_text}"
 
     scored = [j for j in jobs if "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
-    on_front = {id(scored[i]) for i in pareto_front([(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"])
-                                                     for j in scored])}
+    # Fronts are per entry: PSNR compares jobs on the same data only.
+    on_front = set()
+    for entry in {j["entry"] for j in scored}:
+        mine = [j for j in scored if j["entry"] == entry]
+        on_front |= {id(mine[i]) for i in pareto_front([(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"])
+                                                        for j in mine])}
     for j in jobs:
         j["pareto"] = id(j) in on_front
 
@@ -705,9 +731,11 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
 
     parts.append("<h2>Time against held-out BTF PSNR (Pareto front)</h2>")
     if "pareto.png" in charts:
-        parts.append("<p class='note'>Each point a job (colour: preset); circled and joined: the Pareto front "
-                     "(no other job both faster and more accurate). Per-family panels follow the overall one. "
-                     "PSNR is stages.btfsynth.accuracy.psnr_db (synthetic and height-map data only).</p>")
+        parts.append("<p class='note'>Each point a job (colour: preset); grey lines join the jobs of one suite "
+                     "entry (the same data, so their PSNRs compare); circled: on its entry's Pareto front (no "
+                     "job of the same entry both faster and more accurate). Per-family panels follow the overall "
+                     "one. PSNR is stages.btfsynth.accuracy.psnr_db: against the ground-truth BTF for synthetic "
+                     "and height-map data, on held-out captures (dataset.holdout) for real ones.</p>")
         parts.append(_img(charts["pareto.png"], "Pareto chart", "chart"))
     else:
         parts.append("<p>No job has a held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db): no Pareto chart.</p>")
@@ -715,15 +743,21 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
     parts.append("<h2>Presets</h2>")
     if summary:
         parts.append("<p class='note'>Over the suite entries every preset scored (jobs without other settings). "
-                     "Read it as the price of each step up: the black line joins the presets' medians; a grey "
-                     "line is one entry. Most accurate / fastest: on how many entries that preset won.</p>")
+                     "Read it as the price of each step: PSNR is shown as the gain over the same entry's job at "
+                     f"{esc(summary[0]['reference'])} (entries differ by tens of dB among themselves), the "
+                     "black line joins the presets' medians, bars span the entries, a grey line is one entry. "
+                     "Most accurate / fastest: on how many entries that preset won.</p>")
         if "presets.png" in charts:
             parts.append(_img(charts["presets.png"], "presets on the time-accuracy curve", "chart"))
         cols = [("preset", "preset"), ("entries", "entries"), ("median total (s)", "median_time_total_s"),
                 ("mean total (s)", "mean_time_total_s"), ("median PSNR (dB)", "median_btf_psnr_db"),
                 ("mean PSNR (dB)", "mean_btf_psnr_db"), ("mean shadow PSNR (dB)", "mean_btf_psnr_shadow_db"),
                 ("mean SSIM", "mean_btf_ssim"), ("mean normal error (deg)", "mean_normal_mean_deg"),
+                ("median gain (dB)", "median_gain_db"), ("mean gain (dB)", "mean_gain_db"),
+                ("gain range (dB)", "gain_range"), ("median time ratio", "median_time_ratio"),
                 ("most accurate", "most_accurate"), ("fastest", "fastest")]
+        for r in summary:
+            r["gain_range"] = f"{r['min_gain_db']:+.2f} to {r['max_gain_db']:+.2f}"
         parts.append(_table([h for h, _ in cols], [[esc(_fmt(r.get(k))) for _, k in cols] for r in summary]))
     else:
         parts.append("<p>No suite entry was scored at every preset present.</p>")

@@ -272,6 +272,11 @@ def test_report_places_each_preset_and_charts_the_stability_sweeps(tmp_path):
     assert [rows[p]["entries"] for p in ("fast", "balanced", "best")] == ["2", "2", "2"]
     assert float(rows["fast"]["median_time_total_s"]) == 11 and float(rows["balanced"]["median_btf_psnr_db"]) == 28
     assert float(rows["best"]["mean_btf_psnr_db"]) == 28
+    # per entry against balanced: a +1, b -1 dB; a 90/40, b 70/60 of the time
+    assert rows["best"]["reference"] == "balanced" and float(rows["best"]["mean_gain_db"]) == 0
+    assert (float(rows["best"]["min_gain_db"]), float(rows["best"]["max_gain_db"])) == (-1, 1)
+    assert float(rows["fast"]["median_gain_db"]) == -6 and float(rows["balanced"]["median_gain_db"]) == 0
+    assert float(rows["best"]["median_time_ratio"]) == pytest.approx((90 / 40 + 70 / 60) / 2, abs=1e-5)
     assert [rows[p]["most_accurate"] for p in ("fast", "balanced", "best")] == ["0", "1", "1"]
     assert rows["fast"]["fastest"] == "2"
     swept = list(__import__("csv").DictReader(open(out / "stability_sweeps.csv")))
