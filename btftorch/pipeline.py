@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import platform
+import sys
 import time
 from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
@@ -84,6 +85,17 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
+
+
+def peak_rss_mib() -> float | None:
+    """The process's peak resident memory so far (MiB; None where the platform cannot say).
+    A sweep worker that ran earlier jobs reports the largest of them too."""
+    try:
+        import resource  # noqa: PLC0415 - POSIX only
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024 if sys.platform == "darwin" else 1024)  # bytes on macOS, KiB on Linux
 
 
 def use_compile(setting: str, pixels: int) -> bool:
@@ -637,6 +649,7 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
         metrics["stages"][stage] = figures
         log.info("stage %s done in %.2f s", stage, figures["time_s"])
     metrics["time_total_s"] = time.perf_counter() - start
+    metrics["peak_rss_mib"] = peak_rss_mib()
     _write_metrics(out, metrics)
     return metrics
 

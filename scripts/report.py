@@ -227,6 +227,8 @@ def figures_of(metrics: dict) -> dict:
     f: dict = {}
     if "time_total_s" in metrics:
         f["time_total_s"] = metrics["time_total_s"]
+    if isinstance(metrics.get("peak_rss_mib"), (int, float)):
+        f["peak_rss_mib"] = metrics["peak_rss_mib"]
     for stage, figures in stages.items():
         if isinstance(figures, dict) and isinstance(figures.get("time_s"), (int, float)):
             f[f"time_{stage}_s"] = figures["time_s"]
@@ -633,7 +635,7 @@ FAMILY_COLUMNS = [
     ("synth hist W1", "synth_hist_w1"), ("synth spectrum", "synth_spectrum_dist"),
     ("synth coherence", "synth_coherence"), ("synth completeness", "synth_completeness"),
     ("synth largest copy", "synth_largest_copy"), ("scene PSNR (dB)", "scene_psnr_db"),
-    ("total (s)", "time_total_s"),
+    ("total (s)", "time_total_s"), ("peak RSS (MiB)", "peak_rss_mib"),
 ] + [(f"{s} (s)", f"time_{s}_s") for s in STAGE_ORDER] + [("s / BTF image", "btf_time_per_image_s")]
 
 CSV_FIELDS = ["job", "entry", "family", "variant", "preset", "settings", "status", "failure_stage",

@@ -358,7 +358,7 @@ def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
 
 def test_a_finished_run_of_the_same_config_is_not_run_again(tmp_path):
     first = pipeline.run(_btf_job(), tmp_path)
-    assert len(first["config_sha256"]) == 64
+    assert len(first["config_sha256"]) == 64 and first["peak_rss_mib"] > 100  # torch alone takes more
     assert pipeline.run(_btf_job(), tmp_path) == first  # returned as recorded, nothing recomputed
     # threads do not change results, so they do not change the config's identity
     assert pipeline.run(_btf_job("threads=1"), tmp_path) == first
