@@ -114,8 +114,6 @@ RULES: list[tuple[str, dict]] = [
     ("*outlier_share", {"direction": "info", "abs": 0.02}),
     ("*nearest_distance_max", {"direction": "info", "abs": 1e-6, "rel": 0.01}),
     ("*mean_removed", {"direction": "info", "abs": 1e-3}),
-    # the process's peak so far: in one regress process it carries the jobs before
-    ("peak_rss_mib", {"direction": "info", "rel": 0.25, "unit": "MiB"}),
 ]
 DEFAULT_NUMBER = {"direction": "info", "abs": 1e-6, "rel": 0.05}
 DEFAULT_OTHER = {"direction": "same"}

@@ -79,8 +79,8 @@ STABILITY_FIGURES = [("normal_mean_deg", "hfs: normal error, mean (deg)"),
                      ("synth_coherence", "heightsynth: coherence"),
                      ("btf_psnr_db", "btfsynth: held-out PSNR (dB)"),
                      ("btf_psnr_shadow_db", "btfsynth: PSNR in cast shadow (dB)")]
-# (threads and resume change how a job runs, not its results)
-HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra", "threads=", "resume=")
+# (an experiment names the sweep; threads and resume change how a job runs, not its results)
+HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra", "+experiment=", "threads=", "resume=")
 
 # --------------------------------------------------------------------------- collecting
 
