@@ -480,10 +480,10 @@ def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple
         if crop < 16:
             raise BtfInputError(f"btfsynth.select_crop must be at least 16 texels (or null), got {crop}")
         h, w = images.shape[-2:]
-        top, left = max(0, (h - crop) // 2), max(0, (w - crop) // 2)
-        if (h, w) != (min(h, crop), min(w, crop)):
-            # A crop of a tile no longer wraps around.
+        if h > crop or w > crop:
+            top, left = max(0, (h - crop) // 2), max(0, (w - crop) // 2)
             window = (slice(top, top + crop), slice(left, left + crop))
+            # A crop of a tile no longer wraps around.
             images, periodic = images[..., window[0], window[1]], False
             mask = None if mask is None else mask[window]
     kept = SampleSet(images=images, configs=samples.configs, light_intensity=samples.light_intensity,

@@ -354,18 +354,25 @@ def _median(values: list[float]) -> float:
     return v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
 
 
-def preset_summary(jobs: list[dict]) -> list[dict]:
-    """Per preset, over the entries that every preset present has scored (so the rows compare
-    the same suite): medians and means of time and accuracy, the PSNR gain and time ratio
-    against the same entry at the reference preset (balanced when present), and how often it
-    is the most accurate and the fastest."""
+def _preset_jobs(jobs: list[dict]) -> tuple[list[str], dict]:
+    """The presets present, and {entry: {preset: job}} for the entries scored at all of them
+    (jobs with no setting beyond suite and preset)."""
     scored = [j for j in jobs if j["status"] == "ok" and not j["settings"] and j["preset"] in PRESET_ORDER
               and "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
     presets = [p for p in PRESET_ORDER if any(j["preset"] == p for j in scored)]
     by_entry: dict = {}
     for j in scored:
         by_entry.setdefault(j["entry"], {})[j["preset"]] = j
-    entries = sorted(e for e, got in by_entry.items() if all(p in got for p in presets))
+    return presets, {e: got for e, got in by_entry.items() if all(p in got for p in presets)}
+
+
+def preset_summary(jobs: list[dict]) -> list[dict]:
+    """Per preset, over the entries that every preset present has scored (so the rows compare
+    the same suite): medians and means of time and accuracy, the PSNR gain and time ratio
+    against the same entry at the reference preset (balanced when present), and how often it
+    is the most accurate and the fastest."""
+    presets, by_entry = _preset_jobs(jobs)
+    entries = sorted(by_entry)
     reference = "balanced" if "balanced" in presets else (presets[0] if presets else None)
     rows = []
     for p in presets:
@@ -403,17 +410,14 @@ def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | N
 
     if not summary:
         return None
-    presets, reference = [r["preset"] for r in summary], summary[0]["reference"]
-    by_entry: dict = {}
-    for j in jobs:
-        if j["status"] == "ok" and not j["settings"] and j["preset"] in presets and "btf_psnr_db" in j["figures"]:
-            by_entry.setdefault(j["entry"], {})[j["preset"]] = j["figures"]
+    reference = summary[0]["reference"]
+    presets, by_entry = _preset_jobs(jobs)
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
-    for entry, got in sorted(by_entry.items()):
-        if all(p in got for p in presets):
-            base = got[reference]["btf_psnr_db"]
-            ax.plot([got[p]["time_total_s"] for p in presets], [got[p]["btf_psnr_db"] - base for p in presets],
-                    color="#bbbbbb", lw=0.8, zorder=1)
+    for _, got in sorted(by_entry.items()):
+        figures = {p: got[p]["figures"] for p in presets}
+        base = figures[reference]["btf_psnr_db"]
+        ax.plot([figures[p]["time_total_s"] for p in presets], [figures[p]["btf_psnr_db"] - base for p in presets],
+                color="#bbbbbb", lw=0.8, zorder=1)
     for r in summary:
         low, high = r["median_gain_db"] - r["min_gain_db"], r["max_gain_db"] - r["median_gain_db"]
         ax.errorbar(r["median_time_total_s"], r["median_gain_db"], yerr=[[low], [high]], fmt="none",
