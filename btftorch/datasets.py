@@ -161,7 +161,6 @@ def perturb_lights(configs: torch.Tensor, degrees: float, *, seed: int) -> torch
     a = math.radians(degrees)
     rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
     rotated[:, 2] = rotated[:, 2].clamp_min(math.cos(math.radians(89.0)))
-    rotated = rotated / rotated.norm(dim=1, keepdim=True)
     theta, phi = angles(rotated)
     out = configs.clone()
     out[:, 0], out[:, 1] = theta.to(configs.dtype), phi.to(configs.dtype)

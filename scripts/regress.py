@@ -62,8 +62,8 @@ from _bench import write_bytes, write_csv  # noqa: E402
 REFERENCE = ROOT / "benchmarks" / "regression_reference.json"
 
 #: Tiny sizes every synthetic job shares (synthetic only: heightmap and folder have no size or samples).
-TINY_SOLVER = ["configs=ubo81:729", "solver.max_iter=5", "solver.stages=1", "solver.heldout=4", "heightsynth.size=[32,32]",
-               "btfsynth.block_sizes=[8,4]"]
+TINY_SOLVER = ["configs=ubo81:729", "solver.max_iter=5", "solver.stages=1", "solver.heldout=4",
+               "heightsynth.size=[32,32]", "btfsynth.block_sizes=[8,4]"]
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=6", *TINY_SOLVER]
 
 #: name -> overrides. "{run}" is this run's folder (a folder job reads an earlier job's samples).

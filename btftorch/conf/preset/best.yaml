@@ -1,8 +1,9 @@
 # @package _global_
 # Preset best: accuracy first, at about 1.2x the balanced job's time. The resolution stays
-# balanced's (128 x 128 synthetic surfaces; a capture averaged 4 x 4): 256 x 256 made the
-# height recovery alone 8x slower (BENCHMARKS.md, evaluation suite), and the size of the
-# BTF is the job's to choose (dataset.size, dataset.downsample), not a quality knob.
+# balanced's (128 x 128 synthetic surfaces; a capture averaged 4 x 4): at 256 x 256 the
+# height recovery alone took 490 s against balanced's 98 s (BENCHMARKS.md, evaluation
+# suite), and the size of the BTF is the job's to choose (dataset.size,
+# dataset.downsample), not a quality knob.
 # Height from shading in 3 continuation stages of up to 80 L-BFGS iterations (BENCHMARKS.md:
 # 0.16 against 0.18 deg at 1.4x the time; more pyramid levels measured worse from the
 # baseline start, so levels stays 1); btfsynth.method=auto on 6 held-out samples, k 4,
