@@ -68,8 +68,10 @@ __all__ = ["BlockCopy", "ALIGN_METHODS", "LUMINANCE", "to_gray", "align_gray", "
 
 ALIGN_METHODS = ("meanstd", "histogram", "none")
 #: Unfilled pixels at or below which a pass picks its candidates from the matrix of their
-#: conflicts instead of by windowed maxima over the image.
-_SPARSE_LIMIT = 1024
+#: conflicts instead of by windowed maxima over the image. The matrix costs n^2 a round:
+#: at 1024 it made half of a 32 x 32 block copy's time; 64 measured fastest at 32 to 256 a
+#: side (both ways pick the same candidates).
+_SPARSE_LIMIT = 64
 #: Candidates per convolution over the whole reference: more make its output outgrow the
 #: caches (measured: throughput halves or worse from 64 at 256 x 256).
 _CONV_BATCH = 32

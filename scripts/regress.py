@@ -1,6 +1,6 @@
 """Scripted regression: a small, fast subset of the suite against stored reference figures.
 
-    scripts/regress.py [--jobs a,b] [--out DIR] [--reference PATH] [--all] [--strict-times]
+    scripts/regress.py [--jobs a,b] [--out DIR] [--reference PATH] [--all] [--strict-times] [--fail-on-times]
     scripts/regress.py --update --reason "why the figures moved" [--jobs a,b]
     scripts/regress.py --from DIR            # compare a finished run folder again, no runs
 
@@ -14,11 +14,15 @@ with its direction and tolerance beside it:
 
 * higher (PSNR, SSIM): may not drop by more than abs + rel x |reference|;
 * lower (normal error, height RMSE, texture distances): may not grow by more than that;
-* time (every *time* figure): may not grow by more than rel (50%) plus a floor (abs seconds),
-  against the reference scaled by the machine's load: a fixed torch workload is timed before
-  and after each job, and the reference time is multiplied by (calibration now) / (calibration
-  when the reference was made), within [1, 4] (it only loosens); times are not held against
-  a reference written on another processor / core count / thread count unless --strict-times;
+* time (every *time* figure): compared against rel (50%) plus a floor (abs seconds) of the
+  reference scaled by the machine's load: a fixed torch workload is timed before and after
+  each job, and the reference time is multiplied by (calibration now) / (calibration when the
+  reference was made), within [1, 4] (it only loosens). A time past its tolerance is printed
+  as "slower" and never fails the run: wall clocks of tiny jobs on a shared machine spread
+  wider than any tolerance that would still catch a real slowdown, and CI's verdict must not
+  depend on noise. --fail-on-times makes "slower" a failure, for a person checking speed by
+  hand on a quiet machine. Times are not compared at all against a reference written on
+  another processor / core count / thread count unless --strict-times;
 * same (counts, sizes, the status of the job, strings): must be equal;
 * info (fitted lobe, outlier share, held-out scores of the candidates, the method auto chose):
   printed when it moved beyond its tolerance, never a failure.
@@ -117,8 +121,10 @@ RULES: list[tuple[str, dict]] = [
 ]
 DEFAULT_NUMBER = {"direction": "info", "abs": 1e-6, "rel": 0.05}
 DEFAULT_OTHER = {"direction": "same"}
-#: Verdicts that make the run fail.
+#: Verdicts that make the run fail ("slower" joins them with --fail-on-times).
 FAILING = ("regressed", "missing", "setting", "failed", "no job")
+#: A time past its tolerance: printed, a failure only with --fail-on-times.
+SLOWER = "slower"
 MACHINE_KEYS = ("cpu", "cpu_count", "torch_threads")
 #: Config keys that are words about a job or how it runs, not settings that change its figures.
 SETTINGS_IGNORED = ("suite.note", "resume")
@@ -212,9 +218,10 @@ def allowed(ref: dict) -> float:
 def compare_figure(name: str, ref: dict, current, *, times: bool = True, load: float = 1.0) -> tuple[str, str]:
     """(verdict, delta text) of one figure against its stored entry.
 
-    verdicts: same, improved, regressed, moved (info), missing (not reported any more), and
-    'not compared' (times on another machine). `load`: a time's reference is scaled by it
-    (how much slower the machine runs the calibration now than when the reference was made).
+    verdicts: same, improved, regressed, moved (info), missing (not reported any more), slower
+    (a time past its tolerance) and 'not compared' (times on another machine). `load`: a
+    time's reference is scaled by it (how much slower the machine runs the calibration now
+    than when the reference was made).
     """
     if current is _ABSENT:
         return "missing", "not reported"
@@ -247,7 +254,7 @@ def compare_figure(name: str, ref: dict, current, *, times: bool = True, load: f
         return "not compared", text
     worse = -delta if direction == "higher" else delta  # lower and time: growth is worse
     if worse > tol:
-        return "regressed", text
+        return (SLOWER if direction == "time" else "regressed"), text
     if -worse > tol:
         return "improved", text
     return "same", text
@@ -327,8 +334,10 @@ def machine_matches(a: dict, b: dict) -> bool:
     return all(a.get(k) == b.get(k) for k in MACHINE_KEYS)
 
 
-def failed(rows: list[dict]) -> list[dict]:
-    return [r for r in rows if r["verdict"] in FAILING]
+def failed(rows: list[dict], *, times_fail: bool = False) -> list[dict]:
+    """The rows that fail the run; times past their tolerance only when `times_fail`."""
+    failing = FAILING + ((SLOWER,) if times_fail else ())
+    return [r for r in rows if r["verdict"] in failing]
 
 
 def make_reference(current: dict, old: dict | None, *, reason: str, jobs: list[str] | None = None) -> dict:
@@ -508,7 +517,7 @@ def print_table(rows: list[dict], *, every: bool = False) -> None:
     print("  ".join(h.ljust(w) for h, w in zip(head, widths)) + "  " + head[-1])
     for r in shown:
         cells = [_short(r[k]) for k in ("job", "figure", "reference", "current", "verdict")]
-        tail = r["delta"] + (f" [{r['rule']}]" if r["verdict"] in FAILING + ("improved", "moved") and r["rule"]
+        tail = r["delta"] + (f" [{r['rule']}]" if r["verdict"] in FAILING + (SLOWER, "improved", "moved") and r["rule"]
                              else "")
         print("  ".join(c[:w].ljust(w) for c, w in zip(cells, widths)) + "  " + tail)
 
@@ -524,6 +533,8 @@ def main(argv=None) -> int:
     p.add_argument("--reason", help="why the reference changes (stored with the date)")
     p.add_argument("--all", action="store_true", help="print every figure, not only those that moved")
     p.add_argument("--strict-times", action="store_true", help="compare times even on another machine")
+    p.add_argument("--fail-on-times", action="store_true",
+                   help="a time past its tolerance fails the run (by hand on a quiet machine; never in CI)")
     args = p.parse_args(argv)
     if args.update and not (args.reason and args.reason.strip()):
         p.error("--update needs --reason \"...\" (stored in the reference with the date)")
@@ -569,13 +580,17 @@ def main(argv=None) -> int:
     print_table(rows, every=args.all)
     write_csv(run_dir / "regress.csv", ["job", "figure", "reference", "current", "verdict", "delta", "rule"],
               [{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()} for r in rows])
-    bad = failed(rows)
+    bad = failed(rows, times_fail=args.fail_on_times)
     counts = {v: sum(r["verdict"] == v for r in rows) for v in sorted({r["verdict"] for r in rows})}
     print(f"{len(rows)} figures: " + ", ".join(f"{n} {v}" for v, n in counts.items())
           + f"; reference of {reference.get('updated', '?')} ({reference.get('reason', '')})")
     print(f"details: {run_dir / 'regress.csv'}; report: scripts/report.py {run_dir}")
+    slower = [r for r in rows if r["verdict"] == SLOWER]
+    if slower and not args.fail_on_times:
+        print(f"{len(slower)} time(s) past their tolerance, reported only (--fail-on-times makes them fail)")
     if bad:
-        print(f"REGRESSION: {len(bad)} figure(s) failed their tolerance")
+        print(f"REGRESSION: {len(bad)} figure(s) failed their tolerance: "
+              + ", ".join(f"{r['job']} {r['figure']}" for r in bad[:10]) + (" ..." if len(bad) > 10 else ""))
         return 1
     print("no regression")
     return 0

@@ -86,7 +86,7 @@ def test_direction_matters_and_tolerances_hold():
     assert v[psnr] == v[err] == v[t] == "same"
     # beyond it, the bad way: regressions
     v = _verdicts(ref, _current(figures={psnr: 19.4, err: 3.6, t: 17.5}))
-    assert v[psnr] == v[err] == v[t] == "regressed"
+    assert v[psnr] == v[err] == "regressed" and v[t] == "slower"
     # beyond it, the good way: improvements, not failures
     rows = regress.compare(ref, _current(figures={psnr: 21.0, err: 2.0, t: 4.0}))
     assert {r["figure"]: r["verdict"] for r in rows}[psnr] == "improved"
@@ -115,12 +115,53 @@ def test_times_from_another_machine_are_not_held_against_it():
     ref = regress.make_reference(_current(), None, reason="test")
     other = _current(machine={"cpu_count": 16}, figures={"time_total_s": 100.0})
     assert _verdicts(ref, other)["time_total_s"] == "not compared"
-    assert _verdicts(ref, other, strict_times=True)["time_total_s"] == "regressed"
+    assert _verdicts(ref, other, strict_times=True)["time_total_s"] == "slower"
     # a busy machine: the calibration workload ran 2x slower, so 2x the time is no regression
     slow = _current(figures={"time_total_s": 21.0}, calibration=0.4)
     assert _verdicts(ref, slow)["time_total_s"] == "same"
-    assert _verdicts(ref, _current(figures={"time_total_s": 21.0}))["time_total_s"] == "regressed"
-    assert _verdicts(ref, _current(figures={"time_total_s": 35.0}, calibration=0.4))["time_total_s"] == "regressed"
+    assert _verdicts(ref, _current(figures={"time_total_s": 21.0}))["time_total_s"] == "slower"
+    assert _verdicts(ref, _current(figures={"time_total_s": 35.0}, calibration=0.4))["time_total_s"] == "slower"
+    # slower is reported, and fails only when asked (--fail-on-times)
+    rows = regress.compare(ref, _current(figures={"time_total_s": 35.0}))
+    assert not regress.failed(rows) and [r["figure"] for r in regress.failed(rows, times_fail=True)] == [
+        "time_total_s"]
+
+
+def _as_current(reference: dict) -> dict:
+    """A run that reproduces every figure of a stored reference exactly (the `current` shape)."""
+    return {"machine": reference["machine"],
+            "jobs": {name: {"overrides": job["overrides"], "settings": job["settings"],
+                            "calibration_s": job["calibration_s"],
+                            "figures": {k: v["value"] for k, v in job["figures"].items()}}
+                     for name, job in reference["jobs"].items()}}
+
+
+def test_the_gate_fails_on_an_accuracy_figure_and_only_reports_times(tmp_path, capsys):
+    stored = json.loads(regress.REFERENCE.read_text())
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "current.json").write_text(json.dumps(_as_current(stored)))
+
+    def gate(reference: dict, *flags: str) -> tuple[int, str]:
+        path = tmp_path / "reference.json"
+        path.write_text(json.dumps(reference))
+        code = regress.main(["--from", str(run), "--reference", str(path), *flags])
+        return code, capsys.readouterr().out
+
+    assert gate(stored)[0] == 0
+    job, figure = "stones_glossy_fast", "btfsynth.accuracy.psnr_db"
+    perturbed = json.loads(json.dumps(stored))
+    entry = perturbed["jobs"][job]["figures"][figure]
+    entry["value"] += regress.allowed(entry) + 0.1  # the run now reads as a drop past the tolerance
+    code, out = gate(perturbed)
+    assert code == 1 and f"{job} {figure}" in out.split("REGRESSION")[1]
+    # a time ten times over its reference: printed as slower, a failure only with --fail-on-times
+    timed = json.loads(json.dumps(stored))
+    clock = timed["jobs"][job]["figures"]["time_total_s"]
+    clock["value"] /= 10
+    code, out = gate(timed)
+    assert code == 0 and "slower" in out and "time_total_s" in out
+    assert gate(timed, "--fail-on-times")[0] == 1
 
 
 def test_update_keeps_hand_edited_tolerances_and_records_the_reason(tmp_path, capsys):
