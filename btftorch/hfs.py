@@ -35,6 +35,7 @@ import torch.nn.functional as F
 
 from .errors import BtfInputError
 from .geometry import config_directions
+from .hfs_options import HfsOptions
 from .metrics import normals_from_height
 from .render import Brdf, ggx_lobe, render
 
@@ -56,34 +57,6 @@ GLOSSY_RESIDUAL = 0.15
 #: Rougher lobes vary with the normal almost like Lambert does and trade off against the
 #: albedo: fitted to Lambertian images they take large, meaningless values.
 ROUGHNESS_GRID = tuple(round(0.04 * 12.5 ** (i / 9), 4) for i in range(10))
-
-
-@dataclass
-class HfsOptions:
-    """Weights and schedules of :func:`solve`; every length is in texels of the finest level.
-
-    levels > 1 solves coarse to fine; measured so far it helps a flat start but loses detail
-    of a baseline start (downsampled images are not images of the downsampled surface), so
-    the default is one level from the baseline.
-    """
-
-    levels: int = 1
-    stages: int = 3
-    smoothness: float = 0.001
-    smoothness_decay: float = 0.3
-    albedo_prior: float = 1e-3
-    edge_sigma: float = 0.2
-    max_iter: int = 40
-    history: int = 10
-    line_search_evals: int = 25
-    shadow_ratio: float = 0.4
-    highlight_margin: float = 0.1
-    shadow_weight: float = 0.02
-    highlight_weight: float = 0.02
-    attached_cos: float = 0.05
-    cast_shadows: bool = True
-    init: str = "baseline"  # baseline | robust (trimmed least squares) | flat
-    specular: str = "fit"  # fit: a global GGX lobe joins the model | off: Lambert only
 
 
 @dataclass
@@ -404,7 +377,16 @@ def _start(name: str, images, lights, e):
         return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
     trim = 0.25 if name == "robust" else 0.0
     n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
-    return torch.nan_to_num(integrate_normals(n0)), rho0
+    z0 = integrate_normals(n0)
+    _check_finite(z0, f"the {name} start (least-squares normals, integrated)")
+    return z0, rho0
+
+
+def _check_finite(z: torch.Tensor, where: str) -> None:
+    """Refuse a height that is not finite where it appears, before the renderer sees it."""
+    bad = ~torch.isfinite(z)
+    if bad.any():
+        raise RuntimeError(f"height from shading: {where} holds {int(bad.sum())} non-finite heights")
 
 
 def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tensor | None = None,
@@ -462,7 +444,7 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
         warnings.append(f"the {model} model leaves a relative RMS residual of {rel:.2f} on normal samples")
     for msg in warnings:
         log.warning("%s", msg)
-    z = torch.nan_to_num(z - z.mean())
+    z = z - z.mean()
     return HfsResult(height=z, albedo=torch.nan_to_num(albedo), classes=classes, weights=weights,
                      residual=torch.nan_to_num(residual), energy=energy, warnings=warnings,
                      brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness))
@@ -560,6 +542,7 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
             if last - value <= 1e-9 * max(1.0, abs(last)):
                 break
             last = value
+        _check_finite(z.detach(), f"level {level}, stage {stage} (after {len(energy)} iterations in all)")
         with torch.no_grad():
             hits = _hit_grid(z.detach(), configs)
             _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,

@@ -22,6 +22,7 @@ surface is kept as the reference.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -31,11 +32,25 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from .conventions import BOUNDARIES
+from .errors import BtfInputError
 from .geometry import config_directions
 from .metrics import height_slopes
 
-#: A ray counts as having left a cell this far (texels) past the computed exit.
+log = logging.getLogger(__name__)
+
+#: Tolerance of the traversal, along the ray (texels of t): a ray this close to a cell
+#: border, ahead of it, is taken to be in the next cell, and hits this far past a cell's
+#: exit count in the cell. It grows with the float32 rounding of the ray's position (see
+#: _ahead), so that every step crosses a border however far the ray has gone.
 _ADVANCE = 1e-4
+#: ... plus this share of the magnitudes in o + t d: 16 float32 ulps, a margin over the few
+#: ulps that computing a position and its exit distance can lose.
+_ROUNDING = 2.0 ** -19
+#: A march of more steps than this per ray is refused before it starts (a relief whose rays
+#: cross millions of cells: a height map given in the wrong unit); above _WARN_STEPS it
+#: is warned about.
+MAX_STEPS = 1_000_000
+_WARN_STEPS = 100_000
 #: Shadow rays start this high (texels) above their hit point, against self-shadowing.
 _SHADOW_BIAS = 2e-3
 #: Refinement of the grid for interpolation="bicubic".
@@ -123,8 +138,8 @@ class _Rays(NamedTuple):
     t_max: torch.Tensor
 
 
-def _first_root(corners, a0, b0, du, dv, z0, dz, span):
-    """First s in [0, span] where the bilinear patch rises to the ray; inf where none.
+def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
+    """First s in [0, span + reach] where the bilinear patch rises to the ray; inf where none.
 
     Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
     a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
@@ -143,11 +158,11 @@ def _first_root(corners, a0, b0, du, dv, z0, dz, span):
     q = -0.5 * (b_coef + torch.where(b_coef >= 0, sq, -sq))
     r1 = torch.where(c_coef != 0, q / c_coef, inf)
     r2 = torch.where(q != 0, a_coef / q, inf)
-    # Roots up to _ADVANCE past the exit count here: the next cell starts that far on, and a
-    # hit exactly on a border (rounding puts it either side) must not be missed.
-    reach = span + _ADVANCE
-    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= reach), r1, inf)
-    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= reach), r2, inf)
+    # Roots up to `reach` past the exit count here: a hit exactly on a border (rounding puts
+    # it either side) must not be missed.
+    end = span + reach
+    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= end), r1, inf)
+    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= end), r2, inf)
     root = torch.minimum(r1, r2)
     return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
 
@@ -171,19 +186,36 @@ def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
     return xw, index
 
 
+def _ahead(o, d, eps, size):
+    """How far ahead (signed, texels) a ray's coordinate o + t d is pushed to find its cell:
+    eps along the ray, plus the coordinate's own rounding (so an axis the ray hardly moves
+    along, e.g. running on a column's border, is pushed by next to nothing)."""
+    return torch.sign(d) * (eps * d.abs() + _ROUNDING * (o.abs() + size))
+
+
 def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int,
                  top: int):
     """One traversal step of every ray; returns the new state.
 
     rays (9, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|. state (3, R): t, level,
-    t_hit. Written without data-dependent shapes so that torch.compile fuses it into one loop.
+    t_hit. A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
+    Written without data-dependent shapes so that torch.compile fuses it into one loop.
+
+    Progress: the cell is found from the position pushed ahead (_ahead) by more than float32
+    rounding can move it, the exit distance from the true position, so every exit lies ahead
+    by more than t's own spacing and a ray moved to its exit is in the next cell at the next
+    step: each advance crosses a cell border (see march_steps_bound).
     """
     ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv = rays.unbind(0)
     t, level_f, t_hit = state.unbind(0)
+    active = t <= t_max
     level = level_f.to(torch.int64)
     size = torch.exp2(level_f)
-    u, cu = _cell(ou + t * du, du, size, cols_w)
-    v, cv = _cell(ov + t * dv, dv, size, rows_h)
+    eps = _ADVANCE + _ROUNDING * t
+    ahead_u, ahead_v = _ahead(ou, du, eps, size), _ahead(ov, dv, eps, size)
+    u, cu = _cell(ou + t * du + ahead_u, du, size, cols_w)
+    v, cv = _cell(ov + t * dv + ahead_v, dv, size, rows_h)
+    u, v = u - ahead_u, v - ahead_v  # the true position, in the frame of the cell found
     # inv_du is +inf for a ray that never crosses a u border.
     exit_u = torch.where(du > 0, torch.clamp_max(cu * size + size, cols_w) - u, u - cu * size)
     exit_v = torch.where(dv > 0, torch.clamp_max(cv * size + size, rows_h) - v, v - cv * size)
@@ -191,20 +223,20 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
     t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
     z_t = oz + dz * t
-    # The lowest point of the ray in the cell, reaching _ADVANCE past the exit like the root
+    # The lowest point of the ray in the cell, reaching eps past the exit like the root
     # search, so a hit exactly on the border is not lost to rounding.
-    z_low = torch.where(dz < 0, oz + dz * (t_exit + _ADVANCE), z_t)
+    z_low = torch.where(dz < 0, oz + dz * (t_exit + eps), z_t)
     width = widths[level]
     cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
     cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
     cell_max = flat[offsets[level] + cv_i * width + cu_i]
-    may_hit = (z_low <= cell_max) & (t < t_max)
+    may_hit = (z_low <= cell_max) & active
     finest = may_hit & (level == 0)
     cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
-    s = _first_root(corners[cell0], u - cu, v - cv, du, dv, z_t, dz, t_exit - t)
+    s = _first_root(corners[cell0], u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
     found = finest & torch.isfinite(s)
     t_hit = torch.where(found, t + s, t_hit)
-    advance = ~may_hit | (finest & ~found)
+    advance = active & (~may_hit | (finest & ~found))
     # Climb one level only when the border crossed is also a border of the parent cell
     # (Tevs et al.); a sibling cell inside the same parent is tested at the same level.
     across_u = exit_u <= exit_v
@@ -212,8 +244,10 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
     climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
     level_f = torch.where(may_hit & (level > 0), level_f - 1, torch.where(advance, climbed, level_f))
-    # A ray that found its hit is parked past t_max, which retires it.
-    t = torch.where(found, t_max + 1, torch.where(advance, t_exit + _ADVANCE, t))
+    # Done rays (a hit, or the end reached) are parked past t_max; 2 t_max + 1 stays past it
+    # in float32 at any length, where t_max + a little would round back onto t_max.
+    done = found | (advance & (t_exit >= t_max))
+    t = torch.where(done, 2 * t_max + 1, torch.where(advance, t_exit, t))
     return torch.stack((t, level_f, t_hit))
 
 
@@ -235,7 +269,10 @@ def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
     t, t_hit = state.unbind(0)
     below = (_bilinear(corners, ou + t * du, ov + t * dv, rows_h, cols_w) >= oz + t * dz) & (t <= t_max)
     t_hit = torch.where(below, t, t_hit)
-    t = torch.where(below | (t >= t_max), t_max + 1, torch.clamp_max(t + step, t_max))
+    # At least one ulp a step, so a ray moves on where `step` is below float32's spacing of t;
+    # parked at 2 t_max + 1 (see _maxmip_step).
+    ahead = torch.maximum(t + step, torch.nextafter(t, torch.full_like(t, math.inf)))
+    t = torch.where(below | (t >= t_max), 2 * t_max + 1, torch.clamp_max(ahead, t_max))
     return torch.stack((t, t_hit))
 
 
@@ -279,14 +316,17 @@ def _run(step, rays: torch.Tensor, state: torch.Tensor, consts: tuple, *, compac
 
     rays (F, R) per-ray constants; state (S, R) with t first and t_hit last. Finished rays
     are dropped once they are a quarter of the batch, which keeps the batch small and in
-    cache without paying for a compaction every step.
+    cache without paying for a compaction every step. max_steps: the proven bound of the
+    traversal for these rays; a ray still marching past it is a bug, not a slow scene.
     """
     out = torch.full((rays.shape[1],), math.inf)
     ids = torch.arange(rays.shape[1])
     steps = 0
     while ids.numel():
         if steps >= max_steps:
-            raise RuntimeError(f"{ids.numel()} rays still marching after {steps} steps")
+            raise RuntimeError(f"{ids.numel()} rays still marching after {steps} steps, past the traversal's "
+                               f"bound {max_steps} (a bug): the first has constants {rays[:, 0].tolist()} and "
+                               f"state {state[:, 0].tolist()}")
         for _ in range(compact_every):
             state = step(rays, state, *consts)
         steps += compact_every
@@ -302,9 +342,30 @@ def _run(step, rays: torch.Tensor, state: torch.Tensor, consts: tuple, *, compac
     return out, steps
 
 
-def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False, compact_every: int = 4,
-                 max_steps: int = 100_000) -> tuple[torch.Tensor, int]:
-    """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps."""
+def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, levels: int) -> torch.Tensor:
+    """The most max-mipmap traversal steps a ray can take (per ray, float64): the bound the
+    marcher is held to.
+
+    A ray of horizontal length t_max and direction (du, dv) crosses at most
+    t_max (|du| + |dv|) + 4 texel borders (the period's edge is one of them, and the
+    tolerance may count one more at each end); every advance crosses at least one border
+    and no border twice, every descent (one level a step) comes from the start level or
+    follows a climb (one level, on an advance), and a hit ends the ray: at most
+    2 borders + levels + 1 steps. The horizontal length is the relief times tan(theta), so
+    a periodic map with a huge relief legitimately crosses many tiles.
+
+    >>> int(march_steps_bound(torch.tensor([10.0]), torch.tensor([1.0]), torch.tensor([0.0]), 4))
+    33
+    """
+    borders = torch.ceil(t_max.double() * (du.double().abs() + dv.double().abs())) + 4
+    return 2 * borders + levels + 1
+
+
+def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False,
+                 compact_every: int = 4) -> tuple[torch.Tensor, int]:
+    """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps.
+
+    Every ray ends within :func:`march_steps_bound` steps (checked: past it is a bug)."""
     rows_h, cols_w = pyr.size
     top = pyr.offsets.numel() - 1
     n = rays.ou.shape[0]
@@ -312,8 +373,9 @@ def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False, compact
     level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
     state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
+    bound = int(march_steps_bound(rays.t_max, rays.du, rays.dv, top).max()) + compact_every if n else 0
     return _run(_kernel("maxmip", compiled), packed, state, consts, compact_every=compact_every,
-                max_steps=max_steps)
+                max_steps=bound)
 
 
 def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int = 10,
@@ -323,8 +385,12 @@ def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int =
     n = rays.ou.shape[0]
     packed = torch.stack(tuple(rays))
     state = torch.stack((torch.zeros(n), torch.full((n,), math.inf)))
+    # A step of `step`, or of one float32 ulp where that is more, then the parking step.
+    t_max = float(rays.t_max.max()) if n else 0.0
+    spacing = max(step, math.ulp(max(t_max, 1.0)) * 2.0 ** 29)  # float32's ulp is 2^29 float64 ulps
+    bound = math.ceil(t_max / spacing) + 2 + compact_every
     t_hit, steps = _run(_kernel("fixed", compiled), packed, state, (pyr.corners, step, rows_h, cols_w),
-                        compact_every=compact_every, max_steps=10**9)
+                        compact_every=compact_every, max_steps=bound)
     hit = (torch.isfinite(t_hit) & (t_hit > 0)).nonzero().squeeze(1)
     if hit.numel():
         hi = t_hit[hit]
@@ -443,7 +509,7 @@ def _check_inputs(height, albedo, configs, light_intensity, boundary):
     if configs.ndim != 2 or configs.shape[1] != 4:
         raise ValueError(f"configs must be (N, 4) radians, got {tuple(configs.shape)}")
     if not (torch.isfinite(height).all() and torch.isfinite(configs).all()):
-        raise ValueError("height and configs must be finite")
+        raise BtfInputError("height and configs must be finite")
     thetas = configs[:, [0, 2]]
     if (thetas < 0).any() or (thetas >= math.pi / 2).any():
         raise ValueError("theta_l and theta_v must lie in [0, pi/2)")
@@ -500,6 +566,8 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     field = _texel_field(height, albedo)
     z_top = float(height.max()) + 1e-3
     z_bottom = float(height.min()) - 1e-3
+    check_march_cost(z_top - z_bottom, configs, shadows=shadows, levels=pyr.offsets.numel() - 1,
+                     step=None if method == "maxmip" else step * scale, texel=1.0 / scale)
     if method == "maxmip":
         march = lambda p, r: march_maxmip(p, r, compiled=compiled)  # noqa: E731
     else:
@@ -540,6 +608,42 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         shadow=shadow_out.reshape(n_cfg, rows_h, cols_w),
         steps=max_steps,
     )
+
+
+def march_cost(relief: float, configs: torch.Tensor, *, shadows: bool = True, levels: int = 0,
+               step: float | None = None) -> tuple[int, float]:
+    """(most steps a ray may take, its horizontal travel in texels) to render a height map of
+    `relief` texels (max - min) under configs (N, 4) radians: view rays travel relief x
+    tan(theta_v), shadow rays relief x tan(theta_l). step None: the max-mipmap marcher
+    (:func:`march_steps_bound`), else the fixed-step marcher of that step.
+
+    >>> steps, travel = march_cost(2.0, torch.tensor([[0.0, 0.0, math.pi / 4, 0.0]]), levels=3)
+    >>> steps, round(travel, 6)
+    (18, 2.0)
+    """
+    thetas = configs[:, [0, 2]] if shadows else configs[:, 2:3]
+    travel = relief * math.tan(float(thetas.max())) if len(configs) else 0.0
+    if step is not None:
+        return math.ceil(travel / step) + 2, travel
+    diagonal = torch.tensor([math.sqrt(0.5)], dtype=torch.float64)
+    return int(march_steps_bound(torch.tensor([travel]), diagonal, diagonal, levels)), travel
+
+
+def check_march_cost(relief: float, configs: torch.Tensor, *, shadows: bool, levels: int,
+                     step: float | None, texel: float = 1.0) -> None:
+    """Refuse a render whose rays would take more than MAX_STEPS steps each (warn above
+    _WARN_STEPS): the relief, in texels, is then far beyond what the map's size makes
+    plausible, most often a height map in another unit. texel: grid texels per map texel."""
+    steps, travel = march_cost(relief, configs, shadows=shadows, levels=levels, step=step)
+    if steps <= _WARN_STEPS:
+        return
+    theta = math.degrees(float((configs[:, [0, 2]] if shadows else configs[:, 2:3]).max()))
+    what = (f"height: a relief of {relief * texel:.4g} texels seen or lit at up to {theta:.1f} deg makes rays "
+            f"travel up to {travel * texel:.4g} texels, {steps} marching steps each")
+    if steps > MAX_STEPS:
+        raise BtfInputError(f"{what} (more than {MAX_STEPS}): heights are in texels (1 = one texel width); "
+                            "scale the height map or lower theta")
+    log.warning("%s: the render will be slow", what)
 
 
 def _snap(d: torch.Tensor) -> torch.Tensor:

@@ -795,7 +795,7 @@ def _lod_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Tens
     status, t, k, lo, hi, run = state.unbind(0)
     active = status == 0
     t_end = rays[_TEND]
-    t1 = torch.minimum(t + g.step * torch.exp2(k), t_end)
+    t1 = torch.minimum(_ahead(t, g.step * torch.exp2(k)), t_end)
     x1, y1, z1 = _at(rays, t1)
     u1, v1 = _uv(g, x1, y1, z1)
     bound = g.amplitude * _bound_texels(g.flat, g.n, g.blocks, g.size, *_footprint(g, rays, t, t1, u1, v1),
@@ -829,7 +829,7 @@ def _fixed_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Te
     t_end, base = rays[_TEND], rays[_BASE]
     status, t, k, lo, hi, run = state.unbind(0)
     active = status == 0
-    t1 = torch.minimum(t + g.step, t_end)
+    t1 = torch.minimum(_ahead(t, g.step), t_end)
     x1, y1, z1 = _at(rays, t1)
     at_end = t1 >= t_end
     hit = active & ((_gap(g, x1, y1, z1, *_uv(g, x1, y1, z1)) <= 0) | (at_end & (base > 0)))
@@ -841,12 +841,33 @@ def _fixed_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Te
     ))
 
 
-def _drive(step_fn, g: _Relief, rays: torch.Tensor, state: torch.Tensor, *, max_iterations: int = 1_000_000):
+def _ahead(t: torch.Tensor, step: torch.Tensor | float) -> torch.Tensor:
+    """t + step, and at least the next float32 after t: a ray always moves on."""
+    return torch.maximum(t + step, torch.nextafter(t, torch.full_like(t, math.inf)))
+
+
+def march_iterations_bound(length: float, step: float, start_exponent: float) -> int:
+    """The most iterations either marcher takes for rays of at most `length` (world units).
+
+    Every advance moves a ray by at least `step` (or one float32 ulp of `length`, where that
+    is more) or ends it; the LOD marcher's descents (one exponent each) come from the start
+    exponent or follow a climb (one exponent, on an advance); so at most
+    2 (length / step + 1) + start_exponent + 1 iterations, the fixed marcher half of that.
+
+    >>> march_iterations_bound(1.0, 0.25, 3)
+    14
+    """
+    spacing = max(step, math.ulp(max(length, 1.0)) * 2.0 ** 29)  # float32's ulp is 2^29 float64 ulps
+    return 2 * (math.ceil(length / spacing) + 1) + int(start_exponent) + 1
+
+
+def _drive(step_fn, g: _Relief, rays: torch.Tensor, state: torch.Tensor, *, max_iterations: int):
     """Iterate step_fn until every ray is done; returns the final state (S, R) and the work:
     iterations summed over the rays still marching (independent of timing and chunking).
 
     Finished rays are dropped once they are a quarter of the batch, which keeps the batch
-    small without paying for a compaction every iteration.
+    small without paying for a compaction every iteration. max_iterations: the bound of
+    :func:`march_iterations_bound`; a ray still marching past it is a bug.
     """
     out = state.clone()
     ids = torch.arange(state.shape[1])
@@ -864,7 +885,9 @@ def _drive(step_fn, g: _Relief, rays: torch.Tensor, state: torch.Tensor, *, max_
             out[:, ids[done]] = state[:, done]
             keep = ~done
             ids, rays, state = ids[keep], rays[:, keep], state[:, keep]
-    raise RuntimeError(f"{ids.numel()} rays still marching after {max_iterations} iterations")
+    raise RuntimeError(f"{ids.numel()} rays still marching after {max_iterations} iterations, past the "
+                       f"marcher's bound (a bug): the first has constants {rays[:, 0].tolist()} and state "
+                       f"{state[:, 0].tolist()}")
 
 
 def _bisect(g: _Relief, rays: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, iterations: int) -> torch.Tensor:
@@ -946,7 +969,9 @@ def _march(g: _Relief, base_q: Quadric, origins: torch.Tensor, directions: torch
     state = torch.stack((zeros, zeros, k0, zeros, zeros, zeros))
     # Inference mode trims the dispatcher's work per operation, which is most of a small batch's.
     with torch.inference_mode():
-        final, work = _drive(_lod_step if method == "lod" else _fixed_step, g._replace(any_hit=shadow), rays, state)
+        bound = march_iterations_bound(float(rays[_TEND].max()), g.step, float(rays[_KMAX].max()))
+        final, work = _drive(_lod_step if method == "lod" else _fixed_step, g._replace(any_hit=shadow), rays, state,
+                             max_iterations=bound)
         hit = (final[_STATUS] == 1).nonzero().squeeze(1)
         t_hit = _bisect(g, rays[:, hit], final[_LO, hit], final[_HI, hit], refine)
     t = torch.full((n,), math.inf, dtype=torch.float64)
