@@ -186,19 +186,27 @@ def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
     return xw, index
 
 
-def _ahead(o, d, eps, size):
-    """How far ahead (signed, texels) a ray's coordinate o + t d is pushed to find its cell:
-    eps along the ray, plus the coordinate's own rounding (so an axis the ray hardly moves
-    along, e.g. running on a column's border, is pushed by next to nothing)."""
-    return torch.sign(d) * (eps * d.abs() + _ROUNDING * (o.abs() + size))
+def _nudges(o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-ray constants (base, per unit of cell size) of how far ahead (signed, texels) a
+    coordinate o + t d is pushed to find its cell: eps d along the ray (added per step), plus
+    the coordinate's own rounding, _ROUNDING (|o| + cell size), so that an axis the ray hardly
+    moves along (e.g. running on a column's border) is pushed by next to nothing."""
+    sign = torch.sign(d) * _ROUNDING
+    return sign * o.abs(), sign
+
+
+def _maxmip_rays(rays: _Rays) -> torch.Tensor:
+    """The per-ray constants (13, R) that :func:`_maxmip_step` reads."""
+    (base_u, per_u), (base_v, per_v) = _nudges(rays.ou, rays.du), _nudges(rays.ov, rays.dv)
+    return torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs(), base_u, base_v, per_u, per_v))
 
 
 def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int,
                  top: int):
     """One traversal step of every ray; returns the new state.
 
-    rays (9, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|. state (3, R): t, level,
-    t_hit. A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
+    rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
+    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit. A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
     Written without data-dependent shapes so that torch.compile fuses it into one loop.
 
     Progress: the cell is found from the position pushed ahead (_ahead) by more than float32
@@ -206,13 +214,14 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     by more than t's own spacing and a ray moved to its exit is in the next cell at the next
     step: each advance crosses a cell border (see march_steps_bound).
     """
-    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv = rays.unbind(0)
+    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv, base_u, base_v, per_u, per_v = rays.unbind(0)
     t, level_f, t_hit = state.unbind(0)
     active = t <= t_max
     level = level_f.to(torch.int64)
     size = torch.exp2(level_f)
     eps = _ADVANCE + _ROUNDING * t
-    ahead_u, ahead_v = _ahead(ou, du, eps, size), _ahead(ov, dv, eps, size)
+    ahead_u = du * eps + base_u + per_u * size
+    ahead_v = dv * eps + base_v + per_v * size
     u, cu = _cell(ou + t * du + ahead_u, du, size, cols_w)
     v, cv = _cell(ov + t * dv + ahead_v, dv, size, rows_h)
     u, v = u - ahead_u, v - ahead_v  # the true position, in the frame of the cell found
@@ -269,10 +278,8 @@ def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
     t, t_hit = state.unbind(0)
     below = (_bilinear(corners, ou + t * du, ov + t * dv, rows_h, cols_w) >= oz + t * dz) & (t <= t_max)
     t_hit = torch.where(below, t, t_hit)
-    # At least one ulp a step, so a ray moves on where `step` is below float32's spacing of t;
-    # parked at 2 t_max + 1 (see _maxmip_step).
-    ahead = torch.maximum(t + step, torch.nextafter(t, torch.full_like(t, math.inf)))
-    t = torch.where(below | (t >= t_max), 2 * t_max + 1, torch.clamp_max(ahead, t_max))
+    # Parked at 2 t_max + 1 when done (see _maxmip_step).
+    t = torch.where(below | (t >= t_max), 2 * t_max + 1, torch.clamp_max(t + step, t_max))
     return torch.stack((t, t_hit))
 
 
@@ -369,7 +376,7 @@ def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False,
     rows_h, cols_w = pyr.size
     top = pyr.offsets.numel() - 1
     n = rays.ou.shape[0]
-    packed = torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs()))
+    packed = _maxmip_rays(rays)
     level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
     state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
@@ -385,10 +392,11 @@ def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int =
     n = rays.ou.shape[0]
     packed = torch.stack(tuple(rays))
     state = torch.stack((torch.zeros(n), torch.full((n,), math.inf)))
-    # A step of `step`, or of one float32 ulp where that is more, then the parking step.
+    # A step below float32's spacing of t would leave t where it is: never shorter than two
+    # ulps of the longest ray; then one step a `step`, and the parking step.
     t_max = float(rays.t_max.max()) if n else 0.0
-    spacing = max(step, math.ulp(max(t_max, 1.0)) * 2.0 ** 29)  # float32's ulp is 2^29 float64 ulps
-    bound = math.ceil(t_max / spacing) + 2 + compact_every
+    step = max(step, 2 * math.ulp(max(t_max, 1.0)) * 2.0 ** 29)  # float32 keeps 29 bits fewer than float64
+    bound = math.ceil(t_max / step) + 2 + compact_every
     t_hit, steps = _run(_kernel("fixed", compiled), packed, state, (pyr.corners, step, rows_h, cols_w),
                         compact_every=compact_every, max_steps=bound)
     hit = (torch.isfinite(t_hit) & (t_hit > 0)).nonzero().squeeze(1)

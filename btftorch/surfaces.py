@@ -795,7 +795,7 @@ def _lod_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Tens
     status, t, k, lo, hi, run = state.unbind(0)
     active = status == 0
     t_end = rays[_TEND]
-    t1 = torch.minimum(_ahead(t, g.step * torch.exp2(k)), t_end)
+    t1 = torch.minimum(t + g.step * torch.exp2(k), t_end)
     x1, y1, z1 = _at(rays, t1)
     u1, v1 = _uv(g, x1, y1, z1)
     bound = g.amplitude * _bound_texels(g.flat, g.n, g.blocks, g.size, *_footprint(g, rays, t, t1, u1, v1),
@@ -829,7 +829,7 @@ def _fixed_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Te
     t_end, base = rays[_TEND], rays[_BASE]
     status, t, k, lo, hi, run = state.unbind(0)
     active = status == 0
-    t1 = torch.minimum(_ahead(t, g.step), t_end)
+    t1 = torch.minimum(t + g.step, t_end)
     x1, y1, z1 = _at(rays, t1)
     at_end = t1 >= t_end
     hit = active & ((_gap(g, x1, y1, z1, *_uv(g, x1, y1, z1)) <= 0) | (at_end & (base > 0)))
@@ -841,24 +841,24 @@ def _fixed_step(g: _Relief, rays: torch.Tensor, state: torch.Tensor) -> torch.Te
     ))
 
 
-def _ahead(t: torch.Tensor, step: torch.Tensor | float) -> torch.Tensor:
-    """t + step, and at least the next float32 after t: a ray always moves on."""
-    return torch.maximum(t + step, torch.nextafter(t, torch.full_like(t, math.inf)))
+def float32_spacing(x: float) -> float:
+    """float32's ulp at |x| (at least at 1): a step this long or longer always moves a ray on."""
+    return math.ulp(max(abs(x), 1.0)) * 2.0 ** 29  # float32 keeps 29 bits fewer than float64
 
 
 def march_iterations_bound(length: float, step: float, start_exponent: float) -> int:
-    """The most iterations either marcher takes for rays of at most `length` (world units).
+    """The most iterations either marcher takes for rays of at most `length` (world units),
+    with a finest step of at least two float32 ulps of `length` (see _march).
 
-    Every advance moves a ray by at least `step` (or one float32 ulp of `length`, where that
-    is more) or ends it; the LOD marcher's descents (one exponent each) come from the start
-    exponent or follow a climb (one exponent, on an advance); so at most
-    2 (length / step + 1) + start_exponent + 1 iterations, the fixed marcher half of that.
+    Every advance moves a ray by at least `step` or ends it; the LOD marcher's descents (one
+    exponent each) come from the start exponent or follow a climb (one exponent, on an
+    advance); so at most 2 (length / step + 1) + start_exponent + 1 iterations, the fixed
+    marcher half of that.
 
     >>> march_iterations_bound(1.0, 0.25, 3)
     14
     """
-    spacing = max(step, math.ulp(max(length, 1.0)) * 2.0 ** 29)  # float32's ulp is 2^29 float64 ulps
-    return 2 * (math.ceil(length / spacing) + 1) + int(start_exponent) + 1
+    return 2 * (math.ceil(length / step) + 1) + int(start_exponent) + 1
 
 
 def _drive(step_fn, g: _Relief, rays: torch.Tensor, state: torch.Tensor, *, max_iterations: int):
@@ -969,9 +969,11 @@ def _march(g: _Relief, base_q: Quadric, origins: torch.Tensor, directions: torch
     state = torch.stack((zeros, zeros, k0, zeros, zeros, zeros))
     # Inference mode trims the dispatcher's work per operation, which is most of a small batch's.
     with torch.inference_mode():
-        bound = march_iterations_bound(float(rays[_TEND].max()), g.step, float(rays[_KMAX].max()))
-        final, work = _drive(_lod_step if method == "lod" else _fixed_step, g._replace(any_hit=shadow), rays, state,
-                             max_iterations=bound)
+        longest = float(rays[_TEND].max())
+        # A step below float32's spacing of t would leave t where it is: never shorter than two ulps.
+        g = g._replace(any_hit=shadow, step=max(g.step, 2 * float32_spacing(longest)))
+        bound = march_iterations_bound(longest, g.step, float(rays[_KMAX].max()))
+        final, work = _drive(_lod_step if method == "lod" else _fixed_step, g, rays, state, max_iterations=bound)
         hit = (final[_STATUS] == 1).nonzero().squeeze(1)
         t_hit = _bisect(g, rays[:, hit], final[_LO, hit], final[_HI, hit], refine)
     t = torch.full((n,), math.inf, dtype=torch.float64)

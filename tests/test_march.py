@@ -43,7 +43,7 @@ def test_a_hit_ray_past_2048_texels_stays_done():
     assert torch.isfinite(t).all() and t.item() < 1.0  # blocked by the pit's wall
     assert steps <= int(R.march_steps_bound(rays.t_max, rays.du, rays.dv, pyr.offsets.numel() - 1)) + 4
     # A done ray is left alone by every later step, at any length.
-    packed = torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs()))
+    packed = R._maxmip_rays(rays)
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, *pyr.size, pyr.offsets.numel() - 1)
     for t_max in (10.0, 2226.9526, 3e7):
         packed[6] = t_max
