@@ -1,7 +1,10 @@
 """The ``btftorch`` command: a Hydra application over :func:`btftorch.pipeline.run`.
 
-It only builds the config and calls the pipeline. User mistakes end in one message and exit
-status 2, without a traceback; in a multirun the failing job is logged and the sweep goes on.
+It only builds the config and calls the pipeline. User mistakes (a config that does not
+compose, bad input, an output that cannot be written) end in one message and exit status 2,
+without a traceback; Ctrl-C in one line and 130; a bug in its traceback, a line saying so and
+1. In a multirun a failing job is logged and the sweep goes on; at its end a line per failed
+job, and the exit status of the worst failure.
 """
 
 from __future__ import annotations
@@ -12,14 +15,22 @@ import os
 # every short op wait for a descheduled thread (measured 10-100x slower on 2 cores).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import json  # noqa: E402
 import logging  # noqa: E402
+import shutil  # noqa: E402
 import sys  # noqa: E402
+import traceback  # noqa: E402
+from dataclasses import asdict, dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import hydra  # noqa: E402
 from hydra.core.config_store import ConfigStore  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.errors import CompactHydraException  # noqa: E402
+from hydra.experimental.callback import Callback  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig, MissingMandatoryValue, OmegaConf  # noqa: E402
+from omegaconf.errors import OmegaConfBaseException  # noqa: E402
 
 from . import config as schemas  # noqa: E402
 from .errors import BtfInputError  # noqa: E402
@@ -57,39 +68,138 @@ def _conf_path(relative: str = "") -> str:
 
 
 def to_config(cfg: DictConfig) -> schemas.Config:
-    """The composed Hydra config as the pipeline's plain dataclasses."""
-    return OmegaConf.to_object(cfg)
+    """The composed Hydra config as the pipeline's plain dataclasses; a value left missing
+    (dataset.path of dataset=folder) is a BtfInputError naming its key."""
+    try:
+        return OmegaConf.to_object(cfg)
+    except MissingMandatoryValue as err:
+        raise BtfInputError(f"{err.full_key}: no value given; add {err.full_key}=... to the command") from None
+    except OmegaConfBaseException as err:
+        raise BtfInputError(f"{err.full_key}: {str(err).splitlines()[0]}") from None
+
+
+#: HYDRA_FULL_ERROR=1 as the developer set it (main sets it for itself): then every error is
+#: raised with its whole traceback, user mistakes included.
+_developer_errors = False
+#: Where a sweep's failed jobs leave their records (below hydra.sweep.dir).
+FAILED_JOBS = "failed_jobs"
+
+
+@dataclass
+class JobFailure:
+    """A failed sweep job: its record, FAILED_JOBS/NUM.json, read at the end of the sweep."""
+
+    job: int
+    overrides: list[str]
+    folder: str
+    message: str
+    bug: bool
+
+
+# The jobs may run in other processes (joblib) or on other machines (Slurm), so they tell
+# the sweep's end through files in the sweep folder, not through memory.
+class SweepFailures(Callback):
+    """Ends a multirun with a line per failed job, and main with a non-zero exit status."""
+
+    failures: list[JobFailure] = []
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        shutil.rmtree(Path(config.hydra.sweep.dir) / FAILED_JOBS, ignore_errors=True)  # an earlier sweep's
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        folder = Path(config.hydra.sweep.dir) / FAILED_JOBS
+        failures = sorted((JobFailure(**json.loads(p.read_text())) for p in folder.glob("*.json")),
+                          key=lambda f: f.job)
+        SweepFailures.failures = failures
+        if failures:
+            print(f"btftorch: {len(failures)} job(s) of the sweep failed:", file=sys.stderr)
+        for f in failures:
+            print(f"  job {f.job} ({' '.join(f.overrides) or 'no overrides'}): {f.message} [{f.folder}]",
+                  file=sys.stderr)
+
+
+def _record_failure(hydra_cfg, out: str, err: Exception) -> None:
+    from .io import atomic_write  # noqa: PLC0415 - io loads torch, which a config error never needs
+
+    bug = not isinstance(err, BtfInputError)
+    message = f"a bug: {type(err).__name__}: {err} (traceback in the job's log)" if bug else str(err)
+    failure = JobFailure(job=hydra_cfg.job.num, overrides=list(hydra_cfg.overrides.task), folder=out,
+                         message=message.splitlines()[0] if message else type(err).__name__, bug=bug)
+    try:
+        with atomic_write(Path(hydra_cfg.sweep.dir) / FAILED_JOBS / f"{failure.job}.json") as tmp:
+            Path(tmp).write_text(json.dumps(asdict(failure)))
+    except OSError:
+        log.warning("could not record the failure for the sweep's summary")
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def _main(cfg: DictConfig) -> dict | None:
-    from .pipeline import run  # noqa: PLC0415 - torch loads after the environment is set
-
-    out = HydraConfig.get().runtime.output_dir
+    hydra_cfg = HydraConfig.get()
+    out = hydra_cfg.runtime.output_dir
+    multirun = hydra_cfg.mode == RunMode.MULTIRUN
+    # What Hydra wrote into the run folder for this run before it: not another run's files.
+    keep = tuple(name for name in (hydra_cfg.output_subdir, f"{hydra_cfg.job.name}.log") if name)
     try:
-        metrics = run(to_config(cfg), out)
-    except BtfInputError as err:
-        log.error("%s", err)
-        if HydraConfig.get().mode == RunMode.MULTIRUN:
+        config = to_config(cfg)
+        # Imported here: a config error ends before torch loads (seconds), and torch loads
+        # after the environment is set.
+        from .pipeline import run  # noqa: PLC0415
+
+        metrics = run(config, out, keep=keep)
+    except Exception as err:
+        if _developer_errors and not multirun:
+            raise
+        if isinstance(err, BtfInputError):
+            log.error("%s", err)
+        else:
+            # Hydra drops the traceback of a failing sweep job: the job's log keeps it.
+            log.exception("a bug in btftorch (please report it with this traceback); metrics.json records the stage")
+        if multirun:
+            _record_failure(hydra_cfg, out, err)
             return None
-        sys.exit(2)
-    except Exception:
-        # Hydra drops the traceback of a failing sweep job; keep it in the job's log.
-        log.exception("the run failed (metrics.json records the stage)")
-        if HydraConfig.get().mode == RunMode.MULTIRUN:
-            return None
-        raise
+        sys.exit(2 if isinstance(err, BtfInputError) else 1)
     log.info("run folder: %s", out)
     return metrics
 
 
+def _report(err: BaseException) -> int:
+    """Say what ended the command outside a job's own report; returns the exit status."""
+    if isinstance(err, KeyboardInterrupt):
+        print("btftorch: interrupted", file=sys.stderr)
+        return 130
+    if isinstance(err, (CompactHydraException, OmegaConfBaseException, BtfInputError)):
+        cause = f"\n{err.__cause__}" if isinstance(err.__cause__, OmegaConfBaseException) else ""
+        print(f"btftorch: {err}{cause}", file=sys.stderr)
+        return 2
+    if isinstance(err, OSError):  # Hydra's own writes: the run folder, its .hydra/ and log
+        print(f"btftorch: cannot write the run folder: {err}", file=sys.stderr)
+        return 2
+    traceback.print_exception(err)
+    print("btftorch: this is a bug in btftorch; please report it with the traceback above", file=sys.stderr)
+    return 1
+
+
 def main() -> None:
     """Console entry point. A ./conf folder (user and experiment configs) joins the search path."""
+    global _developer_errors
     register_configs()
     if os.path.isdir("conf") and not any(a in ("-cd", "--config-dir") or a.startswith("--config-dir=")
                                          for a in sys.argv[1:]):
         sys.argv.insert(1, f"--config-dir={os.path.abspath('conf')}")
-    _main()
+    # Hydra reports a config error itself, with exit status 1; told to raise it, it lets it end
+    # here as every user mistake does.
+    _developer_errors = os.environ.get("HYDRA_FULL_ERROR") == "1"
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        _main()
+    except SystemExit:
+        raise
+    except BaseException as err:
+        if _developer_errors:
+            raise
+        sys.exit(_report(err))
+    if SweepFailures.failures:
+        sys.exit(1 if any(f.bug for f in SweepFailures.failures) else 2)
 
 
 def merge_main(argv: list[str] | None = None) -> int:

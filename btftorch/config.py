@@ -1,18 +1,139 @@
 """Structured-config schemas of the Hydra application.
 
 The YAML files in btftorch/conf fill these in; Hydra checks every key and type against them,
-so a mistyped key or a wrong type fails at start-up with a message naming the key. They are
-plain dataclasses: the pipeline takes them from any caller, Hydra or not.
+so a mistyped key, a wrong type or a value outside a choice (the Enums below) fails at
+start-up with a message naming the key. They are plain dataclasses: the pipeline takes them
+from any caller, Hydra or not, and btftorch.checks.check_config checks the ranges and how the
+settings fit together. No torch here: composing a config does not load it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
-from .hfs import HfsOptions
+from .hfs_options import HfsOptions
+
+
+class Choice(str, Enum):
+    """A setting with a fixed set of values. OmegaConf refuses any other at composition; the
+    members compare equal to their strings, so the library functions take them as strings."""
+
+    def __str__(self) -> str:
+        # Messages, file names and logs show the value, as they did for plain strings.
+        return self.value
+
+
+# Member names are the values: OmegaConf reads a YAML or command-line value by name.
+class SamplingKind(Choice):
+    random = "random"
+    rti = "rti"
+    ubo81 = "ubo81"
+
+
+class Boundary(Choice):
+    periodic = "periodic"
+    clamp = "clamp"
+
+
+class Family(Choice):
+    bumps = "bumps"
+    stones = "stones"
+    weave = "weave"
+    grooves = "grooves"
+    cracks = "cracks"
+
+
+class AlbedoKind(Choice):
+    uniform = "uniform"
+    per_feature = "per_feature"
+    height = "height"
+
+
+class RenderMethod(Choice):
+    maxmip = "maxmip"
+    fixed = "fixed"
+
+
+class Interpolation(Choice):
+    bilinear = "bilinear"
+    bicubic = "bicubic"
+
+
+class SolverMethod(Choice):
+    hfs = "hfs"
+    baseline = "baseline"
+
+
+class HfsInit(Choice):
+    baseline = "baseline"
+    robust = "robust"
+    flat = "flat"
+
+
+class SpecularMode(Choice):
+    fit = "fit"
+    off = "off"
+
+
+class HeightsynthMethod(Choice):
+    fast = "fast"
+    exhaustive = "exhaustive"
+
+
+class BtfsynthMode(Choice):
+    reconstruct = "reconstruct"
+    synthesize = "synthesize"
+
+
+class BtfsynthMethod(Choice):
+    auto = "auto"
+    blockcopy = "blockcopy"
+    nearest = "nearest"
+    blend = "blend"
+    render = "render"
+
+
+class Shading(Choice):
+    template = "template"
+    reference = "reference"
+
+
+class Align(Choice):
+    meanstd = "meanstd"
+    histogram = "histogram"
+    none = "none"
+
+
+class SceneShape(Choice):
+    plane = "plane"
+    sphere = "sphere"
+    cylinder = "cylinder"
+
+
+class SampleExt(Choice):
+    exr = "exr"
+    png = "png"
+    jpg = "jpg"
+    jpeg = "jpeg"
+    tif = "tif"
+    tiff = "tiff"
+
+
+class Stage(Choice):
+    dataset = "dataset"
+    hfs = "hfs"
+    heightsynth = "heightsynth"
+    btfsynth = "btfsynth"
+    scene = "scene"
+
+
+#: render.compile stays a string: the command line reads `true` and `false` as booleans, which
+#: no Enum member takes; btftorch.checks checks its value.
+COMPILE_CHOICES = ("auto", "true", "false")
 
 
 @dataclass
@@ -29,7 +150,7 @@ class SamplingConfig:
     light rotated by this angle (a random axis, seeded): a miscalibrated capture.
     """
 
-    kind: str = "random"
+    kind: SamplingKind = SamplingKind.random
     count: int = 24
     seed: int = 0
     max_theta_l: float = 75.0
@@ -44,7 +165,7 @@ class RenderedDataset:
     seed: int = 0
     brdf: BrdfConfig = field(default_factory=BrdfConfig)
     noise: float = 0.0
-    boundary: str = "periodic"
+    boundary: Boundary = Boundary.periodic
     isotropic: bool = True
     samples: SamplingConfig = field(default_factory=SamplingConfig)
 
@@ -52,9 +173,9 @@ class RenderedDataset:
 @dataclass
 class SyntheticDataset(RenderedDataset):
     kind: str = "synthetic"
-    family: str = "stones"
+    family: Family = Family.stones
     size: List[int] = field(default_factory=lambda: [128, 128])
-    albedo: str = "per_feature"
+    albedo: AlbedoKind = AlbedoKind.per_feature
     height_params: Dict[str, Any] = field(default_factory=dict)
     albedo_params: Dict[str, Any] = field(default_factory=dict)
 
@@ -80,9 +201,9 @@ class FolderDataset:
 class RenderConfig:
     """method: maxmip | fixed; interpolation: bilinear | bicubic; compile: auto | true | false."""
 
-    method: str = "maxmip"
+    method: RenderMethod = RenderMethod.maxmip
     step: float = 0.1
-    interpolation: str = "bilinear"
+    interpolation: Interpolation = Interpolation.bilinear
     compile: str = "auto"
     chunk: int = 1 << 19
 
@@ -91,11 +212,13 @@ class RenderConfig:
 class SolverConfig(HfsOptions):
     """Height from shading (method hfs) or its baseline (least-squares photometric stereo).
 
-    The HfsOptions fields (btftorch.hfs) with their defaults, plus the method and the number
-    of held-out lights a synthetic job is scored under.
+    The HfsOptions fields (btftorch.hfs_options) with their defaults (init and specular as
+    choices), plus the method and the number of held-out lights a synthetic job is scored under.
     """
 
-    method: str = "hfs"
+    init: HfsInit = HfsInit.baseline
+    specular: SpecularMode = SpecularMode.fit
+    method: SolverMethod = SolverMethod.hfs
     heldout: int = 16
 
 
@@ -109,7 +232,7 @@ class HeightsynthConfig:
 
     exemplar: Optional[str] = None
     size: List[int] = field(default_factory=lambda: [256, 256])
-    method: str = "fast"
+    method: HeightsynthMethod = HeightsynthMethod.fast
     patch: int = 5
     epsilon: float = 0.1
     levels: Optional[int] = None
@@ -139,15 +262,15 @@ class BtfsynthConfig:
     """
 
     configs: Optional[str] = None
-    mode: str = "reconstruct"
-    method: str = "auto"
-    shading: str = "template"
+    mode: BtfsynthMode = BtfsynthMode.reconstruct
+    method: BtfsynthMethod = BtfsynthMethod.auto
+    shading: Shading = Shading.template
     k: int = 3
     rotate: Optional[bool] = None
     economy: bool = False
     block_sizes: List[int] = field(default_factory=lambda: [16, 8, 4])
     search_radius: Optional[int] = 16
-    align: str = "meanstd"
+    align: Align = Align.meanstd
     max_distance: float = 0.5
     batch: int = 8
     holdout: int = 4
@@ -168,7 +291,8 @@ class SceneConfig:
     The BTF is made with the btfsynth settings (method auto: the btfsynth stage's choice).
     """
 
-    shapes: List[str] = field(default_factory=lambda: ["sphere", "cylinder", "plane"])
+    shapes: List[SceneShape] = field(
+        default_factory=lambda: [SceneShape.sphere, SceneShape.cylinder, SceneShape.plane])
     size: List[int] = field(default_factory=lambda: [192, 192])
     tolerance_deg: float = 10.0
     texels_per_unit: float = 64.0
@@ -182,7 +306,7 @@ class SceneConfig:
 
 @dataclass
 class OutputConfig:
-    sample_ext: str = "exr"
+    sample_ext: SampleExt = SampleExt.exr
     bits: int = 16
     ground_truth: bool = True
     contact_sheet: bool = True
@@ -218,8 +342,9 @@ class Config:
     scene: SceneConfig = field(default_factory=SceneConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     configs: str = "ubo81:41"
-    stages: List[str] = field(default_factory=lambda: ["dataset", "hfs", "btfsynth"])
+    stages: List[Stage] = field(default_factory=lambda: [Stage.dataset, Stage.hfs, Stage.btfsynth])
     from_run: Optional[str] = None
     threads: int = 0
     resume: bool = True
+    overwrite: bool = False
     suite: SuiteConfig = field(default_factory=SuiteConfig)

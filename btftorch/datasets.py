@@ -94,6 +94,13 @@ def parse_configs(spec: str, *, key: str = "configs") -> torch.Tensor:
 
 
 def _read_config_rows(path: Path, key: str) -> list[list[float]]:
+    """The rows of a configuration file; a bad row is named by its number (the line, in a CSV)."""
+    expected = "rows of theta_l, phi_l, theta_v, phi_v (degrees)"
+
+    def bad(where: str, problem: str) -> BtfInputError:
+        return BtfInputError(f"{key}: '{path}', {where}: {problem}; it must hold {expected}")
+
+    numbered = []  # (where, the row's four values as written)
     try:
         if path.suffix.lower() == ".json":
             data = json.loads(path.read_text())
@@ -101,22 +108,43 @@ def _read_config_rows(path: Path, key: str) -> list[list[float]]:
                 data = data.get("configs", data.get("samples"))
             if not isinstance(data, list) or not data:
                 raise ValueError("expected a non-empty list of configurations")
-            rows = [[float(r[k]) for k in CONFIG_KEYS] if isinstance(r, dict) else [float(x) for x in r]
-                    for r in data]
+            for i, row in enumerate(data, start=1):
+                if isinstance(row, dict):
+                    missing = [k for k in CONFIG_KEYS if k not in row]
+                    if missing:
+                        raise bad(f"row {i}", f"{row!r} has no {', '.join(missing)}")
+                    row = [row[k] for k in CONFIG_KEYS]
+                numbered.append((f"row {i}", row))
         elif path.suffix.lower() == ".csv":
             with path.open(newline="") as f:
-                lines = [row for row in csv.reader(f) if row and not row[0].lstrip().startswith("#")]
-            if lines and all(k in [c.strip() for c in lines[0]] for k in CONFIG_KEYS):
-                header = [c.strip() for c in lines[0]]
-                rows = [[float(row[header.index(k)]) for k in CONFIG_KEYS] for row in lines[1:]]
+                reader = csv.reader(f)
+                lines = [(reader.line_num, row) for row in reader if row and not row[0].lstrip().startswith("#")]
+            header = [c.strip() for c in lines[0][1]] if lines else []
+            if all(k in header for k in CONFIG_KEYS):
+                for number, row in lines[1:]:
+                    if len(row) != len(header):
+                        raise bad(f"line {number}", f"{row!r} has {len(row)} values for the {len(header)} "
+                                                    "columns of the header")
+                    numbered.append((f"line {number}", [row[header.index(k)] for k in CONFIG_KEYS]))
             else:
-                rows = [[float(x) for x in row] for row in lines]
+                numbered = [(f"line {number}", row) for number, row in lines]
         else:
             raise ValueError("configuration files are .json or .csv")
-    except (ValueError, KeyError, TypeError, IndexError) as err:
+    except BtfInputError:
+        raise
+    except (ValueError, TypeError) as err:
         raise BtfInputError(f"{key}: cannot read configurations from '{path}': {err}") from None
-    if not rows or any(len(r) != 4 for r in rows):
-        raise BtfInputError(f"{key}: '{path}' must hold rows of theta_l, phi_l, theta_v, phi_v (degrees)")
+    if not numbered:
+        raise BtfInputError(f"{key}: '{path}' must hold {expected}")
+    rows = []
+    for where, row in numbered:
+        try:
+            values = [float(x) for x in row]
+        except (ValueError, TypeError):
+            raise bad(where, f"{row!r} is not numbers") from None
+        if len(values) != 4:
+            raise bad(where, f"{row!r} has {len(values)} values, not 4")
+        rows.append(values)
     return rows
 
 
@@ -258,5 +286,8 @@ def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True
         if samples.mask is not None:
             fine = samples.mask[:h * k, :w * k].float()[None, None]
             samples.mask = (-F.max_pool2d(-fine, k))[0, 0] > 0.5
+            if not samples.mask.any():
+                raise BtfInputError(f"{path}: dataset.downsample={k} leaves no valid texel: no {k} x {k} block "
+                                    "of the mask is valid throughout")
         samples.meta = {**samples.meta, "downsample": k}
     return Dataset(samples=samples, truth=None, isotropic=isotropic, meta={"source": str(path)})

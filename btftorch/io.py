@@ -5,14 +5,23 @@ for a stack. On disk EXR is linear; PNG, JPEG and TIFF are sRGB-encoded unless a
 says linear. Every writer goes through :func:`atomic_write`, so a failure leaves no
 half-written file. Every user mistake (missing or corrupt file, bad name, bad manifest)
 raises :class:`~btftorch.errors.BtfInputError` naming the file or key.
+
+A sample set is refused when a pixel is NaN, infinite or beyond :data:`PIXEL_MAX` in
+magnitude (the float16 range: radiance relative to a white reference never comes near it, so
+such a value is a corrupt or unscaled file, and it overflows the solver's squares), when two
+files are one configuration, when a manifest lists a file twice, and when its mask marks no
+pixel. A light up to :data:`HORIZON_TOLERANCE_DEG` below the horizon (a calibration rounding)
+is clamped to :data:`HORIZON_THETA_DEG` with a warning; further below it is refused.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
+import re
 import secrets
 import shutil
 from collections.abc import Iterator
@@ -36,7 +45,7 @@ from .conventions import (
     check_config_degrees,
     parse_angle_name,
 )
-from .errors import BtfInputError
+from .errors import BtfInputError, BtfOutputError
 
 EXR_EXTS = (".exr",)
 OIIO_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -46,6 +55,15 @@ RESERVED_NAMES = (MASK_NAME, MANIFEST_NAME, HEIGHT_NAME, ALBEDO_NAME)
 SPACES = ("rectified", "camera")
 COLOR_SPACES = ("linear", "srgb")
 HALF_MAX = 65504.0
+#: The largest pixel magnitude a sample set may hold (see the module docstring).
+PIXEL_MAX = HALF_MAX
+#: A light at most this far below the horizon (degrees) is taken as a calibration rounding.
+HORIZON_TOLERANCE_DEG = 0.5
+#: ... and clamped to this elevation from the normal: above the horizon, as the renderer and
+#: the solver need (theta < 90), within the tolerance of where it was measured.
+HORIZON_THETA_DEG = 89.9
+
+log = logging.getLogger(__name__)
 
 _EXR_CHANNELS = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
@@ -53,23 +71,47 @@ _EXR_CHANNELS = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 # ----------------------------------------------------------------------------- atomic write
 
 
+#: atomic_write's temporaries: hidden, and ending in no image extension, so that no glob of
+#: the outputs (``*``, ``*.exr``) sees a half-written file a killed writer left.
+_TEMPORARY = re.compile(r"\..+\.tmp-\d+-[0-9a-f]{8}")
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike) -> Iterator[str]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` when the body succeeds.
 
-    The temporary keeps the extension (``name.tmp-<pid>-<rand>.exr``) so that image libraries
-    pick the right format. Parent folders are created. On any exception the temporary is
-    removed and the exception propagates; ``path`` is left as it was.
+    The temporary (``.name.exr.tmp-<pid>-<rand>``) is hidden and has no image extension, so
+    a writer must take the format from ``path``. Parent folders are created. On any exception
+    the temporary is removed and the exception propagates, an OSError (a read-only or full
+    disk) as a BtfOutputError naming ``path``; ``path`` is left as it was.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         yield str(tmp)
         os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and not isinstance(err, BtfOutputError):
+            other = err.filename if err.filename not in (None, str(tmp), str(path)) else None
+            raise BtfOutputError(f"cannot write '{path}': {err.strerror or err}"
+                                 + (f" ({other})" if other else "")) from err
         raise
+
+
+def is_temporary(name: str) -> bool:
+    """Whether a file name is one of atomic_write's temporaries."""
+    return _TEMPORARY.fullmatch(name) is not None
+
+
+def remove_temporaries(folder: str | os.PathLike) -> int:
+    """Remove the temporaries of killed writers below ``folder``; returns how many there were."""
+    stale = [p for p in Path(folder).rglob(".*.tmp-*") if is_temporary(p.name) and p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return len(stale)
 
 
 # ----------------------------------------------------------------------------- colour
@@ -121,7 +163,10 @@ def write_exr(path: str | os.PathLike, image: torch.Tensor, *, half: bool = Fals
     channels = {name: np.ascontiguousarray(hwc[:, :, i]) for i, name in enumerate(names)}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_write(path) as tmp, OpenEXR.File(header, channels) as exr:
-        exr.write(tmp)
+        try:
+            exr.write(tmp)
+        except RuntimeError as e:  # how OpenEXR says a write failed (a full disk, a missing folder)
+            raise OSError(str(e)) from None
 
 
 def read_exr(path: str | os.PathLike) -> torch.Tensor:
@@ -143,9 +188,31 @@ def read_exr(path: str | os.PathLike) -> torch.Tensor:
                 raise BtfInputError(f"EXR file '{path}': no Y or R, G, B channels (has {', '.join(sorted(found))})")
             # Copy inside the block: the arrays are freed with the file.
             planes = [np.array(found[n].pixels, dtype=np.float32) for n in names]
-    except RuntimeError as e:
-        raise BtfInputError(f"cannot read EXR file '{path}': {e}") from None
+    except BtfInputError:
+        raise
+    except (RuntimeError, ValueError) as e:
+        # A truncated file opens but has no readable part: OpenEXR says so with a ValueError.
+        raise BtfInputError(f"cannot read EXR file '{path}' (truncated or corrupt?): {e}") from None
     return torch.from_numpy(np.stack(planes))
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of an image file from its header, without reading the pixels."""
+    path = Path(path)
+    _check_exists(path, "image")
+    if _extension(path) in EXR_EXTS:
+        try:
+            with OpenEXR.File(str(path), header_only=True) as exr:
+                (x0, y0), (x1, y1) = exr.header()["dataWindow"]
+        except (RuntimeError, ValueError) as e:
+            raise BtfInputError(f"cannot read EXR file '{path}' (truncated or corrupt?): {e}") from None
+        return int(y1 - y0 + 1), int(x1 - x0 + 1)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise BtfInputError(f"cannot read image '{path}': {oiio.geterror()}")
+    spec = inp.spec()
+    inp.close()
+    return spec.height, spec.width
 
 
 # ----------------------------------------------------------------------------- PNG, JPEG, TIFF
@@ -155,7 +222,8 @@ def write_image(path: str | os.PathLike, image: torch.Tensor, *, bits: int = 8, 
     """Write a linear image (C, H, W), 1 to 4 channels, as PNG, JPEG or TIFF (by extension).
 
     Values are clamped to [0, 1], sRGB-encoded when ``srgb`` (every channel), and quantised
-    to ``bits`` (8 or 16; JPEG holds 8 only). Raises OSError when the library fails.
+    to ``bits`` (8 or 16; JPEG holds 8 only). Raises BtfOutputError (an OSError) when the
+    library fails.
     """
     if bits not in (8, 16):
         raise ValueError(f"{path}: bits must be 8 or 16, got {bits}")
@@ -169,16 +237,27 @@ def write_image(path: str | os.PathLike, image: torch.Tensor, *, bits: int = 8, 
     pixels = np.ascontiguousarray(np.rint(hwc * np.iinfo(dtype).max).astype(dtype))
     h, w, c = pixels.shape
     with atomic_write(path) as tmp:
-        out = oiio.ImageOutput.create(tmp)
+        out = oiio.ImageOutput.create(Path(path).suffix.lstrip("."))  # the temporary has no extension
         if out is None:
-            raise OSError(f"cannot write '{path}': {oiio.geterror()}")
+            raise OSError(f"OpenImageIO: {oiio.geterror()}")
         if not out.open(tmp, oiio.ImageSpec(w, h, c, fmt)):
-            raise OSError(f"cannot write '{path}': {out.geterror()}")
+            raise OSError(f"OpenImageIO: {out.geterror()}")
         ok = out.write_image(pixels)
+        ok = out.close() and ok
         error = out.geterror()
-        out.close()
-        if not ok:
-            raise OSError(f"cannot write '{path}': {error}")
+        # A full disk shows only at close, as an error; TIFF reports a harmless one there too
+        # (its Exif directory), so the file decides: it must read back.
+        if not ok or (error and not _reads_back(tmp)):
+            raise OSError(f"OpenImageIO: {error}")
+
+
+def _reads_back(path: str) -> bool:
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        return False
+    pixels = inp.read_image()
+    inp.close()
+    return pixels is not None
 
 
 def read_image(path: str | os.PathLike, *, srgb: bool | None = None) -> torch.Tensor:
@@ -334,6 +413,16 @@ def _image_files(folder: Path, exclude: set[str]) -> list[str]:
     return sorted(r for r in rels if Path(r).suffix.lower() in IMAGE_EXTS and r not in skip)
 
 
+def sampleset_files(folder: str | os.PathLike) -> list[Path]:
+    """Every file :func:`read_sampleset` may read in ``folder``: the images (any depth), the
+    manifest, the mask and other reserved names, the .lp files; none when there is no folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    names = _image_files(folder, set()) + [n for n in RESERVED_NAMES if (folder / n).is_file()]
+    return sorted(folder / n for n in names) + sorted(folder.glob("*.lp"))
+
+
 def _number(value, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise BtfInputError(f"{where}: expected a number, got {value!r}")
@@ -365,6 +454,7 @@ def _manifest_entries(folder: Path) -> tuple[list[_Entry], str, str, dict]:
     if not isinstance(samples, list):
         raise BtfInputError(f"{path}: key 'samples' must be a list")
     entries = []
+    listed: dict[str, int] = {}
     for i, sample in enumerate(samples):
         where = f"{path}: samples[{i}]"
         if not isinstance(sample, dict):
@@ -374,6 +464,10 @@ def _manifest_entries(folder: Path) -> tuple[list[_Entry], str, str, dict]:
                 raise BtfInputError(f"{where} has no key '{key}'")
         if not isinstance(sample["file"], str):
             raise BtfInputError(f"{where}: key 'file' must be a string")
+        file = Path(sample["file"]).as_posix()
+        if file in listed:
+            raise BtfInputError(f"{where} lists '{sample['file']}' again (samples[{listed[file]}] lists it too)")
+        listed[file] = i
         degrees = tuple(_number(sample[k], f"{where}.{k}") for k in CONFIG_KEYS)
         light = sample.get("light_intensity")
         if light is not None:
@@ -446,24 +540,60 @@ def _read_mask(path: Path, size: tuple[int, int]) -> torch.Tensor:
             f"mask '{path}' is {mask.shape[1]} x {mask.shape[0]} (width x height) "
             f"but the images are {size[1]} x {size[0]}"
         )
+    if not mask.any():
+        raise BtfInputError(f"mask '{path}' marks no pixel valid (every value is 0)")
     return mask
 
 
-def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> SampleSet:
-    """Read a sample-set folder in any of the three forms of CONVENTIONS.md.
+def _clamp_to_horizon(entries: list[_Entry], folder: Path) -> list[str]:
+    """Lights less than HORIZON_TOLERANCE_DEG below the horizon, set to HORIZON_THETA_DEG in
+    place; returns a warning for each."""
+    warnings = []
+    for entry in entries:
+        theta_l = entry.degrees[0]
+        if 90.0 <= theta_l < 90.0 + HORIZON_TOLERANCE_DEG:
+            entry.degrees = (HORIZON_THETA_DEG, *entry.degrees[1:])
+            warnings.append(f"{folder / entry.file}: light {theta_l - 90:.2f} deg below the horizon (theta_l "
+                            f"{theta_l:.2f}), taken as a calibration rounding: clamped to {HORIZON_THETA_DEG} deg")
+    return warnings
 
-    1. ``manifest.json`` present: it lists files, angles (degrees), light intensities, colour
-       space and image space; it wins over file names.
-    2. Otherwise one ``*.lp`` file: a fixed-view RTI capture (theta_v = phi_v = 0); light
-       vectors (normalised here) give theta_l, phi_l.
-    3. Otherwise angle-named image files, recursively (any token order, '_', ' ', '-').
 
-    ``mask`` (a path) or ``folder/mask.png`` gives the valid pixels (nonzero = valid).
-    Samples are in manifest order, otherwise sorted by relative path. PNG/JPEG/TIFF are
-    decoded from sRGB unless the manifest says linear; EXR is linear.
-    Returns a :class:`SampleSet`: images (N, C, H, W) float32, configs (N, 4) radians.
-    """
-    folder = Path(folder)
+def _direction_key(theta_deg: float, phi_deg: float) -> tuple[float, float, float]:
+    """A direction as a rounded unit vector: equal for angles that name one direction
+    (phi modulo 360, any phi at the pole)."""
+    t, p = math.radians(theta_deg), math.radians(phi_deg)
+    return tuple(round(v, 6) for v in (math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)))
+
+
+def _refuse_duplicates(entries: list[_Entry], folder: Path) -> None:
+    """Two files of one configuration would be two different answers to one question."""
+    seen: dict[tuple, _Entry] = {}
+    for entry in entries:
+        tl, pl, tv, pv = entry.degrees
+        key = (_direction_key(tl, pl), _direction_key(tv, pv))
+        if key in seen:
+            first = seen[key]
+            raise BtfInputError(
+                f"{folder}: '{first.file}' and '{entry.file}' are the same configuration "
+                f"(theta_l, phi_l, theta_v, phi_v = {', '.join(f'{a:g}' for a in first.degrees)} and "
+                f"{', '.join(f'{a:g}' for a in entry.degrees)} degrees): keep one")
+        seen[key] = entry
+
+
+@dataclass
+class _Listing:
+    """What a sample-set folder lists before any image is read."""
+
+    entries: list[_Entry]
+    color_space: str | None
+    space: str
+    meta: dict
+    mask_path: Path
+    warnings: list[str]
+
+
+def _list_sampleset(folder: Path, mask: str | os.PathLike | None) -> _Listing:
+    """The samples of a folder in any of the three forms, their angles checked (see read_sampleset)."""
     if not folder.is_dir():
         raise BtfInputError(f"sample-set folder '{folder}' does not exist or is not a folder")
     mask_path = Path(mask) if mask is not None else folder / MASK_NAME
@@ -482,13 +612,46 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
         entries = _named_entries(folder, exclude)
     if not entries:
         raise BtfInputError(f"{folder}: no samples found (no images, {MANIFEST_NAME} or .lp file)")
-
-    degrees = torch.tensor([e.degrees for e in entries], dtype=torch.float64)
-    for entry, row in zip(entries, degrees):
+    warnings = _clamp_to_horizon(entries, folder)
+    for entry in entries:
         try:
-            check_config_degrees(row[None], str(folder / entry.file))
+            check_config_degrees(torch.tensor([entry.degrees], dtype=torch.float64), str(folder / entry.file))
         except ValueError as e:
             raise BtfInputError(str(e)) from None
+    _refuse_duplicates(entries, folder)
+    return _Listing(entries, color_space, space, meta, mask_path, warnings)
+
+
+def sampleset_shape(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> tuple[int, int, int]:
+    """(samples, H, W) of a sample-set folder, from its listing and the first image's header:
+    the folder checked as read_sampleset checks it, without reading the pixels."""
+    listing = _list_sampleset(Path(folder), mask)
+    return (len(listing.entries), *image_size(Path(folder) / listing.entries[0].file))
+
+
+def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> SampleSet:
+    """Read a sample-set folder in any of the three forms of CONVENTIONS.md.
+
+    1. ``manifest.json`` present: it lists files, angles (degrees), light intensities, colour
+       space and image space; it wins over file names.
+    2. Otherwise one ``*.lp`` file: a fixed-view RTI capture (theta_v = phi_v = 0); light
+       vectors (normalised here) give theta_l, phi_l.
+    3. Otherwise angle-named image files, recursively (any token order, '_', ' ', '-').
+
+    ``mask`` (a path) or ``folder/mask.png`` gives the valid pixels (nonzero = valid).
+    Samples are in manifest order, otherwise sorted by relative path. PNG/JPEG/TIFF are
+    decoded from sRGB unless the manifest says linear; EXR is linear. What is refused or
+    clamped is in the module docstring; the warnings (lights clamped to the horizon) are
+    logged and listed in ``meta["read_warnings"]``.
+    Returns a :class:`SampleSet`: images (N, C, H, W) float32, configs (N, 4) radians.
+    """
+    folder = Path(folder)
+    listing = _list_sampleset(folder, mask)
+    entries, color_space, space, meta, mask_path = (listing.entries, listing.color_space, listing.space,
+                                                    listing.meta, listing.mask_path)
+    for warning in listing.warnings:
+        log.warning("%s", warning)
+    degrees = torch.tensor([e.degrees for e in entries], dtype=torch.float64)
 
     srgb = None if color_space is None else color_space == "srgb"
     images = None
@@ -510,6 +673,10 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
             )
         if not torch.isfinite(image).all():
             raise BtfInputError(f"'{path}' has NaN or infinite pixel values")
+        peak = float(image.abs().max())
+        if peak > PIXEL_MAX:
+            raise BtfInputError(f"'{path}' has a pixel value of magnitude {peak:g}, beyond {PIXEL_MAX:g} (the float16 "
+                                "range, far past any radiance relative to white): a corrupt or unscaled file")
         images[i] = image
 
     lights = None
@@ -523,7 +690,7 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
         mask=valid,
         space=space,
         files=[e.file for e in entries],
-        meta=meta,
+        meta={**meta, "read_warnings": listing.warnings} if listing.warnings else meta,
     )
 
 

@@ -6,21 +6,25 @@ caller can) and calls the stage functions; nothing here depends on Hydra.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import platform
+import shutil
 import sys
 import time
-from dataclasses import asdict, fields, is_dataclass
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 
 import torch
 
 from . import __version__
 from . import btfsynth, scene, surfaces
+from .checks import check_captures, check_config
 from .config import BtfsynthConfig, Config, HeightsynthConfig, RenderConfig, SceneConfig, SolverConfig
 from .datasets import (
     Dataset,
@@ -33,17 +37,20 @@ from .datasets import (
     sample_configs,
     synthetic_truth,
 )
-from .errors import BtfInputError
+from .errors import BtfInputError, BtfOutputError
 from .heightsynth import check_synthesis, synthesize
 from .hfs import HfsOptions, HfsResult, baseline, solve
 from .io import (
     SampleSet,
     atomic_write,
+    is_temporary,
     read_albedo,
     read_exr,
     read_height,
     read_sampleset,
+    remove_temporaries,
     sample_names,
+    sampleset_files,
     write_albedo,
     write_exr,
     write_height,
@@ -101,19 +108,11 @@ def peak_rss_mib() -> float | None:
 def use_compile(setting: str, pixels: int) -> bool:
     """Whether to torch.compile the marchers: 'true', 'false' or 'auto' (large jobs only)."""
     setting = str(setting).lower()
-    if setting not in ("auto", "true", "false"):
-        raise BtfInputError(f"render.compile must be auto, true or false; got '{setting}'")
     return setting == "true" or (setting == "auto" and pixels > COMPILE_PIXELS)
 
 
 def render_options(rc, pixels: int) -> dict:
     """Keyword options of btftorch.render.render from a render config, for a job of `pixels`."""
-    for key, value, allowed in (("method", rc.method, ("maxmip", "fixed")),
-                                ("interpolation", rc.interpolation, ("bilinear", "bicubic"))):
-        if value not in allowed:
-            raise BtfInputError(f"render.{key} must be one of {', '.join(allowed)}; got '{value}'")
-    if not rc.step > 0:
-        raise BtfInputError(f"render.step must be positive, got {rc.step}")
     return {"method": rc.method, "step": rc.step, "interpolation": rc.interpolation,
             "chunk": rc.chunk, "compiled": use_compile(rc.compile, pixels)}
 
@@ -124,24 +123,18 @@ def build_dataset(ds, *, configs_deg: torch.Tensor | None = None, render_cfg=Non
         return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample)
     brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
     if ds.kind == "synthetic":
-        if len(ds.size) != 2 or min(ds.size) < 8:
-            raise BtfInputError(f"dataset.size must be [H, W] with both at least 8, got {list(ds.size)}")
         truth = synthetic_truth(ds.family, tuple(ds.size), seed=ds.seed, albedo=ds.albedo,
                                 height_params=dict(ds.height_params), albedo_params=dict(ds.albedo_params),
                                 brdf=brdf)
         truth.boundary = ds.boundary
-    elif ds.kind == "heightmap":
+    else:  # heightmap (checks.check_config knows no other kind)
         truth = heightmap_truth(ds.height, ds.albedo, brdf=brdf, boundary=ds.boundary)
-    else:
-        raise BtfInputError(f"dataset.kind must be synthetic, heightmap or folder; got '{ds.kind}'")
     s = ds.samples
     sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l,
                                 max_theta_v=s.max_theta_v)
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
     options = render_options(render_cfg or RenderConfig(), pixels)
     samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2, **options)
-    if s.calibration_deg < 0:
-        raise BtfInputError(f"dataset.samples.calibration_deg must be >= 0, got {s.calibration_deg}")
     samples.configs = perturb_lights(samples.configs, s.calibration_deg, seed=s.seed + 4)
     samples.meta = {"synthetic": ds.kind == "synthetic", "noise": ds.noise}
     return Dataset(samples=samples, truth=truth, isotropic=ds.isotropic)
@@ -163,10 +156,10 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
         configs_deg = btfsynth_targets(cfg)[0] if "btfsynth" in cfg.stages else parse_configs(cfg.configs)
     t0 = time.perf_counter()
     data = build_dataset(ds, configs_deg=configs_deg, render_cfg=cfg.render)
+    warnings = []
+    if ds.kind == "folder":
+        warnings = data.samples.meta.get("read_warnings", []) + check_captures(data.samples, ds.path)
     if ds.kind == "folder" and ds.holdout:
-        if not 1 <= ds.holdout <= len(data.samples) - 3:
-            raise BtfInputError(f"dataset.holdout must be between 1 and {len(data.samples) - 3} (the solver needs "
-                                f"3 captures) for {len(data.samples)} captures in {ds.path}; got {ds.holdout}")
         keep, held = btfsynth.holdout_split(data.samples.configs, ds.holdout)
         context["heldout_captures"] = data.samples.subset(held)
         data.samples = data.samples.subset(keep)
@@ -176,6 +169,8 @@ def run_dataset_stage(cfg: Config, out: Path, context: dict) -> dict:
                      "time_samples_s": time.perf_counter() - t0}
     if "heldout_captures" in context:
         figures["heldout_captures"] = len(context["heldout_captures"])
+    if warnings:
+        figures["warnings"] = warnings
     provenance = {"btftorch": __version__, "dataset": _plain(ds)}
     if ds.kind != "folder":
         write_sampleset(out / "samples", data.samples, ext=cfg.output.sample_ext, bits=cfg.output.bits,
@@ -246,8 +241,6 @@ def score_recovery(height: torch.Tensor, albedo: torch.Tensor, truth, *, heldout
 
 def run_hfs_stage(cfg: Config, out: Path, context: dict) -> dict:
     """Recover height and albedo from the samples; write maps, classes, residuals and energy."""
-    if "dataset" not in context:
-        raise BtfInputError("stages: 'hfs' needs the 'dataset' stage before it")
     data: Dataset = context["dataset"]
     samples = data.samples
     sc = cfg.solver
@@ -331,10 +324,6 @@ def run_heightsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
 
 def shard_configs(targets: torch.Tensor, shard: int, num_shards: int) -> torch.Tensor:
     """The rows of targets (M, 4) that shard `shard` of `num_shards` makes: shard, shard + n, ..."""
-    if isinstance(num_shards, bool) or not isinstance(num_shards, int) or num_shards < 1:
-        raise BtfInputError(f"btfsynth.num_shards must be a positive integer, got {num_shards!r}")
-    if isinstance(shard, bool) or not isinstance(shard, int) or not 0 <= shard < num_shards:
-        raise BtfInputError(f"btfsynth.shard must be an integer in [0, {num_shards}), got {shard!r}")
     return targets[shard::num_shards]
 
 
@@ -353,21 +342,15 @@ def run_btfsynth_stage(cfg: Config, out: Path, context: dict) -> dict:
     Scored against the ground truth's BTF when the dataset stage rendered the same configurations.
     """
     bc: BtfsynthConfig = cfg.btfsynth
-    if "dataset" not in context or "recovered" not in context:
-        raise BtfInputError("stages: 'btfsynth' needs the 'dataset' and 'hfs' stages before it (or from_run)")
     data: Dataset = context["dataset"]
     recovered: HfsResult = context["recovered"]
     if bc.mode == "synthesize":
-        if "synthesized" not in context:
-            raise BtfInputError("btfsynth.mode=synthesize needs the 'heightsynth' stage before it (or from_run)")
         height, albedo = context["synthesized"]
         if albedo is None:  # an exemplar file without albedo: the recovered mean colour, uniform
             albedo = recovered.albedo.mean((1, 2), keepdim=True).expand(-1, *height.shape)
         periodic = True
-    elif bc.mode == "reconstruct":
+    else:  # reconstruct
         height, albedo, periodic = recovered.height, recovered.albedo, context.get("periodic", False)
-    else:
-        raise BtfInputError(f"btfsynth.mode must be reconstruct or synthesize, got '{bc.mode}'")
     targets_deg, spec = btfsynth_targets(cfg)
     targets = torch.deg2rad(targets_deg.double())
     samples = data.samples
@@ -477,8 +460,6 @@ def choose_method(samples: SampleSet, cfg: Config, options: dict) -> tuple[tuple
     images, mask, periodic = samples.images, samples.mask, options["periodic"]
     crop = cfg.btfsynth.select_crop
     if crop is not None:
-        if crop < 16:
-            raise BtfInputError(f"btfsynth.select_crop must be at least 16 texels (or null), got {crop}")
         h, w = images.shape[-2:]
         if h > crop or w > crop:
             top, left = max(0, (h - crop) // 2), max(0, (w - crop) // 2)
@@ -500,8 +481,6 @@ def run_scene_stage(cfg: Config, out: Path, context: dict) -> dict:
     from the samples for the union of the configurations the pictures need.
     """
     sc: SceneConfig = cfg.scene
-    if "dataset" not in context or "recovered" not in context:
-        raise BtfInputError("stages: 'scene' needs the 'dataset' and 'hfs' stages before it (or from_run)")
     data: Dataset = context["dataset"]
     recovered: HfsResult = context["recovered"]
     truth = data.truth
@@ -600,30 +579,52 @@ def load_run(run_dir: str | os.PathLike, cfg: Config, context: dict) -> list[str
     return loaded
 
 
+def from_run_files(run_dir: Path, stages: list[str]) -> list[Path]:
+    """The files :func:`load_run` may read from the run `run_dir` for a job of `stages`."""
+    files = []
+    if "dataset" not in stages:
+        files += sampleset_files(run_dir / "samples")
+        if "btfsynth" in stages:
+            files += sampleset_files(run_dir / "ground_truth" / "btf")
+    if "hfs" not in stages:
+        files += [run_dir / "hfs" / "height.exr", run_dir / "hfs" / "albedo.exr", run_dir / "metrics.json"]
+    if "heightsynth" not in stages:
+        files += [run_dir / "heightsynth" / "height_synth.exr", run_dir / "heightsynth" / "albedo_synth.exr"]
+    return files
+
+
 STAGES = {"dataset": run_dataset_stage, "hfs": run_hfs_stage, "heightsynth": run_heightsynth_stage,
           "btfsynth": run_btfsynth_stage, "scene": run_scene_stage}
 
 
-def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
-    """Run the stages `cfg.stages` in order into `out_dir`; returns and writes metrics.json."""
+def run(cfg: Config, out_dir: str | os.PathLike, *, keep: tuple[str, ...] = ()) -> dict:
+    """Run the stages `cfg.stages` in order into `out_dir`; returns and writes metrics.json.
+
+    The folder must be this run's (see :func:`claim_folder`): empty, or holding a run of this
+    same config and inputs, which is resumed, or `overwrite` set. `keep` names what the caller
+    wrote there for this run before it (Hydra's .hydra/ and log file): no run's outputs.
+    """
+    check_config(cfg)
     out = Path(out_dir)
-    unknown = [s for s in cfg.stages if s not in STAGES]
-    if unknown:
-        raise BtfInputError(f"stages: unknown stage(s) {unknown}; known: {list(STAGES)}")
+    if cfg.from_run and Path(cfg.from_run).resolve() == out.resolve():
+        raise BtfInputError(f"from_run: '{cfg.from_run}' is this run's own folder; write the run elsewhere")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    digest = config_digest(cfg)
-    done = _finished_metrics(out, digest) if cfg.resume else None
+    digest = run_digest(cfg)
+    same = claim_folder(out, digest, overwrite=cfg.overwrite, keep=keep)
+    if remove_temporaries(out):
+        log.info("%s: removed the temporary files of an interrupted run", out)
+    done = _finished_metrics(out, digest) if cfg.resume and same else None
     if done is not None:
-        log.info("%s already holds a finished run of this config (resume=false runs it again)", out)
+        log.info("%s already holds a finished run of this config and inputs (resume=false runs it again)", out)
         return done
-    metrics: dict = {"machine": machine_info(), "config_sha256": digest, "stages": {}}
+    metrics: dict = {"machine": machine_info(), "config_sha256": digest.config_sha256,
+                     "inputs_sha256": digest.inputs_sha256, "stages": {}}
     start = time.perf_counter()
-    # Images an interrupted run left are kept only if that run had this same config.
-    marker = out / "config_sha256"
-    context: dict = {"resume": cfg.resume and marker.is_file() and marker.read_text() == digest}
-    with atomic_write(marker) as tmp:
-        Path(tmp).write_text(digest)
+    # Images an interrupted run left are kept only if that run had this same config and inputs.
+    context: dict = {"resume": cfg.resume and same}
+    with atomic_write(out / RUN_MARKER) as tmp:
+        Path(tmp).write_text(json.dumps(asdict(digest), indent=1))
     # A suite entry on data this machine lacks (real captures) is a skip, not a failure.
     missing = [str(path) for path in (cfg.suite.requires or []) if not Path(path).exists()]
     if missing:
@@ -639,11 +640,13 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
         log.info("stage %s", stage)
         try:
             figures = STAGES[stage](cfg, out, context)
-        except Exception as err:
-            # The run's record says where and why it stopped (a sweep's report lists it).
-            metrics["failure"] = {"stage": stage, "type": type(err).__name__, "message": str(err)}
+        except (Exception, KeyboardInterrupt) as err:
+            # The run's record says where and why it stopped (a sweep's report lists it), where
+            # the disk takes it: a full one may, the failed write's temporary being gone.
+            metrics["failure"] = {"stage": stage, "type": type(err).__name__, "message": str(err) or "interrupted"}
             metrics["time_total_s"] = time.perf_counter() - start
-            _write_metrics(out, metrics)
+            with contextlib.suppress(OSError):
+                _write_metrics(out, metrics)
             raise
         figures["time_s"] = time.perf_counter() - t0
         metrics["stages"][stage] = figures
@@ -654,20 +657,173 @@ def run(cfg: Config, out_dir: str | os.PathLike) -> dict:
     return metrics
 
 
+#: A run folder's owner, written before any output (metrics.json comes only at the end).
+RUN_MARKER = "run_digest.json"
+
+
+@dataclass
+class RunDigest:
+    """Which run a folder holds: its config and the content of its input files.
+
+    settings: what config_sha256 hashes; inputs: the SHA-256 of the files each config key
+    names (input_files). Both are kept to say what differs when a folder is refused.
+    """
+
+    config_sha256: str
+    inputs_sha256: str
+    settings: dict
+    inputs: dict
+
+    def same_run(self, other: RunDigest | None) -> bool:
+        return other is not None and (other.config_sha256, other.inputs_sha256) == (
+            self.config_sha256, self.inputs_sha256)
+
+    def differences(self, old: RunDigest) -> str:
+        """What differs from the run `old`, for a message."""
+        if old.config_sha256 != self.config_sha256:
+            was, now = dict(_flat(old.settings)), dict(_flat(self.settings))
+            keys = [k for k in sorted(was.keys() | now.keys()) if was.get(k) != now.get(k)]
+            shown = ", ".join(f"{k}: {was.get(k, 'absent')!r} -> {now.get(k, 'absent')!r}" for k in keys[:6])
+            return (f"another config (its config_sha256 {old.config_sha256[:12]}, this run's "
+                    f"{self.config_sha256[:12]}: {shown}{', ...' if len(keys) > 6 else ''})")
+        keys = [k for k in sorted(old.inputs.keys() | self.inputs.keys()) if old.inputs.get(k) != self.inputs.get(k)]
+        return (f"other inputs (its inputs_sha256 {old.inputs_sha256[:12]}, this run's "
+                f"{self.inputs_sha256[:12]}: the files of {', '.join(keys)} changed)")
+
+
+def _flat(settings: dict, prefix: str = "") -> Iterator[tuple[str, object]]:
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            yield from _flat(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _settings(cfg: Config) -> dict:
+    """The settings that decide a run's results (not threads, resume or overwrite), as JSON values."""
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "resume", "overwrite")}
+    return json.loads(json.dumps(settings, default=str))
+
+
 def config_digest(cfg: Config) -> str:
-    """SHA-256 of the settings that decide a run's results (not threads or resume)."""
-    settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "resume")}
-    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
+    """SHA-256 of the settings that decide a run's results."""
+    return hashlib.sha256(json.dumps(_settings(cfg), sort_keys=True).encode()).hexdigest()
 
 
-def _finished_metrics(out: Path, digest: str) -> dict | None:
-    """The metrics of a finished run of the config `digest` in `out`, or None: absent,
-    unreadable, another config, failed, or skipped (its data may be present now)."""
+def input_files(cfg: Config) -> dict[str, list[Path]]:
+    """The files a run reads, by the config key that names them."""
+    ds, files = cfg.dataset, {}
+    if "dataset" in cfg.stages and ds.kind == "folder":
+        files["dataset.path"] = sampleset_files(ds.path)
+        if ds.mask:
+            files["dataset.mask"] = [Path(ds.mask)]
+    elif "dataset" in cfg.stages and ds.kind == "heightmap":
+        files["dataset.height"] = [Path(ds.height)]
+        if ds.albedo:
+            files["dataset.albedo"] = [Path(ds.albedo)]
+    for key, spec in (("configs", cfg.configs), ("btfsynth.configs", cfg.btfsynth.configs)):
+        if spec and str(spec).strip().partition(":")[0] != "ubo81":
+            files[key] = [Path(spec)]
+    if "heightsynth" in cfg.stages and cfg.heightsynth.exemplar:
+        files["heightsynth.exemplar"] = [Path(cfg.heightsynth.exemplar)]
+    if cfg.from_run:
+        files["from_run"] = from_run_files(Path(cfg.from_run), cfg.stages)
+    return files
+
+
+def run_digest(cfg: Config) -> RunDigest:
+    """The config's digest and the SHA-256 of the content of every input file.
+
+    Every file is hashed in full: on item1 (60 JPEGs, 4.4 MB) that takes 8 ms (50 ms from a
+    cold cache) where decoding them takes 4 s, and SHA-256 runs at about 1.2 GB/s, so even a
+    dense BTF loaded with from_run costs seconds beside minutes of reading it. Sizes and
+    modification times would be cheaper still, but miss a file replaced by one of the same
+    size with its time kept (cp -p, rsync -t, a restored backup).
+    """
+    inputs = {}
+    for key, paths in input_files(cfg).items():
+        h = hashlib.sha256()
+        for path in paths:
+            h.update(f"{path}\0{_file_sha256(path)}\n".encode())
+        inputs[key] = h.hexdigest()
+    return RunDigest(config_sha256=config_digest(cfg),
+                     inputs_sha256=hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest(),
+                     settings=_settings(cfg), inputs=inputs)
+
+
+def _file_sha256(path: Path) -> str:
+    """SHA-256 of a file's content; 'absent' for no file (the stage that reads it says so)."""
+    if not path.is_file():
+        return "absent"
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def claim_folder(out: Path, digest: RunDigest, *, overwrite: bool, keep: tuple[str, ...] = ()) -> bool:
+    """Make `out` the folder of the run `digest`; True when it holds (part of) this same run.
+
+    Absent, empty (but for `keep`) or holding a skipped run, it is taken. Holding another run
+    (another config or other inputs) or files of none, it is refused with a BtfInputError
+    naming both, unless `overwrite`: then it is emptied first, the marker first, so that a
+    folder half emptied claims no run. A file in `keep` is emptied, not removed: the caller
+    has it open (Hydra's log), and its lines so far are the old run's.
+    """
+    recorded = _recorded_digest(out)
+    if digest.same_run(recorded):
+        return True
+    # A temporary alone (the marker's own, killed while written) makes no run.
+    held = [p for p in out.iterdir() if p.name not in keep and not is_temporary(p.name)] if out.is_dir() else []
+    if not held:
+        return False
+    if not overwrite and not _skipped(out):
+        what = (digest.differences(recorded) if recorded is not None else
+                f"files of no btftorch run (no {RUN_MARKER}; a run of an earlier version has none)")
+        raise BtfInputError(f"run folder '{out}' holds {what}: choose another folder (hydra.run.dir=...) "
+                            "or add overwrite=true to replace what it holds")
+    try:
+        (out / RUN_MARKER).unlink(missing_ok=True)
+        for entry in held:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink(missing_ok=True)
+        for name in keep:
+            if (out / name).is_file():
+                os.truncate(out / name, 0)
+    except OSError as err:
+        raise BtfOutputError(f"cannot empty run folder '{out}': {err}") from err
+    if recorded is not None and overwrite:
+        log.warning("overwrite=true: removed the run of config_sha256 %s from %s", recorded.config_sha256[:12], out)
+    return False
+
+
+def _recorded_digest(out: Path) -> RunDigest | None:
+    try:
+        return RunDigest(**json.loads((out / RUN_MARKER).read_text()))
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def _skipped(out: Path) -> bool:
+    """Whether `out` holds a skipped run (a suite entry's absent data): nothing to keep."""
+    try:
+        return "skipped" in json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def _finished_metrics(out: Path, digest: RunDigest) -> dict | None:
+    """The metrics of a finished run of `digest` (config and inputs) in `out`, or None: absent,
+    unreadable, another run, failed, or skipped (its data may be present now)."""
     try:
         metrics = json.loads((out / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
-    finished = (metrics.get("config_sha256") == digest and "time_total_s" in metrics
+    finished = (metrics.get("config_sha256") == digest.config_sha256
+                and metrics.get("inputs_sha256") == digest.inputs_sha256 and "time_total_s" in metrics
                 and "failure" not in metrics and "skipped" not in metrics)
     return metrics if finished else None
 

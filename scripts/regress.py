@@ -467,7 +467,7 @@ def run_jobs(names: list[str], run_dir: Path) -> dict:
             write_bytes(out / "metrics.json", json.dumps(metrics, indent=2).encode())
         else:
             try:
-                metrics = pipeline.run(plain, out)
+                metrics = pipeline.run(plain, out, keep=(".hydra",))
             except Exception as err:  # noqa: BLE001 - recorded (metrics.json has the stage) and compared
                 message = f"{type(err).__name__}: {err}"
                 path = out / "metrics.json"

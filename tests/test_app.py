@@ -197,9 +197,10 @@ def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
     assert str(tmp_path / "missing") in out and "does not exist" in out
 
 
-@pytest.mark.parametrize("override, key", [("render.method=raytrace", "render.method"),
-                                           ("render.interpolation=nearest", "render.interpolation"),
-                                           ("stages=[dataset,paint]", "stages"),
+# (values outside a choice, e.g. render.method=raytrace, fail at composition: tests/test_checks.py)
+@pytest.mark.parametrize("override, key", [("render.step=0", "render.step"),
+                                           ("render.compile=maybe", "render.compile"),
+                                           ("stages=[hfs]", "stages"),
                                            ("configs=ubo81:0", "configs")])
 def test_bad_values_name_their_key(tmp_path, override, key):
     cfg = app.to_config(_compose(TINY + [override]))
@@ -297,15 +298,15 @@ def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
     cfg = app.to_config(_compose(TINY + ["stages=[dataset,hfs,btfsynth]", "solver.max_iter=5", "solver.stages=1",
                                          "btfsynth.method=nearest", "dataset.family=cracks",
                                          f"configs={tmp_path / 'configs.csv'}"]))
-    metrics = pipeline.run(cfg, tmp_path)
-    btf = read_sampleset(tmp_path / "btfsynth" / "btf")
-    truth = read_sampleset(tmp_path / "ground_truth" / "btf")
+    metrics = pipeline.run(cfg, tmp_path / "run")  # not beside its input: a run's folder is its own
+    btf = read_sampleset(tmp_path / "run" / "btfsynth" / "btf")
+    truth = read_sampleset(tmp_path / "run" / "ground_truth" / "btf")
     assert len(btf) == len(truth) == 9 and btf.images.shape == truth.images.shape
     torch.testing.assert_close(btf.configs, truth.configs)
     figures = metrics["stages"]["btfsynth"]
     assert figures["configs"] == 9 and 0 < figures["accuracy"]["ssim"] <= 1
     # the shadow figures, recomputed from the files: the truth's cast shadows rendered again
-    gt = tmp_path / "ground_truth"
+    gt = tmp_path / "run" / "ground_truth"
     material = json.loads((gt / "material.json").read_text())
     shadow = render(read_height(gt / "height.exr"), read_albedo(gt / "albedo.exr"), truth.configs.float(),
                     brdf=Brdf(**material["brdf"]), boundary=material["boundary"]).shadow
@@ -315,7 +316,7 @@ def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
     assert 0 < accuracy["shadow_share"] == pytest.approx(shadow.float().mean().item())
     assert accuracy["psnr_shadow_db"] == pytest.approx(float(10 * torch.log10(1 / mse)), abs=1e-3)
     assert -1 <= accuracy["ssim_shadow"] <= 1
-    assert (tmp_path / "btfsynth" / "contact_sheet.png").stat().st_size > 0
+    assert (tmp_path / "run" / "btfsynth" / "contact_sheet.png").stat().st_size > 0
 
 
 def test_btfsynth_stage_needs_the_recovered_height(tmp_path):
@@ -337,11 +338,13 @@ def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
     folder = tmp_path / "whole" / "btfsynth" / "btf"
     (folder / reference.files[4]).unlink()
     (folder / "manifest.json").unlink()
-    (folder / "tl045_pl000_tv000_pv000.tmp-1-ab12.exr").write_bytes(b"partial")
+    partial = folder / ".tl045_pl000_tv000_pv000.exr.tmp-1-0123abcd"
+    partial.write_bytes(b"partial")
     (tmp_path / "whole" / "metrics.json").unlink()  # written only when a run ends
     again = pipeline.run(_btf_job(), tmp_path / "whole")["stages"]["btfsynth"]
     assert again["resumed"] == 8 and again["accuracy"] == pytest.approx(whole["accuracy"])
     torch.testing.assert_close(read_sampleset(folder).images, reference.images)
+    assert not partial.exists()
     shards = []
     for i in range(3):
         run = tmp_path / f"shard{i}"
@@ -364,7 +367,9 @@ def test_a_finished_run_of_the_same_config_is_not_run_again(tmp_path):
     assert pipeline.run(_btf_job("threads=1"), tmp_path) == first
     image = tmp_path / "btfsynth" / "btf" / read_sampleset(tmp_path / "btfsynth" / "btf").files[0]
     stamp = image.stat().st_mtime_ns
-    other = pipeline.run(_btf_job("btfsynth.k=1"), tmp_path)
+    with pytest.raises(pipeline.BtfInputError, match="btfsynth.k: 3 -> 1"):  # another run's folder
+        pipeline.run(_btf_job("btfsynth.k=1"), tmp_path)
+    other = pipeline.run(_btf_job("btfsynth.k=1", "overwrite=true"), tmp_path)
     assert other["config_sha256"] != first["config_sha256"] and other["time_total_s"] != first["time_total_s"]
     assert other["stages"]["btfsynth"]["resumed"] == 0  # another config's images are not reused
     # resume=false runs again from scratch: every image is made anew
@@ -421,10 +426,12 @@ def test_scene_stage_pictures_each_shape_both_ways(tmp_path):
     assert all(s["psnr_db"] > 10 for s in figures["shapes"].values())
     assert (tmp_path / "scene" / "scenes.png").stat().st_size > 1000
     with pytest.raises(pipeline.BtfInputError, match="scene"):
-        pipeline.run(_btf_job("stages=[dataset,hfs,scene]", "scene.shapes=[torus]"), tmp_path / "bad")
+        pipeline.run(_btf_job("stages=[dataset,hfs,scene]", "scene.shapes=[]"), tmp_path / "bad")
 
 
-def test_a_failing_stage_is_recorded_in_the_metrics(tmp_path):
+def test_a_failing_stage_is_recorded_in_the_metrics(tmp_path, monkeypatch):
+    # past the start-up checks, the library's own check of k stops the stage
+    monkeypatch.setattr(pipeline, "check_config", lambda cfg: [])
     cfg = _btf_job("stages=[dataset,hfs,btfsynth]", "btfsynth.k=0")
     with pytest.raises(pipeline.BtfInputError, match="btfsynth.k"):
         pipeline.run(cfg, tmp_path)

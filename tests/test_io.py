@@ -165,8 +165,10 @@ def test_atomic_write_leaves_nothing_on_error(tmp_path):
     target = tmp_path / "sub" / "x.exr"
     with pytest.raises(RuntimeError, match="boom"):
         with io.atomic_write(target) as tmp:
-            assert Path(tmp).parent == target.parent and tmp.endswith(".exr")
+            # hidden and without the image extension: no glob of the outputs sees it
+            assert Path(tmp).parent == target.parent and Path(tmp).name.startswith(".")
             Path(tmp).write_bytes(b"partial")
+            assert not tmp.endswith(".exr") and not list(target.parent.glob("*.exr"))
             raise RuntimeError("boom")
     assert list((tmp_path / "sub").iterdir()) == []
 
@@ -366,7 +368,8 @@ def test_bad_unparseable_name(tmp_path, name):
         io.read_sampleset(tmp_path)
 
 
-@pytest.mark.parametrize("name", ["tl090_pl000_tv000_pv000.exr", "tl010_pl000_tv095_pv000.exr"])
+# 91: a light more than the calibration rounding (0.5 deg, clamped) below the horizon
+@pytest.mark.parametrize("name", ["tl091_pl000_tv000_pv000.exr", "tl010_pl000_tv095_pv000.exr"])
 def test_bad_theta_too_large(tmp_path, name):
     io.write_exr(tmp_path / name, torch.zeros(3, 4, 5))
     with pytest.raises(BtfInputError, match=f"{name}.*theta"):

@@ -31,11 +31,19 @@ stages: [dataset, hfs, btfsynth]
 from_run: null
 # torch threads; 0 keeps torch's default.
 threads: 0
-# a run folder whose metrics.json records this same config, finished, is not run again (a
-# re-run sweep with the same hydra.sweep.dir picks up where it stopped); false: always run
+# a run folder whose metrics.json records this same config and inputs (the content of every
+# input file), finished, is not run again (a re-run sweep with the same hydra.sweep.dir picks
+# up where it stopped); false: always run
 resume: true
+# a run folder holding another run (another config or other inputs) is refused; true: its
+# contents are removed first (Hydra's .hydra/ and log stay, the log emptied)
+overwrite: false
 
 hydra:
+  callbacks:
+    # a multirun ends with a line per failed job and a non-zero exit status when one failed
+    sweep_failures:
+      _target_: btftorch.app.SweepFailures
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${btf_pid:}
   sweep:
