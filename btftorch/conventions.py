@@ -20,7 +20,6 @@ MASK_NAME = "mask.png"
 HEIGHT_NAME = "height.exr"
 ALBEDO_NAME = "albedo.exr"
 CONFIG_KEYS = ("theta_l", "phi_l", "theta_v", "phi_v")
-ANGLE_TOKENS = ("tl", "pl", "tv", "pv")
 
 #: The Bonn UBO2003 direction set: elevation (degrees) -> number of azimuths from phi = 0.
 UBO81_RINGS = ((0, 1), (15, 6), (30, 12), (45, 18), (60, 20), (75, 24))

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from .conventions import angles, direction, ubo81_degrees
+from .conventions import direction, ubo81_degrees
 
 TWO_PI = 2 * math.pi
 
@@ -23,13 +23,6 @@ def ubo81(dtype: torch.dtype = torch.float64) -> torch.Tensor:
 def config_directions(configs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit light and view directions (N, 3) each, of configurations (N, 4) in radians."""
     return direction(configs[:, 0], configs[:, 1]), direction(configs[:, 2], configs[:, 3])
-
-
-def configs_from_directions(omega_l: torch.Tensor, omega_v: torch.Tensor) -> torch.Tensor:
-    """Configurations (N, 4) in radians from light and view vectors (N, 3) (any length)."""
-    tl, pl = angles(omega_l)
-    tv, pv = angles(omega_v)
-    return torch.stack((tl, pl, tv, pv), dim=-1)
 
 
 def all_pairs(lights: torch.Tensor, views: torch.Tensor) -> torch.Tensor:

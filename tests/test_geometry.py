@@ -7,12 +7,12 @@ import math
 import pytest
 import torch
 
+from btftorch.conventions import angles
 from btftorch.geometry import (
     TWO_PI,
     all_pairs,
     config_directions,
     config_distance,
-    configs_from_directions,
     dist_iso,
     mirror_configs,
     rotate_configs,
@@ -59,11 +59,9 @@ def test_all_pairs_view_major():
     assert torch.equal(full[81 * 5 + 7], torch.cat((ubo81()[7], ubo81()[5])))
 
 
-def test_configs_from_directions_round_trip():
-    c = random_configs(50, 1)
-    l, v = config_directions(c)
-    back = configs_from_directions(2 * l, 0.5 * v)
-    assert same_directions(back, c)
+def configs_from_directions(omega_l, omega_v):
+    """Configurations (N, 4) radians of light and view vectors (N, 3) of any length."""
+    return torch.stack((*angles(omega_l), *angles(omega_v)), dim=-1)
 
 
 # ----------------------------------------------------------------------------- config_distance
