@@ -474,7 +474,7 @@ class _Matcher:
             for i0 in range(0, n_cand, step):
                 i = torch.arange(i0, min(n_cand, i0 + step))
                 reg = _windows(self.gext, wsy[i] + lo0 + self.py, wsx[i] + lo0 + self.px, ly, lx)
-                for j, (s, lo, hi, rect, clipped, tb, vy, vx) in enumerate(prep):
+                for j, (s, lo, _, rect, clipped, tb, vy, vx) in enumerate(prep):
                     d = lo - lo0
                     part = reg[:, d:d + ky + s - 1, d:d + kx + s - 1] if d else reg
                     out = F.conv2d(part[None], tb[i, None], groups=i.numel())[0].mul_(-2.0)
@@ -510,7 +510,7 @@ class _Matcher:
                             out.masked_fill_(~(vy[i, :, None] & vx[i, None, :]), math.inf)
                         b, a = out.flatten(1).min(dim=1)
                         best[j, i], arg[j, i] = b, (a // kxx + oy) * kx + a % kxx + ox
-        for j, (s, lo, hi, (yu0, yu1, xu0, xu1), *_) in enumerate(prep):
+        for j, (_, _, _, (yu0, yu1, xu0, xu1), *_) in enumerate(prep):
             count = ((yu1 - yu0 + 1) * (xu1 - xu0 + 1)).to(torch.float32)
             cost[j] = (cost[j] + best[j] / count).clamp_min(0.0)
         by, bx = wsy + arg // kx, wsx + arg % kx

@@ -30,9 +30,9 @@ def all_pairs(lights: torch.Tensor, views: torch.Tensor) -> torch.Tensor:
 
     View-major: row v * L + l holds light l under view v, as a Bonn BTF is stored.
     """
-    v = views.repeat_interleave(lights.shape[0], dim=0)
-    l = lights.repeat(views.shape[0], 1)
-    return torch.cat((l, v), dim=1)
+    per_view = views.repeat_interleave(lights.shape[0], dim=0)
+    per_light = lights.repeat(views.shape[0], 1)
+    return torch.cat((per_light, per_view), dim=1)
 
 
 def rotate_configs(configs: torch.Tensor, r: torch.Tensor | float) -> torch.Tensor:

@@ -52,8 +52,8 @@ def test_all_pairs_view_major():
     pairs = all_pairs(lights, views)
     assert pairs.shape == (6, 4)
     for v in range(2):
-        for l in range(3):
-            assert torch.equal(pairs[v * 3 + l], torch.cat((lights[l], views[v])))
+        for light in range(3):
+            assert torch.equal(pairs[v * 3 + light], torch.cat((lights[light], views[v])))
     full = all_pairs(ubo81(), ubo81())
     assert full.shape == (81 * 81, 4)
     assert torch.equal(full[81 * 5 + 7], torch.cat((ubo81()[7], ubo81()[5])))
