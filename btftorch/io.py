@@ -398,11 +398,13 @@ class SampleSet:
 
 @dataclass
 class _Entry:
-    """One sample before its image is read: path relative to the folder, degrees, light."""
+    """One sample before its image is read: path relative to the folder, degrees, light
+    intensity to record (manifest), or to divide the image by (DiLiGenT)."""
 
     file: str
     degrees: tuple[float, float, float, float]
     light: tuple[float, float, float] | None = None
+    divide_by: tuple[float, float, float] | None = None
 
 
 def _image_files(folder: Path, exclude: set[str]) -> list[str]:
@@ -419,8 +421,8 @@ def sampleset_files(folder: str | os.PathLike) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    names = _image_files(folder, set()) + [n for n in RESERVED_NAMES if (folder / n).is_file()]
-    return sorted(folder / n for n in names) + sorted(folder.glob("*.lp"))
+    names = _image_files(folder, set()) + [n for n in RESERVED_NAMES + DILIGENT_FILES if (folder / n).is_file()]
+    return sorted(folder / n for n in set(names)) + sorted(folder.glob("*.lp"))
 
 
 def _number(value, where: str) -> float:
@@ -516,6 +518,71 @@ def _lp_entries(folder: Path, lp: Path, exclude: set[str]) -> list[_Entry]:
     return [_Entry(n, (t, p, 0.0, 0.0)) for n, t, p in zip(names, deg_t, deg_p)]
 
 
+#: The DiLiGenT photometric-stereo layout (Shi et al.), as that benchmark publishes it: image
+#: names, unit light vectors (x right, y up, z toward the camera: the frame of CONVENTIONS),
+#: RGB light intensities (optional), one line per image; the PNGs hold linear sensor values.
+DILIGENT_NAMES, DILIGENT_LIGHTS, DILIGENT_INTENSITIES = "filenames.txt", "light_directions.txt", "light_intensities.txt"
+#: ... and its ground-truth normals (R, G, B hold x, y, z; zero outside the object).
+DILIGENT_NORMALS = "normal_gt.exr"
+DILIGENT_FILES = (DILIGENT_NAMES, DILIGENT_LIGHTS, DILIGENT_INTENSITIES, DILIGENT_NORMALS)
+
+
+def is_diligent(folder: str | os.PathLike) -> bool:
+    """Whether a folder is in the DiLiGenT layout (its image list and light directions)."""
+    return (Path(folder) / DILIGENT_NAMES).is_file() and (Path(folder) / DILIGENT_LIGHTS).is_file()
+
+
+def _table(path: Path, columns: int, rows: int | None) -> list[list[float]]:
+    """Rows of `columns` finite numbers, one a non-empty line; `rows` of them when given."""
+    lines = [ln.split() for ln in path.read_text(encoding="utf-8", errors="replace").splitlines() if ln.strip()]
+    table = []
+    for number, parts in enumerate(lines, start=1):
+        try:
+            values = [float(v) for v in parts]
+        except ValueError:
+            values = []
+        if len(values) != columns or not all(map(math.isfinite, values)):
+            raise BtfInputError(f"{path}, line {number}: expected {columns} numbers, got {' '.join(parts)!r}")
+        table.append(values)
+    if rows is not None and len(table) != rows:
+        raise BtfInputError(f"{path} has {len(table)} rows but {DILIGENT_NAMES} lists {rows} images")
+    return table
+
+
+def _diligent_entries(folder: Path) -> list[_Entry]:
+    """Entries of a DiLiGenT folder: fixed view (theta_v = 0), each image to be divided by its
+    light's RGB intensity (unit white light after reading, as CONVENTIONS' radiometry)."""
+    names = [ln.strip() for ln in (folder / DILIGENT_NAMES).read_text(encoding="utf-8").splitlines() if ln.strip()]
+    if not names:
+        raise BtfInputError(f"{folder / DILIGENT_NAMES}: no image names")
+    for name in names:
+        if not (folder / name).is_file():
+            raise BtfInputError(f"{folder / DILIGENT_NAMES}: image '{name}' is not in {folder}")
+    omega = torch.tensor(_table(folder / DILIGENT_LIGHTS, 3, len(names)), dtype=torch.float64)
+    norms = omega.norm(dim=-1)
+    if (norms == 0).any():
+        raise BtfInputError(f"{folder / DILIGENT_LIGHTS}: image '{names[int((norms == 0).int().argmax())]}' has a "
+                            "zero light vector")
+    intensity_path = folder / DILIGENT_INTENSITIES
+    intensities = _table(intensity_path, 3, len(names)) if intensity_path.is_file() else [None] * len(names)
+    if any(i is not None and min(i) <= 0 for i in intensities):
+        raise BtfInputError(f"{intensity_path}: light intensities must be positive")
+    theta, phi = angles(omega / norms[:, None])
+    return [_Entry(n, (t, p, 0.0, 0.0), divide_by=None if i is None else tuple(i))
+            for n, t, p, i in zip(names, torch.rad2deg(theta).tolist(), torch.rad2deg(phi).tolist(), intensities)]
+
+
+def read_normal_map(path: str | os.PathLike) -> torch.Tensor:
+    """Unit normals (3, H, W) from an RGB EXR (R, G, B = x, y, z in the frame of CONVENTIONS);
+    texels of zero length (outside an object) stay zero."""
+    normals = read_exr(path)
+    if normals.shape[0] < 3:
+        raise BtfInputError(f"normal map '{path}' needs R, G, B channels (x, y, z), has {normals.shape[0]}")
+    normals = normals[:3]
+    length = normals.norm(dim=0, keepdim=True)
+    return torch.where(length > 0, normals / length.clamp_min(1e-12), normals)
+
+
 def _named_entries(folder: Path, exclude: set[str]) -> list[_Entry]:
     """Entries of angle-named files, recursively (``tv030_pv030/00008 tl000 ... pv030.jpg``)."""
     entries = []
@@ -604,6 +671,8 @@ def _list_sampleset(folder: Path, mask: str | os.PathLike | None) -> _Listing:
     lps = sorted(folder.glob("*.lp"))
     if (folder / MANIFEST_NAME).is_file():
         entries, color_space, space, meta = _manifest_entries(folder)
+    elif is_diligent(folder):
+        entries, color_space = _diligent_entries(folder), "linear"
     elif len(lps) > 1:
         raise BtfInputError(f"{folder}: expected one .lp file, found {', '.join(p.name for p in lps)}")
     elif lps:
@@ -630,13 +699,16 @@ def sampleset_shape(folder: str | os.PathLike, *, mask: str | os.PathLike | None
 
 
 def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> SampleSet:
-    """Read a sample-set folder in any of the three forms of CONVENTIONS.md.
+    """Read a sample-set folder in any of the three forms of CONVENTIONS.md, or DiLiGenT's.
 
     1. ``manifest.json`` present: it lists files, angles (degrees), light intensities, colour
        space and image space; it wins over file names.
-    2. Otherwise one ``*.lp`` file: a fixed-view RTI capture (theta_v = phi_v = 0); light
+    2. Otherwise the DiLiGenT layout (``filenames.txt``, ``light_directions.txt``, optional
+       ``light_intensities.txt``): fixed view, PNGs of linear values, each image divided by
+       its RGB light intensity; ``mask.png`` nonzero is the object.
+    3. Otherwise one ``*.lp`` file: a fixed-view RTI capture (theta_v = phi_v = 0); light
        vectors (normalised here) give theta_l, phi_l.
-    3. Otherwise angle-named image files, recursively (any token order, '_', ' ', '-').
+    4. Otherwise angle-named image files, recursively (any token order, '_', ' ', '-').
 
     ``mask`` (a path) or ``folder/mask.png`` gives the valid pixels (nonzero = valid).
     Samples are in manifest order, otherwise sorted by relative path. PNG/JPEG/TIFF are
@@ -673,6 +745,11 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
             )
         if not torch.isfinite(image).all():
             raise BtfInputError(f"'{path}' has NaN or infinite pixel values")
+        if entry.divide_by is not None:
+            if image.shape[0] != 3:
+                raise BtfInputError(f"'{path}': an RGB light intensity needs an RGB image, got {image.shape[0]} "
+                                    "channel(s)")
+            image = image / torch.tensor(entry.divide_by, dtype=torch.float32)[:, None, None]
         peak = float(image.abs().max())
         if peak > PIXEL_MAX:
             raise BtfInputError(f"'{path}' has a pixel value of magnitude {peak:g}, beyond {PIXEL_MAX:g} (the float16 "
