@@ -889,3 +889,25 @@ def merge_samplesets(folders: list[str | os.PathLike], out: str | os.PathLike) -
     with atomic_write(out / MANIFEST_NAME) as tmp:
         Path(tmp).write_text(json.dumps({**first, "samples": entries}, indent=1), encoding="utf-8")
     return len(entries)
+
+
+# ----------------------------------------------------------------------------- normal maps
+
+
+def encode_normals(normals: torch.Tensor) -> torch.Tensor:
+    """Unit normals (3, H, W) in the frame of CONVENTIONS as the tangent-space picture material
+    tools read: 0.5 + 0.5 n per channel (R = x right, G = y up, B = z out), values in [0, 1]."""
+    return (0.5 + 0.5 * normals).clamp(0, 1)
+
+
+def decode_normals(encoded: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`encode_normals`, renormalised (8 or 16 bits round the values)."""
+    normals = 2 * encoded[:3] - 1
+    return normals / normals.norm(dim=0, keepdim=True).clamp_min(1e-12)
+
+
+def write_normal_maps(folder: str | os.PathLike, normals: torch.Tensor, *, stem: str = "normals") -> None:
+    """``stem.exr`` (unit normals, float32, R, G, B = x, y, z) and ``stem.png`` (the 16-bit
+    tangent-space encoding of :func:`encode_normals`, no sRGB curve) in ``folder``."""
+    write_exr(Path(folder) / f"{stem}.exr", normals)
+    write_image(Path(folder) / f"{stem}.png", encode_normals(normals), bits=16, srgb=False)

@@ -521,3 +521,22 @@ def test_manifest_wins_over_names(tmp_path):
     back = io.read_sampleset(tmp_path)
     assert back.configs_degrees()[0].tolist() == pytest.approx([1, 2, 3, 4])
     assert back.files == ["tl010_pl020_tv030_pv040.exr"]
+
+
+def test_normal_maps_round_trip_in_exr_and_the_tangent_space_png(tmp_path):
+    from btftorch.io import decode_normals, encode_normals, read_image, read_normal_map, write_normal_maps
+
+    g = torch.Generator().manual_seed(3)
+    normals = torch.randn(3, 9, 11, generator=g)
+    normals[2] = normals[2].abs() + 0.1  # facing the viewer, as a height map's normals do
+    normals = normals / normals.norm(dim=0, keepdim=True)
+    write_normal_maps(tmp_path, normals)
+    assert torch.equal(read_normal_map(tmp_path / "normals.exr"), normals / normals.norm(dim=0, keepdim=True))
+    picture = read_image(tmp_path / "normals.png", srgb=False)
+    # The usual encoding: a flat surface's normal (0, 0, 1) is (0.5, 0.5, 1.0), the lavender of normal maps.
+    flat = encode_normals(torch.tensor([0.0, 0.0, 1.0]).reshape(3, 1, 1))
+    assert flat.flatten().tolist() == [0.5, 0.5, 1.0]
+    decoded, true = decode_normals(picture.double()), normals.double()
+    # atan2 of |cross| and dot: acos near 1 would read float32's unit length as an angle
+    angle = torch.rad2deg(torch.atan2(torch.linalg.cross(decoded, true, dim=0).norm(dim=0), (decoded * true).sum(0)))
+    assert float(angle.max()) < 0.01  # 16 bits hold a normal to a hundredth of a degree
