@@ -11,6 +11,7 @@ import math
 import torch
 
 from .conventions import direction, ubo81_degrees
+from .errors import BtfInputError
 
 TWO_PI = 2 * math.pi
 
@@ -101,3 +102,28 @@ def _min_over_rotation(c1, c2, weight_light, weight_view):
     zy = a * torch.sin(p1l - p2l) + b * torch.sin(p1v - p2v)
     d2 = (const - 2 * torch.hypot(zx, zy)).clamp_min(0)
     return d2.sqrt(), torch.remainder(torch.atan2(zy, zx), TWO_PI)
+
+
+def spread_subset(directions: torch.Tensor, count: int, *, seed: int = 0) -> torch.Tensor:
+    """Indices (count,) of `count` of the unit directions (N, 3), spread over the sphere by
+    farthest-point selection: a seeded random first, then each next the direction farthest
+    (largest angle) from all chosen so far, ties to the lower index. In the order chosen.
+
+    >>> ring = torch.stack([torch.tensor([math.cos(a), math.sin(a), 1.0]) / math.sqrt(2)
+    ...                     for a in torch.arange(8) * math.pi / 4])
+    >>> spread_subset(ring, 4, seed=0).tolist()  # every other one, 90 degrees of azimuth apart
+    [4, 0, 2, 6]
+    """
+    n = directions.shape[0]
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= n:
+        raise BtfInputError(f"the number of directions to pick must be an integer in [1, {n}], got {count!r}")
+    unit = directions.double() / directions.double().norm(dim=1, keepdim=True)
+    first = int(torch.randint(n, (1,), generator=torch.Generator().manual_seed(seed)))
+    chosen = [first]
+    nearest = (unit @ unit[first]).clamp(-1, 1)  # cosine to the nearest chosen direction
+    for _ in range(count - 1):
+        nearest[chosen] = 2.0  # never again
+        pick = int(torch.argmin(nearest))
+        chosen.append(pick)
+        nearest = torch.maximum(nearest, (unit @ unit[pick]).clamp(-1, 1))
+    return torch.tensor(chosen)

@@ -177,3 +177,24 @@ def test_dist_iso_shapes_and_symmetry():
     d2, _, _ = dist_iso(c2, c1)
     assert d2.shape == (8, 3)
     torch.testing.assert_close(d2, d.T, atol=1e-9, rtol=0)
+
+
+def test_spread_subset_picks_far_apart_directions_deterministically():
+    from btftorch.errors import BtfInputError
+    from btftorch.geometry import spread_subset
+
+    lights = config_directions(random_configs(96, 5))[0]
+    picked = spread_subset(lights, 8, seed=3)
+    assert torch.equal(picked, spread_subset(lights, 8, seed=3)) and len(set(picked.tolist())) == 8
+
+    def min_angle(index):
+        cos = lights[index] @ lights[index].T
+        return float(torch.acos(cos.fill_diagonal_(-1).max().clamp(-1, 1)))
+
+    # farther apart than any of 200 random draws of 8 (greedy farthest point is a 2-approximation)
+    g = torch.Generator().manual_seed(0)
+    random_best = max(min_angle(torch.randperm(96, generator=g)[:8]) for _ in range(200))
+    assert min_angle(picked) >= random_best
+    assert sorted(spread_subset(lights, 96).tolist()) == list(range(96))
+    with pytest.raises(BtfInputError, match=r"in \[1, 96\]"):
+        spread_subset(lights, 97)
