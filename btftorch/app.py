@@ -108,14 +108,14 @@ class SweepFailures(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         folder = Path(config.hydra.sweep.dir) / FAILED_JOBS
-        failures = sorted((JobFailure(**json.loads(p.read_text())) for p in folder.glob("*.json")),
-                          key=lambda f: f.job)
+        failures = sorted((JobFailure(**json.loads(p.read_text())) for p in folder.glob("*.json")), key=lambda f: f.job)
         SweepFailures.failures = failures
         if failures:
             print(f"btftorch: {len(failures)} job(s) of the sweep failed:", file=sys.stderr)
         for f in failures:
-            print(f"  job {f.job} ({' '.join(f.overrides) or 'no overrides'}): {f.message} [{f.folder}]",
-                  file=sys.stderr)
+            print(
+                f"  job {f.job} ({' '.join(f.overrides) or 'no overrides'}): {f.message} [{f.folder}]", file=sys.stderr
+            )
 
 
 def _record_failure(hydra_cfg, out: str, err: Exception) -> None:
@@ -123,8 +123,13 @@ def _record_failure(hydra_cfg, out: str, err: Exception) -> None:
 
     bug = not isinstance(err, BtfInputError)
     message = f"a bug: {type(err).__name__}: {err} (traceback in the job's log)" if bug else str(err)
-    failure = JobFailure(job=hydra_cfg.job.num, overrides=list(hydra_cfg.overrides.task), folder=out,
-                         message=message.splitlines()[0] if message else type(err).__name__, bug=bug)
+    failure = JobFailure(
+        job=hydra_cfg.job.num,
+        overrides=list(hydra_cfg.overrides.task),
+        folder=out,
+        message=message.splitlines()[0] if message else type(err).__name__,
+        bug=bug,
+    )
     try:
         with atomic_write(Path(hydra_cfg.sweep.dir) / FAILED_JOBS / f"{failure.job}.json") as tmp:
             Path(tmp).write_text(json.dumps(asdict(failure)))
@@ -183,8 +188,9 @@ def main() -> None:
     """Console entry point. A ./conf folder (user and experiment configs) joins the search path."""
     global _developer_errors
     register_configs()
-    if os.path.isdir("conf") and not any(a in ("-cd", "--config-dir") or a.startswith("--config-dir=")
-                                         for a in sys.argv[1:]):
+    if os.path.isdir("conf") and not any(
+        a in ("-cd", "--config-dir") or a.startswith("--config-dir=") for a in sys.argv[1:]
+    ):
         sys.argv.insert(1, f"--config-dir={os.path.abspath('conf')}")
     # Hydra reports a config error itself, with exit status 1; told to raise it, it lets it end
     # here as every user mistake does.

@@ -63,8 +63,7 @@ import torch.nn.functional as F
 
 from .errors import BtfInputError
 
-__all__ = ["BlockCopy", "ALIGN_METHODS", "LUMINANCE", "to_gray", "align_gray", "feature_priority",
-           "block_copy"]
+__all__ = ["BlockCopy", "ALIGN_METHODS", "LUMINANCE", "to_gray", "align_gray", "feature_priority", "block_copy"]
 
 ALIGN_METHODS = ("meanstd", "histogram", "none")
 #: Unfilled pixels at or below which a pass picks its candidates from the matrix of their
@@ -109,8 +108,12 @@ class BlockCopy:
 
 def _image(name: str, x, *, gray: bool) -> torch.Tensor:
     """(C, H, W) float32 of a finite real tensor; a gray image may also be (H, W)."""
-    ok = isinstance(x, torch.Tensor) and not x.is_complex() and x.numel() > 0 and (
-        (x.dim() == 3 and (x.shape[0] == 1 or not gray)) or (gray and x.dim() == 2))
+    ok = (
+        isinstance(x, torch.Tensor)
+        and not x.is_complex()
+        and x.numel() > 0
+        and ((x.dim() == 3 and (x.shape[0] == 1 or not gray)) or (gray and x.dim() == 2))
+    )
     if not ok:
         got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
         want = "(1, H, W) or (H, W)" if gray else "(C, H, W)"
@@ -141,16 +144,21 @@ def _block_sizes(value, *shapes: tuple[int, int]) -> tuple[int, ...]:
     """Distinct block sides, largest first; each must fit every image."""
     if isinstance(value, int) and not isinstance(value, bool):
         value = (value,)
-    if (not isinstance(value, (tuple, list)) or not value
-            or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in value)):
-        raise BtfInputError(f"block_sizes must be a positive int or a non-empty sequence of "
-                            f"positive ints, got {value!r}")
+    if (
+        not isinstance(value, (tuple, list))
+        or not value
+        or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in value)
+    ):
+        raise BtfInputError(
+            f"block_sizes must be a positive int or a non-empty sequence of positive ints, got {value!r}"
+        )
     sizes = tuple(sorted(set(value), reverse=True))
     side = min(min(s) for s in shapes)
     if sizes[0] > side:
         dims = " and ".join(f"{h}x{w}" for h, w in shapes)
-        raise BtfInputError(f"block_sizes: block {sizes[0]} is larger than the images ({dims}); "
-                            f"the largest block may be at most {side}")
+        raise BtfInputError(
+            f"block_sizes: block {sizes[0]} is larger than the images ({dims}); the largest block may be at most {side}"
+        )
     return sizes
 
 
@@ -172,8 +180,7 @@ def to_gray(image: torch.Tensor) -> torch.Tensor:
     return img.mean(0, keepdim=True) if img.shape[0] != 1 else img.clone()
 
 
-def align_gray(gray: torch.Tensor, template: torch.Tensor, *,
-               method: str = "meanstd") -> torch.Tensor:
+def align_gray(gray: torch.Tensor, template: torch.Tensor, *, method: str = "meanstd") -> torch.Tensor:
     """``gray`` (1, H', W') or (H', W') mapped to look like ``template`` (any size), same shape.
 
     * ``"meanstd"``: ``(g - mean g) * std T / std g + mean T`` (a constant ``gray`` becomes
@@ -281,8 +288,7 @@ def _window_max(x: torch.Tensor, r: int, periodic: bool, fill: float) -> torch.T
     return x
 
 
-def _candidates(ranks: torch.Tensor, filled: torch.Tensor, reach: int,
-                periodic: bool) -> torch.Tensor:
+def _candidates(ranks: torch.Tensor, filled: torch.Tensor, reach: int, periodic: bool) -> torch.Tensor:
     """Flat indices (raster order) of the pass's candidates: unfilled pixels taken greedily
     by rank, each at Chebyshev distance > reach (circular when periodic) from every one
     taken before it.
@@ -322,8 +328,7 @@ def _candidates(ranks: torch.Tensor, filled: torch.Tensor, reach: int,
 # ----------------------------------------------------------------------------- matching
 
 
-def _block_index(p: torch.Tensor, s: int, n: int,
-                 periodic: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def _block_index(p: torch.Tensor, s: int, n: int, periodic: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """Output indices (N, s) of the blocks of side s centred at p (N,) (wrapped, or
     clamped) and whether each lies inside the output."""
     idx = p[:, None] + (torch.arange(s) - s // 2)
@@ -360,14 +365,19 @@ class _Axis:
         [bmin, bmax] (N,) where those fall inside the reference, for a block of side s."""
         lo, hi = -(s // 2), s - 1 - s // 2
         if self.periodic:
-            return (torch.full_like(self.p, lo), torch.full_like(self.p, hi),
-                    torch.zeros_like(self.p), torch.full_like(self.p, self.m - 1))
+            return (
+                torch.full_like(self.p, lo),
+                torch.full_like(self.p, hi),
+                torch.zeros_like(self.p),
+                torch.full_like(self.p, self.m - 1),
+            )
         u0 = torch.clamp(-self.p, min=lo)
         u1 = torch.clamp(self.n - 1 - self.p, max=hi)
         return u0, u1, -u0, self.m - 1 - u1
 
-    def window(self, bmin: torch.Tensor, bmax: torch.Tensor, amin: torch.Tensor,
-               amax: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def window(
+        self, bmin: torch.Tensor, bmax: torch.Tensor, amin: torch.Tensor, amax: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Start ws (N,) of the search window (positions ws .. ws + k - 1, to be wrapped
         when periodic) and their validity (N, k) for a block whose reference centres must
         lie in [bmin, bmax] (N,), the window centred on p moved into [amin, amax] (the
@@ -396,8 +406,9 @@ class _Matcher:
     the output's edges, their own rectangles) taken from an integral image (float64).
     """
 
-    def __init__(self, t: torch.Tensor, g: torch.Tensor, sizes: tuple[int, ...],
-                 radius: int | None, periodic: bool, chunk: int):
+    def __init__(
+        self, t: torch.Tensor, g: torch.Tensor, sizes: tuple[int, ...], radius: int | None, periodic: bool, chunk: int
+    ):
         self.t, self.g, self.sizes = t, g, sizes
         self.radius, self.periodic, self.chunk = radius, periodic, chunk
         hr, wr = g.shape
@@ -417,13 +428,14 @@ class _Matcher:
         for s in sizes:
             lo, hi = -(s // 2), s - 1 - s // 2
             ii = self.integral
-            box = (ii[big + hi + 1:big + hi + 1 + hr, big + hi + 1:big + hi + 1 + wr]
-                   - ii[big + lo:big + lo + hr, big + hi + 1:big + hi + 1 + wr]
-                   - ii[big + hi + 1:big + hi + 1 + hr, big + lo:big + lo + wr]
-                   + ii[big + lo:big + lo + hr, big + lo:big + lo + wr]).float()
+            box = (
+                ii[big + hi + 1 : big + hi + 1 + hr, big + hi + 1 : big + hi + 1 + wr]
+                - ii[big + lo : big + lo + hr, big + hi + 1 : big + hi + 1 + wr]
+                - ii[big + hi + 1 : big + hi + 1 + hr, big + lo : big + lo + wr]
+                + ii[big + lo : big + lo + hr, big + lo : big + lo + wr]
+            ).float()
             self.box[s] = box
-            self.box_ext[s] = _extend(_extend(box, self.ey, 0, periodic, 0.0), self.ex, 1,
-                                      periodic, 0.0)
+            self.box_ext[s] = _extend(_extend(box, self.ey, 0, periodic, 0.0), self.ex, 1, periodic, 0.0)
         self.full = {}  # side -> g padded for one convolution over the whole reference
 
     def _rect_sums(self, y0: torch.Tensor, x0: torch.Tensor, u0, u1, v0, v1) -> torch.Tensor:
@@ -432,11 +444,16 @@ class _Matcher:
         big, ii, ky, kx = self.sizes[0], self.integral, self.ky, self.kx
         top, bottom = y0 + u0 + big, y0 + u1 + 1 + big
         left, right = x0 + v0 + big, x0 + v1 + 1 + big
-        return (_windows(ii, bottom, right, ky, kx) - _windows(ii, top, right, ky, kx)
-                - _windows(ii, bottom, left, ky, kx) + _windows(ii, top, left, ky, kx))
+        return (
+            _windows(ii, bottom, right, ky, kx)
+            - _windows(ii, top, right, ky, kx)
+            - _windows(ii, bottom, left, ky, kx)
+            + _windows(ii, top, left, ky, kx)
+        )
 
-    def match(self, py: torch.Tensor, px: torch.Tensor,
-              sizes: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def match(
+        self, py: torch.Tensor, px: torch.Tensor, sizes: tuple[int, ...]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Best match of the blocks of each side in sizes (some of the matcher's, largest
         first) centred at (py, px) (N,): normalised SSD (S, N) and reference centre rows,
         cols (S, N) int64."""
@@ -476,7 +493,7 @@ class _Matcher:
                 reg = _windows(self.gext, wsy[i] + lo0 + self.py, wsx[i] + lo0 + self.px, ly, lx)
                 for j, (s, lo, _, rect, clipped, tb, vy, vx) in enumerate(prep):
                     d = lo - lo0
-                    part = reg[:, d:d + ky + s - 1, d:d + kx + s - 1] if d else reg
+                    part = reg[:, d : d + ky + s - 1, d : d + kx + s - 1] if d else reg
                     out = F.conv2d(part[None], tb[i, None], groups=i.numel())[0].mul_(-2.0)
                     out += _windows(self.box_ext[s], wsy[i] + self.ey, wsx[i] + self.ex, ky, kx)
                     self._clipped(out, i, clipped, wsy, wsx, rect, s)
@@ -489,8 +506,11 @@ class _Matcher:
             # clipped by the output's edges, masked where they do not fit)
             g4 = self.g[None, None]
             for j, (s, lo, hi, rect, clipped, tb, vy, vx) in enumerate(prep):
-                groups = [(torch.arange(n_cand), True)] if periodic else [
-                    (clipped.logical_not().nonzero()[:, 0], False), (clipped.nonzero()[:, 0], True)]
+                groups = (
+                    [(torch.arange(n_cand), True)]
+                    if periodic
+                    else [(clipped.logical_not().nonzero()[:, 0], False), (clipped.nonzero()[:, 0], True)]
+                )
                 for idx, padded in groups:
                     if padded:
                         if s not in self.full:
@@ -499,11 +519,11 @@ class _Matcher:
                         src, box, oy, ox = self.full[s], self.box[s], 0, 0
                     else:
                         src, oy, ox = g4, -lo, -lo
-                        box = self.box[s][-lo:hr - hi, -lo:wr - hi]
+                        box = self.box[s][-lo : hr - hi, -lo : wr - hi]
                     kyy, kxx = box.shape
                     step = max(1, min(_CONV_BATCH, self.chunk // (kyy * kxx)))
                     for i0 in range(0, idx.numel(), step):
-                        i = idx[i0:i0 + step]
+                        i = idx[i0 : i0 + step]
                         out = F.conv2d(src, tb[i, None])[0].mul_(-2.0).add_(box)
                         if padded and not periodic:
                             self._clipped(out, i, clipped, wsy, wsx, rect, s)
@@ -518,22 +538,22 @@ class _Matcher:
             by, bx = by % hr, bx % wr
         return cost, by, bx
 
-    def _clipped(self, out: torch.Tensor, i: torch.Tensor, clipped: torch.Tensor, wsy, wsx,
-                 rect, s: int) -> None:
+    def _clipped(self, out: torch.Tensor, i: torch.Tensor, clipped: torch.Tensor, wsy, wsx, rect, s: int) -> None:
         """Correct out (n, ky, kx) of candidates i (n,) whose blocks are clipped by the
         output's edges (not periodic): g^2 over their own rectangle, not the full block."""
         c = clipped[i].nonzero()[:, 0]
         sub = max(1, self.chunk // (6 * self.ky * self.kx))
         for c0 in range(0, c.numel(), sub):
-            cc = c[c0:c0 + sub]
+            cc = c[c0 : c0 + sub]
             ci = i[cc]
             cy, cx = wsy[ci], wsx[ci]  # not periodic: ey = ex = 0
             own = self._rect_sums(cy, cx, *(r[ci] for r in rect)).float()
             out[cc] += own - _windows(self.box[s], cy, cx, self.ky, self.kx)
 
 
-def _resolve(cand: torch.Tensor, s: torch.Tensor, rank: torch.Tensor, foot: int,
-             shape: tuple[int, int], periodic: bool) -> torch.Tensor:
+def _resolve(
+    cand: torch.Tensor, s: torch.Tensor, rank: torch.Tensor, foot: int, shape: tuple[int, int], periodic: bool
+) -> torch.Tensor:
     """Which candidates (flat indices (N,), block sides s (N,), ranks (N,)) a pass takes:
     greedily by rank, each whose block overlaps no block taken before it. The candidates lie
     further apart than ``foot``, so only blocks larger than that can overlap.
@@ -550,8 +570,8 @@ def _resolve(cand: torch.Tensor, s: torch.Tensor, rank: torch.Tensor, foot: int,
     for coord, n in ((cand // w, h), (cand % w, w)):
         # blocks [p + lo, p + hi] of j and i overlap where lo_j - hi_i <= p_i - p_j <= hi_j - lo_i
         d = coord[None, :] - coord[big, None]  # (large j, any i): p_i - p_j
-        lower = (lo[big, None] - hi[None, :])
-        upper = (hi[big, None] - lo[None, :])
+        lower = lo[big, None] - hi[None, :]
+        upper = hi[big, None] - lo[None, :]
         near = (d >= lower) & (d <= upper)
         if periodic:
             near |= ((d - n) >= lower) & ((d - n) <= upper)
@@ -659,8 +679,7 @@ def block_copy(
     else:
         prio = _image("priority", priority, gray=True)[0]
         if tuple(prio.shape) != (h, w):
-            raise BtfInputError(f"priority must be ({h}, {w}) like the template, got "
-                                f"{tuple(priority.shape)}")
+            raise BtfInputError(f"priority must be ({h}, {w}) like the template, got {tuple(priority.shape)}")
 
     gray = align_gray(to_gray(ref), tmpl, method=align)
     mu = tmpl.double().mean().float()
@@ -688,7 +707,7 @@ def block_copy(
         foot = max(foot, offer[0])  # the last holes: the smallest blocks only
         cand = _candidates(ranks, filled.view(h, w), sizes[foot] - 1, periodic)
         # the sizes on offer not matched yet, as bits of a code per candidate
-        need = ~matched[offer[0]:, cand]
+        need = ~matched[offer[0] :, cand]
         code = (need.long() << torch.arange(len(offer))[:, None]).sum(0)
         for pattern in code.unique().tolist():
             ks = [offer[0] + k for k in range(len(offer)) if pattern >> k & 1]
@@ -698,7 +717,7 @@ def block_copy(
                 for jj, k in enumerate(ks):
                     m_cost[k, sel], m_by[k, sel], m_bx[k, sel] = c[jj], b_y[jj], b_x[jj]
                     matched[k, sel] = True
-        cost = m_cost[offer[0]:, cand] * factor[:len(offer)]
+        cost = m_cost[offer[0] :, cand] * factor[: len(offer)]
         pick = cost.argmin(dim=0) + offer[0]  # the first minimum: the larger block on ties
         s = side[pick]
         # the next footprint: the smallest side that at most `spill` of the blocks exceed
@@ -729,5 +748,6 @@ def block_copy(
     source = torch.stack((source // wr, source % wr)).view(2, h, w)
     out = ref[:, source[0], source[1]]
     size_map, error = size_map.view(h, w), error.view(h, w)
-    return BlockCopy(output=out, source=source, block_size=size_map, error=error, gray=gray,
-                     blocks=blocks, passes=passes)
+    return BlockCopy(
+        output=out, source=source, block_size=size_map, error=error, gray=gray, blocks=blocks, passes=passes
+    )

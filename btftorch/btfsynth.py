@@ -10,8 +10,9 @@ For each target configuration C1 (the paper's step 4, after Liu, Yu & Shum 2001)
    the periodic tiling so that no border enters. Outputs are rectified too, so the last
    re-projection for a camera view is the identity.
 3. **Template and copying**: the gray template of the height map for C1 (the renderer, with
-   shadows, the fitted lobe and the gray of the recovered albedo when known), and blocks of the warped colour reference copied where its
-   gray version matches the template best (:func:`btftorch.blockcopy.block_copy`).
+   shadows, the fitted lobe and the gray of the recovered albedo when known), and blocks of the
+   warped colour reference copied where its gray version matches the template best
+   (:func:`btftorch.blockcopy.block_copy`).
 4. **Blending**: the k results weighted by distance, continuously (:func:`blend_weights`).
 
 Baselines of the same group: ``nearest`` (the warped nearest sample), ``blend`` (the
@@ -21,19 +22,33 @@ rendered with the fitted BRDF).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import time
 from collections.abc import Callable, Iterator
-from typing import NamedTuple
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import kornia
 import torch
 from tqdm import tqdm
 
+from . import __version__, hfs
 from .blockcopy import block_copy, to_gray
+from .brdf import Brdf
+from .config import BtfsynthConfig, SolverConfig
+from .datasets import holdout_split, parse_configs
 from .errors import BtfInputError
 from .geometry import TWO_PI, config_distance, dist_iso
-from .render import Brdf, render
+from .io import SampleSet, read_exr, sample_names, write_exr, write_image, write_manifest
+from .metrics import masked_psnr, psnr, ssim, ssim_map
+from .render import render
+from .viz import contact_sheet
+
+if TYPE_CHECKING:
+    from .heightsynth import Surface
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +101,15 @@ def _check_targets(targets: torch.Tensor) -> None:
         raise BtfInputError(f"btfsynth.configs: need a non-empty (M, 4) list of directions, got {tuple(targets.shape)}")
 
 
-def reference_set(targets: torch.Tensor, samples: torch.Tensor, *, k: int = 3, isotropic: bool = True,
-                  weight_light: float = 1.0, weight_view: float = 1.0) -> References:
+def reference_set(
+    targets: torch.Tensor,
+    samples: torch.Tensor,
+    *,
+    k: int = 3,
+    isotropic: bool = True,
+    weight_light: float = 1.0,
+    weight_view: float = 1.0,
+) -> References:
     """The k nearest samples (N, 4 radians) of each target (M, 4 radians) and how to warp them.
 
     >>> s = torch.tensor([[0.3, 0.0, 0.0, 0.0], [0.9, 0.0, 0.0, 0.0]], dtype=torch.float64)
@@ -108,12 +130,18 @@ def reference_set(targets: torch.Tensor, samples: torch.Tensor, *, k: int = 3, i
     order = distance.argsort(dim=1, stable=True)
     sorted_d = distance.gather(1, order)
     index = order[:, :k]
-    return References(index=index, distance=sorted_d[:, :k], rotation=rotation.gather(1, index),
-                      mirrored=mirrored.gather(1, index), weight=blend_weights(sorted_d[:, : k + 1], k))
+    return References(
+        index=index,
+        distance=sorted_d[:, :k],
+        rotation=rotation.gather(1, index),
+        mirrored=mirrored.gather(1, index),
+        weight=blend_weights(sorted_d[:, : k + 1], k),
+    )
 
 
-def warp_reference(images: torch.Tensor, rotation: torch.Tensor, mirrored: torch.Tensor, *,
-                   periodic: bool = True) -> torch.Tensor:
+def warp_reference(
+    images: torch.Tensor, rotation: torch.Tensor, mirrored: torch.Tensor, *, periodic: bool = True
+) -> torch.Tensor:
     """Rectified images (B, C, H, W) rotated by rotation (B,) radians about the normal, then
     mirrored (phi -> -phi: rows flipped, y being up) where mirrored (B,) is set.
 
@@ -125,7 +153,7 @@ def warp_reference(images: torch.Tensor, rotation: torch.Tensor, mirrored: torch
     degrees = torch.rad2deg(rotation.to(images.dtype)).reshape(b)
     if periodic:
         tiled = images.repeat(1, 1, 3, 3)
-        turned = kornia.geometry.transform.rotate(tiled, degrees, padding_mode="zeros")[..., h:2 * h, w:2 * w]
+        turned = kornia.geometry.transform.rotate(tiled, degrees, padding_mode="zeros")[..., h : 2 * h, w : 2 * w]
     else:
         turned = kornia.geometry.transform.rotate(images, degrees, padding_mode="reflection")
     # Exact quarter turns (and none) are permutations: keep them exact, free of resampling.
@@ -144,9 +172,11 @@ def check_coverage(refs: References, *, max_distance: float) -> str | None:
     if worst <= max_distance:
         return None
     far = int((refs.distance[:, 0] > max_distance).sum())
-    msg = (f"{far} of {len(refs.distance)} requested configurations have no sample within "
-           f"{max_distance:g} (farthest nearest sample at distance {worst:.3f}): the samples are too "
-           "sparse for them")
+    msg = (
+        f"{far} of {len(refs.distance)} requested configurations have no sample within "
+        f"{max_distance:g} (farthest nearest sample at distance {worst:.3f}): the samples are too "
+        "sparse for them"
+    )
     log.warning("%s", msg)
     return msg
 
@@ -178,14 +208,16 @@ def canonical_configs(targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     key = torch.round(canonical / 1e-6).long()
     unique, inverse = torch.unique(key, dim=0, return_inverse=True)
     first = torch.full((len(unique),), len(t), dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(len(t)), reduce="amin")
+        0, inverse, torch.arange(len(t)), reduce="amin"
+    )
     # Mirroring phi -> -phi comes after the rotation: rotate the canonical by -base, then mirror.
     rotation = torch.remainder(torch.where(mirrored, -base, base), TWO_PI)
     return canonical[first], inverse, rotation, mirrored
 
 
-def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, specular: torch.Tensor | None = None,
-                      floor: float = 1e-3) -> torch.Tensor:
+def shade_by_template(
+    copied: torch.Tensor, template: torch.Tensor, *, specular: torch.Tensor | None = None, floor: float = 1e-3
+) -> torch.Tensor:
     """Copied colour blocks (C, H, W) given the template's shading (1, H, W): each pixel keeps
     its chromaticity (colour over gray) and takes the template's gray value.
 
@@ -206,14 +238,30 @@ def shade_by_template(copied: torch.Tensor, template: torch.Tensor, *, specular:
     return chroma * (template - specular) + specular
 
 
-def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tensor, *,
-               height: torch.Tensor | None = None, albedo: torch.Tensor | None = None, brdf: Brdf = Brdf(),
-               method: str = "blockcopy", mode: str = "reconstruct", k: int = 3, isotropic: bool = True,
-               rotate: bool | None = None, economy: bool = False, periodic: bool = True,
-               block_sizes: tuple[int, ...] = (16, 8, 4), search_radius: int | None = 16,
-               align: str = "meanstd", shading: str = "template", max_distance: float = 0.5, batch: int = 8,
-               write: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
-               progress: bool = False) -> tuple[torch.Tensor, References, list[str]]:
+def synthesize(
+    targets: torch.Tensor,
+    images: torch.Tensor,
+    configs: torch.Tensor,
+    *,
+    height: torch.Tensor | None = None,
+    albedo: torch.Tensor | None = None,
+    brdf: Brdf = Brdf(),
+    method: str = "blockcopy",
+    mode: str = "reconstruct",
+    k: int = 3,
+    isotropic: bool = True,
+    rotate: bool | None = None,
+    economy: bool = False,
+    periodic: bool = True,
+    block_sizes: tuple[int, ...] = (16, 8, 4),
+    search_radius: int | None = 16,
+    align: str = "meanstd",
+    shading: str = "template",
+    max_distance: float = 0.5,
+    batch: int = 8,
+    write: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
+    progress: bool = False,
+) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
     images (N, C, H', W') with configs (N, 4) radians; height (H, W) texels (for the template,
@@ -248,19 +296,25 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
         raise BtfInputError(f"btfsynth.shading must be one of {', '.join(SHADINGS)}, got '{shading}'")
     rotate = isotropic if rotate is None else rotate
     if (rotate or economy) and not isotropic:
-        raise BtfInputError("btfsynth: the material is anisotropic (dataset.isotropic=false): its samples "
-                            "cannot be rotated (set btfsynth.rotate and btfsynth.economy to false)")
+        raise BtfInputError(
+            "btfsynth: the material is anisotropic (dataset.isotropic=false): its samples "
+            "cannot be rotated (set btfsynth.rotate and btfsynth.economy to false)"
+        )
     _check_targets(targets)
     n, c, h, w = images.shape
     needs_height = method in ("blockcopy", "render")
     if needs_height and height is None:
         raise BtfInputError(f"btfsynth.method={method} needs a height map (run the hfs stage first)")
     if mode == "reconstruct" and needs_height and tuple(height.shape) != (h, w):
-        raise BtfInputError(f"the height map is {tuple(height.shape)} but the samples are {h} x {w}: "
-                            "in reconstruct mode they must be the same size")
+        raise BtfInputError(
+            f"the height map is {tuple(height.shape)} but the samples are {h} x {w}: "
+            "in reconstruct mode they must be the same size"
+        )
     if mode == "synthesize" and not needs_height:
-        raise BtfInputError(f"btfsynth.method={method} copies the captured surface and cannot make a new one: "
-                            "use blockcopy or render in synthesize mode")
+        raise BtfInputError(
+            f"btfsynth.method={method} copies the captured surface and cannot make a new one: "
+            "use blockcopy or render in synthesize mode"
+        )
     if method == "render" and albedo is None:
         raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
     size = tuple(height.shape) if needs_height else (h, w)
@@ -271,9 +325,22 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
         made, inverse, rotation, mirrored = canonical_configs(targets)
     refs = reference_set(made, configs, k=1 if method == "nearest" else k, isotropic=rotate)
     warnings = [m for m in [check_coverage(refs, max_distance=max_distance)] if m]
-    batches = _batches(made, images, refs, height=height, albedo=albedo, brdf=brdf, method=method,
-                       periodic=periodic, block_sizes=block_sizes, search_radius=search_radius, align=align,
-                       shading=shading, batch=batch, size=size)
+    batches = _batches(
+        made,
+        images,
+        refs,
+        height=height,
+        albedo=albedo,
+        brdf=brdf,
+        method=method,
+        periodic=periodic,
+        block_sizes=block_sizes,
+        search_radius=search_radius,
+        align=align,
+        shading=shading,
+        batch=batch,
+        size=size,
+    )
     bar = tqdm(total=len(targets), desc="btfsynth", disable=not progress, unit="image")
     keep = write is None or economy
     out = torch.empty(len(made) if keep else 0, c, *size)
@@ -298,16 +365,30 @@ def synthesize(targets: torch.Tensor, images: torch.Tensor, configs: torch.Tenso
     return out, refs, warnings
 
 
-def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, block_sizes, search_radius,
-             align, shading, batch, size) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+def _batches(
+    targets,
+    images,
+    refs,
+    *,
+    height,
+    albedo,
+    brdf,
+    method,
+    periodic,
+    block_sizes,
+    search_radius,
+    align,
+    shading,
+    batch,
+    size,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
     boundary = "periodic" if periodic else "clamp"
     c = images.shape[1]
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
-    template_albedo = (torch.ones(1, *size) if albedo is None or method != "blockcopy"
-                       else to_gray(albedo.clamp_min(0)))
+    template_albedo = torch.ones(1, *size) if albedo is None or method != "blockcopy" else to_gray(albedo.clamp_min(0))
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)))
         if method == "render":
@@ -316,8 +397,13 @@ def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, b
         templates = glossy = None
         if method == "blockcopy":
             # A second channel of zero albedo renders the lobe alone, in the same march.
-            both = render(height, torch.cat((template_albedo, torch.zeros(1, *size))), targets32[index],
-                          brdf=brdf, boundary=boundary).images
+            both = render(
+                height,
+                torch.cat((template_albedo, torch.zeros(1, *size))),
+                targets32[index],
+                brdf=brdf,
+                boundary=boundary,
+            ).images
             templates = both[:, :1]
             glossy = both[:, 1:] if shading == "template" and brdf.specular > 0 else None
         out = torch.empty(len(index), c, *size)
@@ -325,14 +411,30 @@ def _batches(targets, images, refs, *, height, albedo, brdf, method, periodic, b
             warped = warp_reference(images[refs.index[m]], refs.rotation[m], refs.mirrored[m], periodic=periodic)
             if method == "blockcopy":
                 template = templates[j]
-                copies = [block_copy(template, ref, block_sizes=block_sizes, align=align,
-                                     search_radius=search_radius, periodic=periodic).output for ref in warped]
+                copies = [
+                    block_copy(
+                        template,
+                        ref,
+                        block_sizes=block_sizes,
+                        align=align,
+                        search_radius=search_radius,
+                        periodic=periodic,
+                    ).output
+                    for ref in warped
+                ]
                 if shading == "template":
                     spec = None if glossy is None else glossy[j]
                     diffuse = template if spec is None else template - spec
                     # Without an albedo the white template's diffuse part is scaled to each copy.
-                    copies = [shade_by_template(cp, (diffuse if albedo is not None else diffuse * _gain(cp, diffuse))
-                                                + (0 if spec is None else spec), specular=spec) for cp in copies]
+                    copies = [
+                        shade_by_template(
+                            cp,
+                            (diffuse if albedo is not None else diffuse * _gain(cp, diffuse))
+                            + (0 if spec is None else spec),
+                            specular=spec,
+                        )
+                        for cp in copies
+                    ]
                 warped = torch.stack(copies)
             out[j] = (refs.weight[m].to(warped.dtype)[:, None, None, None] * warped).sum(0)
         yield index, out
@@ -344,29 +446,19 @@ def _gain(copied: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
 
 
 #: What ``method="auto"`` chooses among: (method, shading) pairs.
-AUTO_CANDIDATES = (("blockcopy", "template"), ("blockcopy", "reference"), ("blend", "template"),
-                   ("render", "template"))
+AUTO_CANDIDATES = (("blockcopy", "template"), ("blockcopy", "reference"), ("blend", "template"), ("render", "template"))
 
 
-def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(kept, held out) indices of N samples (N, 4): `count` (at most N - 2) held out, evenly
-    spread over the list, for choosing a method by how well it predicts them.
-
-    >>> holdout_split(torch.zeros(6, 4), 2)
-    (tensor([1, 2, 3, 4]), tensor([0, 5]))
-    """
-    n = len(configs)
-    if n < 3 or count < 1:
-        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples and holdout >= 1, got {n} and {count}")
-    held = torch.linspace(0, n - 1, min(count, n - 2)).round().long().unique()
-    keep = torch.ones(n, dtype=torch.bool)
-    keep[held] = False
-    return keep.nonzero().squeeze(1), held
-
-
-def select_method(images: torch.Tensor, configs: torch.Tensor, truth: torch.Tensor, truth_configs: torch.Tensor, *,
-                  candidates: tuple[tuple[str, str], ...] = AUTO_CANDIDATES, mode: str = "reconstruct",
-                  **options) -> tuple[tuple[str, str], dict[str, float]]:
+def select_method(
+    images: torch.Tensor,
+    configs: torch.Tensor,
+    truth: torch.Tensor,
+    truth_configs: torch.Tensor,
+    *,
+    candidates: tuple[tuple[str, str], ...] = AUTO_CANDIDATES,
+    mode: str = "reconstruct",
+    **options,
+) -> tuple[tuple[str, str], dict[str, float]]:
     """The (method, shading) that best predicts held-out samples truth (H, C, H', W') at
     truth_configs (H, 4) radians from the kept ones, images (N, C, H', W') at configs (N, 4):
     the highest PSNR (dB, peak 1) wins.
@@ -385,6 +477,270 @@ def select_method(images: torch.Tensor, configs: torch.Tensor, truth: torch.Tens
         mse = (predicted.clamp(0, 1) - truth.clamp(0, 1)).square().mean().clamp_min(1e-12)
         scores[f"{method}/{shading}"] = float(10 * torch.log10(1 / mse))
     best = max(pool, key=lambda c: scores[f"{c[0]}/{c[1]}"])
-    log.info("btfsynth auto: %s (held-out PSNR %s)", "/".join(best),
-             ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items()))
+    log.info(
+        "btfsynth auto: %s (held-out PSNR %s)", "/".join(best), ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items())
+    )
     return best, scores
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def targets(bc: BtfsynthConfig, configs: str) -> tuple[torch.Tensor, str]:
+    """The configurations (degrees) a job's btfsynth stage makes and their spec: btfsynth.configs
+    (else the top-level `configs`), shard bc.shard of bc.num_shards (shard, shard + n, ...)."""
+    spec = bc.configs or configs
+    wanted = parse_configs(spec, key="btfsynth.configs" if bc.configs else "configs")
+    return wanted[bc.shard :: bc.num_shards], spec
+
+
+def synthesis_options(bc: BtfsynthConfig) -> dict:
+    """The keywords of :func:`synthesize` that the btfsynth config sets (not the surface, the
+    method or the shading): every stage that synthesizes takes them from here."""
+    return {
+        "k": bc.k,
+        "rotate": bc.rotate,
+        "economy": bc.economy,
+        "block_sizes": tuple(bc.block_sizes),
+        "search_radius": bc.search_radius,
+        "align": bc.align,
+        "max_distance": bc.max_distance,
+        "batch": bc.batch,
+    }
+
+
+def choose_method(
+    samples: SampleSet, bc: BtfsynthConfig, solver: SolverConfig, options: dict
+) -> tuple[tuple[str, str], dict]:
+    """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
+    others with the same solver, and take the candidate that predicts the held-out ones best
+    (reconstruct mode; a new surface has no held-out truth and follows a fixed rule). All of
+    it on the central btfsynth.select_crop texels, where the sample is larger. options: the
+    keywords of :func:`synthesize` for the whole surface."""
+    # The solver needs 3 samples of its own.
+    keep, held = holdout_split(samples.configs, min(bc.holdout, len(samples) - 3))
+    images, mask, periodic = samples.images, samples.mask, options["periodic"]
+    crop = bc.select_crop
+    if crop is not None:
+        h, w = images.shape[-2:]
+        if h > crop or w > crop:
+            top, left = max(0, (h - crop) // 2), max(0, (w - crop) // 2)
+            window = (slice(top, top + crop), slice(left, left + crop))
+            # A crop of a tile no longer wraps around.
+            images, periodic = images[..., window[0], window[1]], False
+            mask = None if mask is None else mask[window]
+    kept = SampleSet(images=images, configs=samples.configs, light_intensity=samples.light_intensity, mask=mask).subset(
+        keep
+    )
+    fit = hfs.recover(kept, solver)
+    trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf, "periodic": periodic}
+    return select_method(kept.images, kept.configs, images[held], samples.configs[held], **trial)
+
+
+@dataclass
+class BtfsynthInputs:
+    """What the btfsynth stage works from: the samples, the recovery (its height and albedo in
+    reconstruct mode, its fitted brdf always), the new surface (synthesize mode), whether the
+    recovered surface tiles, and the configurations wanted (degrees) with their spec."""
+
+    samples: SampleSet
+    isotropic: bool
+    recovered: hfs.HfsResult
+    targets_deg: torch.Tensor
+    spec: str
+    synthesized: Surface | None = None
+    periodic: bool = False
+
+
+@dataclass
+class BtfsynthOutputs:
+    """What the btfsynth stage made: the images' names in its folder, at targets (M, 4)
+    radians; the method and shading used; options: the :func:`synthesize` keywords it ran
+    with (surface included); size (C, H, W) of an image; what metrics.json records."""
+
+    names: list[str]
+    targets: torch.Tensor
+    mode: str
+    method: str
+    shading: str
+    options: dict
+    size: tuple[int, int, int]
+    figures: dict
+
+
+def run(
+    inputs: BtfsynthInputs, bc: BtfsynthConfig, solver: SolverConfig, *, folder: Path, resume: bool
+) -> BtfsynthOutputs:
+    """The BTF at the wanted configurations, written image by image into `folder` as it is made.
+
+    Images already there (a killed or repeated run of the same config, `resume`) are read
+    back, not made again. method auto: chosen by :func:`choose_method` (solver: its refit).
+    """
+    recovered, samples = inputs.recovered, inputs.samples
+    if bc.mode == "synthesize":
+        if inputs.synthesized is None:
+            raise BtfInputError("btfsynth.mode=synthesize needs the heightsynth stage before it (or from_run)")
+        height, albedo = inputs.synthesized.height, inputs.synthesized.albedo
+        if albedo is None:  # an exemplar file without albedo: the recovered mean colour, uniform
+            albedo = recovered.albedo.mean((1, 2), keepdim=True).expand(-1, *height.shape)
+        periodic = True
+    else:  # reconstruct
+        height, albedo, periodic = recovered.height, recovered.albedo, inputs.periodic
+    wanted = torch.deg2rad(inputs.targets_deg.double())
+    options = dict(
+        height=height,
+        albedo=albedo,
+        brdf=recovered.brdf,
+        isotropic=inputs.isotropic,
+        periodic=periodic,
+        **synthesis_options(bc),
+    )
+    figures: dict = {"mode": bc.mode, "configs": len(wanted), "shard": [bc.shard, bc.num_shards]}
+    names = sample_names(wanted, "exr")
+    todo = torch.tensor([not (resume and (folder / n).is_file()) for n in names], dtype=torch.bool)
+    figures["resumed"] = int((~todo).sum())
+    method, shading = bc.method, bc.shading
+    t0 = time.perf_counter()
+    if method == "auto" and len(samples) < 4:
+        method = "blockcopy"
+        figures["auto_skipped"] = f"{len(samples)} samples: too few to hold any out; blockcopy used"
+        log.warning("btfsynth.method=auto: %s", figures["auto_skipped"])
+    if method == "auto" and bc.mode == "synthesize":
+        # A new surface has no held-out truth; verbatim copies keep the samples' statistics
+        # best (BENCHMARKS.md, synthesize mode), the template's shading keeps only the render's.
+        method, shading = "blockcopy", "reference"
+        figures["auto_rule"] = "synthesize mode: blockcopy with verbatim (reference) shading"
+    if method == "auto" and todo.any():
+        (method, shading), figures["auto_scores_db"] = choose_method(samples, bc, solver, options)
+        figures["time_select_s"] = time.perf_counter() - t0
+    elif method == "auto":  # nothing left to make: the earlier run's choice stands
+        meta = (
+            json.loads((folder / "manifest.json").read_text()).get("meta", {})
+            if (folder / "manifest.json").is_file()
+            else {}
+        )
+        method, shading = meta.get("method", "blockcopy"), meta.get("shading", shading)
+    figures["method"], figures["shading"] = method, shading
+    if todo.any():
+        positions = todo.nonzero().squeeze(1)
+
+        def write(index: torch.Tensor, batch: torch.Tensor) -> None:
+            for i, image in zip(positions[index].tolist(), batch):
+                _write_btf_image(folder, names[i], image, previews=bc.previews)
+
+        _, refs, warnings = synthesize(
+            wanted[todo],
+            samples.images,
+            samples.configs,
+            method=method,
+            mode=bc.mode,
+            shading=shading,
+            write=write,
+            progress=True,
+            **options,
+        )
+        figures["warnings"] = warnings
+        figures["nearest_distance_max"] = refs.distance[:, 0].max().item()
+    elapsed = time.perf_counter() - t0
+    figures["time_synthesis_s"] = elapsed
+    figures["time_per_image_s"] = elapsed / max(1, int(todo.sum()))
+    size = tuple(height.shape) if method in ("blockcopy", "render") else tuple(samples.images.shape[-2:])
+    return BtfsynthOutputs(names, wanted, bc.mode, method, shading, options, (samples.images.shape[1], *size), figures)
+
+
+def _write_btf_image(folder: Path, name: str, image: torch.Tensor, *, previews: bool) -> None:
+    """One BTF image (linear EXR, and an sRGB PNG preview when asked), each written atomically."""
+    write_exr(folder / name, image)
+    if previews:
+        write_image(folder.parent / "previews" / Path(name).with_suffix(".png"), image.clamp(0, 1), bits=8)
+
+
+def write_outputs(
+    folder: Path, outputs: BtfsynthOutputs, bc: BtfsynthConfig, spec: str, *, contact_max: int | None
+) -> None:
+    """The manifest of the BTF in `folder` and, unless contact_max is None, a contact sheet
+    of at most contact_max of its images beside it."""
+    write_manifest(
+        folder,
+        outputs.names,
+        outputs.targets,
+        size=outputs.size,
+        meta={
+            "method": outputs.method,
+            "shading": outputs.shading,
+            "mode": outputs.mode,
+            "configs": spec,
+            "shard": [bc.shard, bc.num_shards],
+            "btftorch": __version__,
+        },
+    )
+    if contact_max is None:
+        return
+    shown = torch.linspace(0, len(outputs.names) - 1, min(len(outputs.names), contact_max)).round().long().unique()
+    sheet = torch.stack([read_exr(folder / outputs.names[i]) for i in shown.tolist()])
+    contact_sheet(
+        folder.parent / "contact_sheet.png",
+        sheet,
+        torch.rad2deg(outputs.targets[shown]),
+        title=f"synthesized BTF ({outputs.method}, {outputs.mode}, {len(outputs.names)} configurations)",
+        max_images=contact_max,
+    )
+
+
+#: Images read back at once to score a BTF: a dense one need not fit in memory.
+SCORE_CHUNK = 64
+
+
+def score(
+    folder: Path, outputs: BtfsynthOutputs, truth: SampleSet | None, truth_shadow: torch.Tensor | None = None
+) -> dict | None:
+    """PSNR and SSIM of the BTF in `folder` against the ground truth's, where the truth was
+    rendered at the same configurations (reconstruct mode); apart too over the pixels in the
+    truth's cast shadow (truth_shadow (M, H, W)). None where it cannot be scored."""
+    if (
+        truth is None
+        or outputs.mode != "reconstruct"
+        or truth.configs.shape != outputs.targets.shape
+        or not torch.allclose(truth.configs, outputs.targets, atol=1e-9)
+    ):
+        return None
+    names = outputs.names
+    sums = dict.fromkeys(("sse", "ssim", "sse_shadow", "ssim_shadow", "shadow_values"), 0.0)
+    for start in range(0, len(names), SCORE_CHUNK):
+        index = range(start, min(start + SCORE_CHUNK, len(names)))
+        chunk = torch.stack([read_exr(folder / names[i]) for i in index])
+        a, b = chunk.clamp(0, 1), truth.images[start : start + len(index)].clamp(0, 1)
+        error, similarity = (a - b).double().square(), ssim_map(a, b).double()
+        sums["sse"] += float(error.mean()) * len(index)
+        sums["ssim"] += float(similarity.mean()) * len(index)
+        if truth_shadow is not None:
+            dark = truth_shadow[start : start + len(index), None].expand_as(error)
+            sums["sse_shadow"] += float(error[dark].sum())
+            sums["ssim_shadow"] += float(similarity[dark].sum())
+            sums["shadow_values"] += int(dark.sum())
+    accuracy = {"psnr_db": 10 * math.log10(1 / max(sums["sse"] / len(names), 1e-12)), "ssim": sums["ssim"] / len(names)}
+    if truth_shadow is not None:
+        # Pixels in the truth's cast shadow (attached shadow is shading): where the
+        # relief must be right, not only the shading.
+        values = sums["shadow_values"]
+        accuracy["shadow_share"] = values / truth.images.numel()
+        if values:
+            accuracy["psnr_shadow_db"] = 10 * math.log10(1 / max(sums["sse_shadow"] / values, 1e-12))
+            accuracy["ssim_shadow"] = sums["ssim_shadow"] / values
+    return accuracy
+
+
+def score_heldout(outputs: BtfsynthOutputs, samples: SampleSet, held: SampleSet) -> dict | None:
+    """PSNR and SSIM of the captures `held` (kept out of every stage) predicted from `samples`
+    the way the BTF was made: real data has no truth BTF. None in synthesize mode."""
+    if outputs.mode != "reconstruct":
+        return None
+    predicted = synthesize(
+        held.configs, samples.images, samples.configs, method=outputs.method, shading=outputs.shading, **outputs.options
+    )[0].clamp(0, 1)
+    captured, mask = held.images.clamp(0, 1), held.mask
+    return {
+        "psnr_db": psnr(predicted, captured) if mask is None else masked_psnr(predicted, captured, mask),
+        "ssim": ssim(predicted, captured, mask=mask),
+        "heldout_captures": len(held),
+    }

@@ -60,8 +60,9 @@ def check_config(cfg: Config) -> list[str]:
         # The checks against each other and against the files assume each value is in range.
         problems += _together(cfg, warnings)
     if problems:
-        raise BtfInputError(problems[0] if len(problems) == 1 else
-                            f"{len(problems)} settings are wrong:\n  " + "\n  ".join(problems))
+        raise BtfInputError(
+            problems[0] if len(problems) == 1 else f"{len(problems)} settings are wrong:\n  " + "\n  ".join(problems)
+        )
     for warning in warnings:
         log.warning("%s", warning)
     return warnings
@@ -99,11 +100,15 @@ def _integer(key: str, value, minimum: int | None, *, optional: bool = False) ->
     return [f"{key} must be an integer{bound}{' or null' if optional else ''}, got {value!r}"]
 
 
-def _number(key: str, value, low: float, high: float = math.inf, *, low_open: bool = False,
-            high_open: bool = False) -> list[str]:
+def _number(
+    key: str, value, low: float, high: float = math.inf, *, low_open: bool = False, high_open: bool = False
+) -> list[str]:
     """A finite number in the interval from low to high (open or closed at each end)."""
-    if _is_number(value) and (value > low if low_open else value >= low) and (
-            value < high if high_open else value <= high):
+    if (
+        _is_number(value)
+        and (value > low if low_open else value >= low)
+        and (value < high if high_open else value <= high)
+    ):
         return []
     left, right = "(" if low_open else "[", ")" if high_open or high == math.inf else "]"
     return [f"{key} must be a number in {left}{low:g}, {high:g}{right}, got {value!r}"]
@@ -158,8 +163,9 @@ def _ranges(cfg: Config) -> list[str]:
     p += _size("heightsynth.size", hc.size, MIN_SIDE)
     p += _choice("heightsynth.method", hc.method, schemas.HeightsynthMethod)
     if not (_is_int(hc.patch) and hc.patch >= 3 and hc.patch % 2 == 1):
-        p.append(f"heightsynth.patch must be an odd integer >= 3 (a neighbourhood centred on its texel), "
-                 f"got {hc.patch!r}")
+        p.append(
+            f"heightsynth.patch must be an odd integer >= 3 (a neighbourhood centred on its texel), got {hc.patch!r}"
+        )
     p += _number("heightsynth.epsilon", hc.epsilon, 0)
     p += _integer("heightsynth.levels", hc.levels, 1, optional=True)
     p += _integer("heightsynth.passes", hc.passes, 1)
@@ -228,8 +234,11 @@ def _btfsynth_ranges(bc) -> list[str]:
     p += _choice("btfsynth.align", bc.align, schemas.Align)
     p += _integer("btfsynth.k", bc.k, 1)
     p += _flag("btfsynth.rotate", bc.rotate, optional=True) + _flag("btfsynth.economy", bc.economy)
-    if (not isinstance(bc.block_sizes, (list, tuple)) or not bc.block_sizes
-            or not all(_is_int(b) and b >= 1 for b in bc.block_sizes)):
+    if (
+        not isinstance(bc.block_sizes, (list, tuple))
+        or not bc.block_sizes
+        or not all(_is_int(b) and b >= 1 for b in bc.block_sizes)
+    ):
         p.append(f"btfsynth.block_sizes must be a non-empty list of positive integers, got {bc.block_sizes!r}")
     p += _integer("btfsynth.search_radius", bc.search_radius, 0, optional=True)
     p += _number("btfsynth.max_distance", bc.max_distance, 0)
@@ -256,8 +265,12 @@ def _scene_ranges(sc) -> list[str]:
         p += _number(f"scene.{key}", getattr(sc, key), 0, low_open=True)
     p += _number("scene.fov_deg", sc.fov_deg, 0, 180, low_open=True, high_open=True)
     p += _flag("scene.orthographic", sc.orthographic)
-    if not (isinstance(sc.light, (list, tuple)) and len(sc.light) == 2 and all(map(_is_number, sc.light))
-            and 0 <= sc.light[0] < 90):
+    if not (
+        isinstance(sc.light, (list, tuple))
+        and len(sc.light) == 2
+        and all(map(_is_number, sc.light))
+        and 0 <= sc.light[0] < 90
+    ):
         p.append(f"scene.light must be [theta, phi] in degrees with theta in [0, 90), got {sc.light!r}")
     return p
 
@@ -278,8 +291,13 @@ def _together(cfg: Config, warnings: list[str]) -> list[str]:
     ds, bc = cfg.dataset, cfg.btfsynth
     if "dataset" in stages and ds.kind != "folder":
         try:
-            sample_configs(ds.samples.kind, ds.samples.count, seed=ds.samples.seed,
-                           max_theta_l=ds.samples.max_theta_l, max_theta_v=ds.samples.max_theta_v)
+            sample_configs(
+                ds.samples.kind,
+                ds.samples.count,
+                seed=ds.samples.seed,
+                max_theta_l=ds.samples.max_theta_l,
+                max_theta_v=ds.samples.max_theta_v,
+            )
         except BtfInputError as err:
             p.append(str(err))
     for spec, key in ((cfg.configs, "configs"), (bc.configs, "btfsynth.configs")):
@@ -292,28 +310,42 @@ def _together(cfg: Config, warnings: list[str]) -> list[str]:
     if shape is not None:
         count, h, w = shape
         if "hfs" in stages and count < MIN_LIGHTS:
-            p.append(f"{_samples_key(cfg, stages)}: {count} samples; height from shading (stage hfs) needs at "
-                     f"least {MIN_LIGHTS}")
+            p.append(
+                f"{_samples_key(cfg, stages)}: {count} samples; height from shading (stage hfs) needs at "
+                f"least {MIN_LIGHTS}"
+            )
         if "btfsynth" in stages and bc.k > count:
             p.append(f"btfsynth.k={bc.k} exceeds the {count} samples")
-        if "btfsynth" in stages and bc.method == "auto" and bc.mode == "reconstruct" and count >= 4 \
-                and bc.holdout > count - MIN_LIGHTS:
-            warnings.append(f"btfsynth.holdout={bc.holdout}: method auto holds out {count - MIN_LIGHTS} of the "
-                            f"{count} samples (the solver keeps {MIN_LIGHTS})")
+        if (
+            "btfsynth" in stages
+            and bc.method == "auto"
+            and bc.mode == "reconstruct"
+            and count >= 4
+            and bc.holdout > count - MIN_LIGHTS
+        ):
+            warnings.append(
+                f"btfsynth.holdout={bc.holdout}: method auto holds out {count - MIN_LIGHTS} of the "
+                f"{count} samples (the solver keeps {MIN_LIGHTS})"
+            )
         p += _block_sizes_fit(cfg, stages, (h, w))
     if "heightsynth" in stages and cfg.heightsynth.exemplar:
         p += _map_size("heightsynth.exemplar", cfg.heightsynth.exemplar, cfg.heightsynth.patch)
     elif cfg.heightsynth.exemplar:
-        warnings.append(f"heightsynth.exemplar={cfg.heightsynth.exemplar} is not read: the heightsynth stage "
-                        "does not run")
+        warnings.append(
+            f"heightsynth.exemplar={cfg.heightsynth.exemplar} is not read: the heightsynth stage does not run"
+        )
     if "btfsynth" in stages or "scene" in stages:
         isotropic = getattr(ds, "isotropic", True) if "dataset" in stages else True
         if not isotropic and (bc.rotate or bc.economy):
-            p.append("btfsynth.rotate / btfsynth.economy: the material is anisotropic (dataset.isotropic=false): "
-                     "its samples cannot be rotated (set both to false)")
+            p.append(
+                "btfsynth.rotate / btfsynth.economy: the material is anisotropic (dataset.isotropic=false): "
+                "its samples cannot be rotated (set both to false)"
+            )
         if bc.mode == "synthesize" and bc.method in ("nearest", "blend"):
-            p.append(f"btfsynth.method={bc.method} copies the captured surface and cannot make a new one "
-                     "(btfsynth.mode=synthesize): use blockcopy, render or auto")
+            p.append(
+                f"btfsynth.method={bc.method} copies the captured surface and cannot make a new one "
+                "(btfsynth.mode=synthesize): use blockcopy, render or auto"
+            )
     return p
 
 
@@ -329,8 +361,11 @@ def _stage_order(cfg: Config, stages: list[str]) -> list[str]:
         return [f"from_run: '{run}' is not a folder"]
     supplied = set()
     if run is not None:
-        outputs = {"dataset": run / "samples" / "manifest.json", "hfs": run / "hfs" / "height.exr",
-                   "heightsynth": run / "heightsynth" / "height_synth.exr"}
+        outputs = {
+            "dataset": run / "samples" / "manifest.json",
+            "hfs": run / "hfs" / "height.exr",
+            "heightsynth": run / "heightsynth" / "height_synth.exr",
+        }
         supplied = {stage for stage, path in outputs.items() if stage not in stages and path.is_file()}
     p = []
     for i, stage in enumerate(stages):
@@ -345,8 +380,10 @@ def _stage_order(cfg: Config, stages: list[str]) -> list[str]:
             source = f" (or from_run with their outputs; {run} has none)" if run else " (or from_run=RUN_FOLDER)"
             extra = " or heightsynth.exemplar=PATH" if stage == "heightsynth" else ""
             mode = " (btfsynth.mode=synthesize)" if "heightsynth" in missing and stage == "btfsynth" else ""
-            p.append(f"stages: '{stage}'{mode} needs the {', '.join(repr(m) for m in missing)} stage(s) before it"
-                     f"{extra}{source}; stages are {stages}")
+            p.append(
+                f"stages: '{stage}'{mode} needs the {', '.join(repr(m) for m in missing)} stage(s) before it"
+                f"{extra}{source}; stages are {stages}"
+            )
     return p
 
 
@@ -389,13 +426,17 @@ def _samples_shape(cfg: Config, stages: list[str], problems: list[str]) -> tuple
         return None
     k = ds.downsample
     if min(h // k, w // k) < MIN_SIDE:
-        problems.append(f"dataset.path: the images of {ds.path} are {w} x {h} (width x height)"
-                        f"{f', {w // k} x {h // k} after dataset.downsample={k}' if k > 1 else ''}; "
-                        f"at least {MIN_SIDE} x {MIN_SIDE} texels are needed")
+        problems.append(
+            f"dataset.path: the images of {ds.path} are {w} x {h} (width x height)"
+            f"{f', {w // k} x {h // k} after dataset.downsample={k}' if k > 1 else ''}; "
+            f"at least {MIN_SIDE} x {MIN_SIDE} texels are needed"
+        )
         return None
     if ds.holdout and not 1 <= ds.holdout <= count - MIN_LIGHTS:
-        problems.append(f"dataset.holdout must be between 1 and {count - MIN_LIGHTS} (the solver needs "
-                        f"{MIN_LIGHTS} captures) for {count} captures in {ds.path}; got {ds.holdout}")
+        problems.append(
+            f"dataset.holdout must be between 1 and {count - MIN_LIGHTS} (the solver needs "
+            f"{MIN_LIGHTS} captures) for {count} captures in {ds.path}; got {ds.holdout}"
+        )
         return None
     return count - ds.holdout, h // k, w // k
 
@@ -428,8 +469,10 @@ def _block_sizes_fit(cfg: Config, stages: list[str], size: tuple[int, int]) -> l
     too_small = [what for what, side in sides.items() if side < largest]
     if not too_small:
         return []
-    return [f"btfsynth.block_sizes: block {largest} is larger than {' and '.join(too_small)}; the largest block "
-            f"may be at most {min(sides.values())} (btfsynth.method={bc.method})"]
+    return [
+        f"btfsynth.block_sizes: block {largest} is larger than {' and '.join(too_small)}; the largest block "
+        f"may be at most {min(sides.values())} (btfsynth.method={bc.method})"
+    ]
 
 
 # ----------------------------------------------------------------------------- captured data
@@ -449,22 +492,27 @@ def check_captures(samples: SampleSet, where: str) -> list[str]:
         raise BtfInputError(
             f"{where}: {int(negative.sum())} pixel values ({float(negative.float().mean()):.2%}) are below "
             f"-{NEGATIVE_TOLERANCE:g}, down to {low:g} (in '{names[worst]}'): radiance is not negative; "
-            "a wrong black level or a signed encoding?")
+            "a wrong black level or a signed encoding?"
+        )
     peaks = values.amax((1, 2))
     dark = [names[i] for i in (peaks < DARK_MAX).nonzero().flatten().tolist()]
     if dark:
         shown = ", ".join(f"'{n}'" for n in dark[:3]) + (f" and {len(dark) - 3} more" if len(dark) > 3 else "")
-        raise BtfInputError(f"{where}: {len(dark)} of {len(names)} images are black (brightest pixel below "
-                            f"{DARK_MAX:g}): {shown}; a failed exposure? remove them")
+        raise BtfInputError(
+            f"{where}: {len(dark)} of {len(names)} images are black (brightest pixel below "
+            f"{DARK_MAX:g}): {shown}; a failed exposure? remove them"
+        )
     at_peak = (values == peaks[:, None, None]).any(1).float().mean(1)  # share of pixels with a channel at the max
     saturated = (at_peak > SATURATED_SHARE).nonzero().flatten().tolist()
     warnings = []
     if saturated:
         worst = max(saturated, key=lambda i: float(at_peak[i]))
-        warnings.append(f"{where}: {len(saturated)} of {len(names)} images have more than {SATURATED_SHARE:.0%} of "
-                        f"their pixels at their maximum (saturated), up to {float(at_peak[worst]):.1%} in "
-                        f"'{names[worst]}' (at {float(peaks[worst]):g}): clipped highlights read as flat, bright "
-                        "texture")
+        warnings.append(
+            f"{where}: {len(saturated)} of {len(names)} images have more than {SATURATED_SHARE:.0%} of "
+            f"their pixels at their maximum (saturated), up to {float(at_peak[worst]):.1%} in "
+            f"'{names[worst]}' (at {float(peaks[worst]):g}): clipped highlights read as flat, bright "
+            "texture"
+        )
     for warning in warnings:
         log.warning("%s", warning)
     return warnings

@@ -291,8 +291,7 @@ class SceneConfig:
     The BTF is made with the btfsynth settings (method auto: the btfsynth stage's choice).
     """
 
-    shapes: List[SceneShape] = field(
-        default_factory=lambda: [SceneShape.sphere, SceneShape.cylinder, SceneShape.plane])
+    shapes: List[SceneShape] = field(default_factory=lambda: [SceneShape.sphere, SceneShape.cylinder, SceneShape.plane])
     size: List[int] = field(default_factory=lambda: [192, 192])
     tolerance_deg: float = 10.0
     texels_per_unit: float = 64.0

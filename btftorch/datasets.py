@@ -11,18 +11,37 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+import time
+from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-from . import procedural
+from . import __version__, procedural
+from .brdf import Brdf
+from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig, SyntheticDataset
 from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degrees
 from .errors import BtfInputError
 from .geometry import all_pairs, config_directions
-from .io import SampleSet, read_albedo, read_height, read_sampleset
-from .render import Brdf, render
+from .io import (
+    SampleSet,
+    atomic_write,
+    read_albedo,
+    read_height,
+    read_sampleset,
+    write_albedo,
+    write_height,
+    write_sampleset,
+)
+from .render import render
+from .viz import contact_sheet
+
+#: Rendering more pixels than this in one job pays for compiling the marchers (about 30 s).
+COMPILE_PIXELS = 10_000_000
+
+#: A dataset config, of any kind.
+DatasetConfig = SyntheticDataset | HeightmapDataset | FolderDataset
 
 
 @dataclass
@@ -123,8 +142,10 @@ def _read_config_rows(path: Path, key: str) -> list[list[float]]:
             if all(k in header for k in CONFIG_KEYS):
                 for number, row in lines[1:]:
                     if len(row) != len(header):
-                        raise bad(f"line {number}", f"{row!r} has {len(row)} values for the {len(header)} "
-                                                    "columns of the header")
+                        raise bad(
+                            f"line {number}",
+                            f"{row!r} has {len(row)} values for the {len(header)} columns of the header",
+                        )
                     numbered.append((f"line {number}", [row[header.index(k)] for k in CONFIG_KEYS]))
             else:
                 numbered = [(f"line {number}", row) for number, row in lines]
@@ -148,8 +169,9 @@ def _read_config_rows(path: Path, key: str) -> list[list[float]]:
     return rows
 
 
-def random_configs(count: int, *, seed: int, max_theta_l: float = 75.0, max_theta_v: float = 60.0,
-                   fixed_view: bool = False) -> torch.Tensor:
+def random_configs(
+    count: int, *, seed: int, max_theta_l: float = 75.0, max_theta_v: float = 60.0, fixed_view: bool = False
+) -> torch.Tensor:
     """`count` configurations (degrees), directions uniform on the hemisphere's cap.
 
     Uniform in solid angle up to the given elevations (degrees); with `fixed_view` every view
@@ -195,8 +217,9 @@ def perturb_lights(configs: torch.Tensor, degrees: float, *, seed: int) -> torch
     return out
 
 
-def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_theta_v: float,
-                   key: str = "dataset.samples") -> torch.Tensor:
+def sample_configs(
+    kind: str, count: int, *, seed: int, max_theta_l: float, max_theta_v: float, key: str = "dataset.samples"
+) -> torch.Tensor:
     """The sparse capture configurations (count, 4) in degrees of a sampling `kind`.
 
     random: uniform directions; rti: lights uniform, view fixed at the normal; ubo81: a
@@ -205,8 +228,9 @@ def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_
     if count < 1:
         raise BtfInputError(f"{key}.count must be at least 1, got {count}")
     if kind in ("random", "rti"):
-        return random_configs(count, seed=seed, max_theta_l=max_theta_l, max_theta_v=max_theta_v,
-                              fixed_view=kind == "rti")
+        return random_configs(
+            count, seed=seed, max_theta_l=max_theta_l, max_theta_v=max_theta_v, fixed_view=kind == "rti"
+        )
     if kind == "ubo81":
         full = ubo81_configs()
         full = full[(full[:, 0] <= max_theta_l) & (full[:, 2] <= max_theta_v)]
@@ -220,22 +244,37 @@ def sample_configs(kind: str, count: int, *, seed: int, max_theta_l: float, max_
 # ----------------------------------------------------------------------------- datasets
 
 
-def render_samples(truth: GroundTruth, configs_deg: torch.Tensor, *, noise: float = 0.0, seed: int = 0,
-                   **render_options) -> SampleSet:
+def render_samples(
+    truth: GroundTruth, configs_deg: torch.Tensor, *, noise: float = 0.0, seed: int = 0, **render_options
+) -> SampleSet:
     """Rectified images of a known material at configurations (N, 4) in degrees, as a SampleSet.
 
     render_options go to :func:`btftorch.render.render` (method, interpolation, compiled, ...).
     """
-    images = render(truth.height, truth.albedo, torch.deg2rad(configs_deg), brdf=truth.brdf,
-                    boundary=truth.boundary, progress=True, **render_options).images
+    images = render(
+        truth.height,
+        truth.albedo,
+        torch.deg2rad(configs_deg),
+        brdf=truth.brdf,
+        boundary=truth.boundary,
+        progress=True,
+        **render_options,
+    ).images
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
     return SampleSet(images=images, configs=torch.deg2rad(configs_deg))
 
 
-def synthetic_truth(family: str, size: tuple[int, int], *, seed: int, albedo: str = "per_feature",
-                    height_params: dict | None = None, albedo_params: dict | None = None,
-                    brdf: Brdf = Brdf()) -> GroundTruth:
+def synthetic_truth(
+    family: str,
+    size: tuple[int, int],
+    *,
+    seed: int,
+    albedo: str = "per_feature",
+    height_params: dict | None = None,
+    albedo_params: dict | None = None,
+    brdf: Brdf = Brdf(),
+) -> GroundTruth:
     """A procedural material: height map of a family, albedo of a kind, and a BRDF."""
     params = dict(height_params or {})
     labels = None
@@ -247,8 +286,14 @@ def synthetic_truth(family: str, size: tuple[int, int], *, seed: int, albedo: st
     return GroundTruth(height=height, albedo=albedo_map, brdf=brdf)
 
 
-def heightmap_truth(height_path: str, albedo_path: str | None = None, *, brdf: Brdf = Brdf(),
-                    boundary: str = "periodic", color=(0.6, 0.5, 0.4)) -> GroundTruth:
+def heightmap_truth(
+    height_path: str,
+    albedo_path: str | None = None,
+    *,
+    brdf: Brdf = Brdf(),
+    boundary: str = "periodic",
+    color=(0.6, 0.5, 0.4),
+) -> GroundTruth:
     """A material from a height file (height.exr, texels) and optional albedo.exr (uniform otherwise).
 
     The height is made zero-mean (the reference plane is the mean surface).
@@ -260,8 +305,10 @@ def heightmap_truth(height_path: str, albedo_path: str | None = None, *, brdf: B
     if albedo_path:
         albedo = read_albedo(albedo_path)
         if albedo.shape[1:] != height.shape:
-            raise BtfInputError(f"{albedo_path}: albedo is {tuple(albedo.shape[1:])} but the height map "
-                                f"{height_path} is {tuple(height.shape)}")
+            raise BtfInputError(
+                f"{albedo_path}: albedo is {tuple(albedo.shape[1:])} but the height map "
+                f"{height_path} is {tuple(height.shape)}"
+            )
     else:
         albedo = procedural.albedo_uniform(tuple(height.shape), color=color)
     return GroundTruth(height=height, albedo=albedo, brdf=brdf, boundary=boundary)
@@ -282,12 +329,198 @@ def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True
         h, w = samples.images.shape[-2] // k, samples.images.shape[-1] // k
         if min(h, w) < 8:
             raise BtfInputError(f"{path}: dataset.downsample={k} leaves {h} x {w} texels; at least 8 x 8 needed")
-        samples.images = F.avg_pool2d(samples.images[..., :h * k, :w * k], k)
+        samples.images = F.avg_pool2d(samples.images[..., : h * k, : w * k], k)
         if samples.mask is not None:
-            fine = samples.mask[:h * k, :w * k].float()[None, None]
+            fine = samples.mask[: h * k, : w * k].float()[None, None]
             samples.mask = (-F.max_pool2d(-fine, k))[0, 0] > 0.5
             if not samples.mask.any():
-                raise BtfInputError(f"{path}: dataset.downsample={k} leaves no valid texel: no {k} x {k} block "
-                                    "of the mask is valid throughout")
+                raise BtfInputError(
+                    f"{path}: dataset.downsample={k} leaves no valid texel: no {k} x {k} block "
+                    "of the mask is valid throughout"
+                )
         samples.meta = {**samples.meta, "downsample": k}
     return Dataset(samples=samples, truth=None, isotropic=isotropic, meta={"source": str(path)})
+
+
+def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(kept, held out) indices of N samples (N, 4): `count` (at most N - 2) held out, evenly
+    spread over the list, for choosing a method by how well it predicts them.
+
+    >>> holdout_split(torch.zeros(6, 4), 2)
+    (tensor([1, 2, 3, 4]), tensor([0, 5]))
+    """
+    n = len(configs)
+    if n < 3 or count < 1:
+        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples and holdout >= 1, got {n} and {count}")
+    held = torch.linspace(0, n - 1, min(count, n - 2)).round().long().unique()
+    keep = torch.ones(n, dtype=torch.bool)
+    keep[held] = False
+    return keep.nonzero().squeeze(1), held
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def use_compile(setting: str, pixels: int) -> bool:
+    """Whether to torch.compile the marchers: 'true', 'false' or 'auto' (large jobs only)."""
+    setting = str(setting).lower()
+    return setting == "true" or (setting == "auto" and pixels > COMPILE_PIXELS)
+
+
+def render_options(rc: RenderConfig, pixels: int) -> dict:
+    """Keyword options of btftorch.render.render from a render config, for a job of `pixels`."""
+    return {
+        "method": rc.method,
+        "step": rc.step,
+        "interpolation": rc.interpolation,
+        "chunk": rc.chunk,
+        "compiled": use_compile(rc.compile, pixels),
+    }
+
+
+def build_dataset(
+    ds: DatasetConfig, *, configs_deg: torch.Tensor | None = None, render_cfg: RenderConfig | None = None
+) -> Dataset:
+    """The Dataset a dataset config describes (synthetic, heightmap or folder); configs_deg:
+    the configurations the ground truth will be rendered at too (for the compile decision)."""
+    if ds.kind == "folder":
+        return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample)
+    brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
+    if ds.kind == "synthetic":
+        truth = synthetic_truth(
+            ds.family,
+            tuple(ds.size),
+            seed=ds.seed,
+            albedo=ds.albedo,
+            height_params=dict(ds.height_params),
+            albedo_params=dict(ds.albedo_params),
+            brdf=brdf,
+        )
+        truth.boundary = ds.boundary
+    else:  # heightmap (checks.check_config knows no other kind)
+        truth = heightmap_truth(ds.height, ds.albedo, brdf=brdf, boundary=ds.boundary)
+    s = ds.samples
+    sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l, max_theta_v=s.max_theta_v)
+    pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
+    options = render_options(render_cfg or RenderConfig(), pixels)
+    samples = render_samples(truth, sample_deg, noise=ds.noise, seed=ds.seed + 2, **options)
+    samples.configs = perturb_lights(samples.configs, s.calibration_deg, seed=s.seed + 4)
+    samples.meta = {"synthetic": ds.kind == "synthetic", "noise": ds.noise}
+    return Dataset(samples=samples, truth=truth, isotropic=ds.isotropic)
+
+
+@dataclass
+class DatasetOutputs:
+    """What the dataset stage hands on: the samples (and truth) to work from; periodic: the
+    surface tiles; heldout: captures kept out of every stage (dataset.holdout); truth_btf:
+    the ground truth rendered at the wanted configurations, and truth_shadow (M, H, W) where
+    it lies in cast shadow; figures: what metrics.json records of the stage."""
+
+    data: Dataset
+    periodic: bool
+    heldout: SampleSet | None = None
+    truth_btf: SampleSet | None = None
+    truth_shadow: torch.Tensor | None = None
+    figures: dict = field(default_factory=dict)
+
+
+def run(
+    ds: DatasetConfig, render_cfg: RenderConfig, *, truth_configs_deg: torch.Tensor | None = None
+) -> DatasetOutputs:
+    """Make or read the samples; render the ground truth at truth_configs_deg (N, 4) degrees
+    where the dataset has one and they are given."""
+    # checks imports this module (for the configurations it checks): imported when the stage runs.
+    from .checks import check_captures  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    data = build_dataset(ds, configs_deg=truth_configs_deg, render_cfg=render_cfg)
+    warnings = []
+    if ds.kind == "folder":
+        warnings = data.samples.meta.get("read_warnings", []) + check_captures(data.samples, ds.path)
+    heldout = None
+    if ds.kind == "folder" and ds.holdout:
+        keep, held = holdout_split(data.samples.configs, ds.holdout)
+        heldout = data.samples.subset(held)
+        data.samples = data.samples.subset(keep)
+    outputs = DatasetOutputs(
+        data=data, periodic=data.truth is not None and data.truth.boundary == "periodic", heldout=heldout
+    )
+    figures = outputs.figures
+    figures.update(
+        {
+            "samples": len(data.samples),
+            "image_size": list(data.samples.images.shape[-2:]),
+            "time_samples_s": time.perf_counter() - t0,
+        }
+    )
+    if heldout is not None:
+        figures["heldout_captures"] = len(heldout)
+    if warnings:
+        figures["warnings"] = warnings
+    if data.truth is not None and truth_configs_deg is not None:
+        t1 = time.perf_counter()
+        truth = data.truth
+        pixels = truth.height.numel() * len(truth_configs_deg)
+        radians = torch.deg2rad(truth_configs_deg)
+        rendered = render(
+            truth.height,
+            truth.albedo,
+            radians,
+            brdf=truth.brdf,
+            boundary=truth.boundary,
+            progress=True,
+            **render_options(render_cfg, pixels),
+        )
+        outputs.truth_btf = SampleSet(images=rendered.images, configs=radians)
+        # Where the truth is in cast shadow: the btfsynth stage scores those pixels apart.
+        outputs.truth_shadow = rendered.shadow
+        figures["time_ground_truth_s"] = time.perf_counter() - t1
+        figures["ground_truth_configs"] = len(truth_configs_deg)
+    return outputs
+
+
+def write_outputs(out: Path, ds: DatasetConfig, outputs: DatasetOutputs, oc: OutputConfig) -> None:
+    """samples/ (made samples only), ground_truth/ (when rendered) and the contact sheet, into `out`."""
+    data = outputs.data
+    provenance = {"btftorch": __version__, "dataset": asdict(ds) if is_dataclass(ds) else dict(ds)}
+    if ds.kind != "folder":
+        write_sampleset(out / "samples", data.samples, ext=oc.sample_ext, bits=oc.bits, meta={"provenance": provenance})
+    if outputs.truth_btf is not None:
+        truth, gt = data.truth, out / "ground_truth"
+        write_height(gt / "height.exr", truth.height)
+        write_albedo(gt / "albedo.exr", truth.albedo)
+        write_sampleset(gt / "btf", outputs.truth_btf, ext="exr", meta={"provenance": provenance})
+        with atomic_write(gt / "material.json") as tmp:
+            Path(tmp).write_text(
+                json.dumps(
+                    {"brdf": asdict(truth.brdf), "boundary": truth.boundary, "isotropic": data.isotropic}, indent=2
+                )
+            )
+    if oc.contact_sheet:
+        s = data.samples
+        contact_sheet(
+            out / "contact_sheet.png",
+            s.images,
+            s.configs_degrees(),
+            title=f"{len(s)} samples ({ds.kind}{': ' + ds.family if ds.kind == 'synthetic' else ''})",
+            max_images=oc.contact_max,
+        )
+
+
+def load_outputs(run_dir: Path, *, truth_btf: bool) -> DatasetOutputs:
+    """The samples an earlier run wrote into `run_dir` (and its ground-truth BTF when
+    `truth_btf` and it has one); the ground truth itself is not kept."""
+    if not (run_dir / "samples" / "manifest.json").is_file():
+        raise BtfInputError(
+            f"from_run: '{run_dir}' has no samples/ (a folder dataset writes none): list 'dataset' in stages"
+        )
+    samples = read_sampleset(run_dir / "samples")
+    ds = samples.meta.get("provenance", {}).get("dataset", {})
+    outputs = DatasetOutputs(
+        data=Dataset(samples=samples, isotropic=bool(ds.get("isotropic", True))),
+        periodic=ds.get("kind") != "folder" and ds.get("boundary", "periodic") == "periodic",
+    )
+    truth = run_dir / "ground_truth" / "btf"
+    if truth_btf and (truth / "manifest.json").is_file():
+        outputs.truth_btf = read_sampleset(truth)
+    return outputs

@@ -53,8 +53,9 @@ def mirror_configs(configs: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def config_distance(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0,
-                    weight_view: float = 1.0) -> torch.Tensor:
+def config_distance(
+    c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0, weight_view: float = 1.0
+) -> torch.Tensor:
     """Plain 4D distance between every row of c1 (N, 4) and c2 (M, 4): (N, M).
 
     d^2 = w_l |omega_l1 - omega_l2|^2 + w_v |omega_v1 - omega_v2|^2 (chordal distances of the
@@ -66,8 +67,9 @@ def config_distance(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float =
     return d2.clamp_min(0).sqrt()
 
 
-def dist_iso(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0,
-             weight_view: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def dist_iso(
+    c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0, weight_view: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The paper's isotropic distance, eq. (1): min over r of dist(C1, C2(r)), dist(mirror C1, C2(r)).
 
     C2(r) is C2 rotated by r about the normal; the inner distance is :func:`config_distance`.
@@ -94,8 +96,9 @@ def dist_iso(c1: torch.Tensor, c2: torch.Tensor, *, weight_light: float = 1.0,
 def _min_over_rotation(c1, c2, weight_light, weight_view):
     t1l, p1l, t1v, p1v = c1[:, None, :].unbind(-1)
     t2l, p2l, t2v, p2v = c2[None, :, :].unbind(-1)
-    const = (weight_light * (2 - 2 * torch.cos(t1l) * torch.cos(t2l))
-             + weight_view * (2 - 2 * torch.cos(t1v) * torch.cos(t2v)))
+    const = weight_light * (2 - 2 * torch.cos(t1l) * torch.cos(t2l)) + weight_view * (
+        2 - 2 * torch.cos(t1v) * torch.cos(t2v)
+    )
     a = weight_light * torch.sin(t1l) * torch.sin(t2l)
     b = weight_view * torch.sin(t1v) * torch.sin(t2v)
     zx = a * torch.cos(p1l - p2l) + b * torch.cos(p1v - p2v)

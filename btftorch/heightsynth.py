@@ -35,14 +35,35 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
+from .config import HeightsynthConfig
 from .errors import BtfInputError
-from .metrics import autocorrelation_distance, nearest_patches
+from .io import read_albedo, read_height, write_albedo, write_height
+from .metrics import autocorrelation_distance, nearest_patches, texture_metrics
+from .viz import height_panels
 
-__all__ = ["Synthesis", "METHODS", "default_levels", "synthesize", "check_synthesis"]
+if TYPE_CHECKING:
+    from .hfs import HfsResult
+
+__all__ = [
+    "Synthesis",
+    "METHODS",
+    "default_levels",
+    "synthesize",
+    "check_synthesis",
+    "Surface",
+    "HeightsynthOutputs",
+    "run",
+    "score",
+    "write_outputs",
+    "load_outputs",
+]
 
 log = logging.getLogger(__name__)
 
@@ -103,8 +124,11 @@ def _number(name: str, value, minimum: float) -> float:
 def _size(size) -> tuple[int, int]:
     if isinstance(size, int) and not isinstance(size, bool):
         size = (size, size)
-    if (not isinstance(size, (tuple, list, torch.Size)) or len(size) != 2
-            or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in size)):
+    if (
+        not isinstance(size, (tuple, list, torch.Size))
+        or len(size) != 2
+        or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in size)
+    ):
         raise BtfInputError(f"size must be a positive int or (H, W) of positive ints, got {size!r}")
     return int(size[0]), int(size[1])
 
@@ -122,11 +146,11 @@ def _map(name: str, x, dims: int) -> torch.Tensor:
 def _check_exemplar(exemplar, patch: int) -> torch.Tensor:
     ex = _map("exemplar", exemplar, 2)
     if min(ex.shape) < patch:
-        raise BtfInputError(f"exemplar ({ex.shape[0]}x{ex.shape[1]}) is smaller than the patch "
-                            f"({patch}x{patch})")
+        raise BtfInputError(f"exemplar ({ex.shape[0]}x{ex.shape[1]}) is smaller than the patch ({patch}x{patch})")
     if float(ex.max() - ex.min()) <= 1e-6 * max(1.0, float(ex.abs().max())):
-        raise BtfInputError(f"exemplar is constant (every height {float(ex[0, 0]):g}): it has no "
-                            f"texture to synthesise from")
+        raise BtfInputError(
+            f"exemplar is constant (every height {float(ex[0, 0]):g}): it has no texture to synthesise from"
+        )
     return ex
 
 
@@ -153,8 +177,10 @@ def _gaussian_stack(features: torch.Tensor, levels: int) -> list[torch.Tensor]:
     """
     _, h, w = features.shape
     spec = torch.fft.rfft2(features.double())
-    f2 = (torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
-          + torch.fft.rfftfreq(w, dtype=torch.float64)[None, :] ** 2)
+    f2 = (
+        torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
+        + torch.fft.rfftfreq(w, dtype=torch.float64)[None, :] ** 2
+    )
     stack = [features]
     for lev in range(1, levels):
         sigma = _STACK_SIGMA * 2**lev
@@ -174,8 +200,9 @@ def _window(patch: int, sigma: float, channels: int) -> tuple[torch.Tensor, torc
     return offs, g.sqrt().repeat(channels)
 
 
-def _exemplar_vectors(level: torch.Tensor, offs: torch.Tensor, spacing: int, weights: torch.Tensor,
-                      dims: int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _exemplar_vectors(
+    level: torch.Tensor, offs: torch.Tensor, spacing: int, weights: torch.Tensor, dims: int | None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Weighted neighbourhood vectors (N, D) of every exemplar texel of one stack level, the
     samples ``spacing`` texels apart (wrapped); with ``dims``, projected onto their first
     principal components (returned as (c patch^2, dims), else None)."""
@@ -200,8 +227,15 @@ def _reflect(i: torch.Tensor, n: int) -> torch.Tensor:
     return torch.where(i >= n, 2 * n - 2 - i, i)
 
 
-def _output_vectors(feats: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor, offs: torch.Tensor,
-                    weights: torch.Tensor, proj: torch.Tensor | None, periodic: bool) -> torch.Tensor:
+def _output_vectors(
+    feats: torch.Tensor,
+    ys: torch.Tensor,
+    xs: torch.Tensor,
+    offs: torch.Tensor,
+    weights: torch.Tensor,
+    proj: torch.Tensor | None,
+    periodic: bool,
+) -> torch.Tensor:
     """Weighted neighbourhood vectors (B, D) of output texels (ys, xs) of the current level's
     features (c, ny, nx): wrapped when periodic, else mirrored at the edges."""
     _, ny, nx = feats.shape
@@ -225,8 +259,9 @@ def _pick(ok: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return cols[start + torch.minimum(draw, count - 1)]
 
 
-def _search_all(a: torch.Tensor, ex: torch.Tensor, ex_sq: torch.Tensor, epsilon: float,
-                gen: torch.Generator) -> torch.Tensor:
+def _search_all(
+    a: torch.Tensor, ex: torch.Tensor, ex_sq: torch.Tensor, epsilon: float, gen: torch.Generator
+) -> torch.Tensor:
     """Exemplar texel (B,) for each output vector (B, D): random among all within (1 + eps)
     of the best SSD."""
     a_sq = a.square().sum(1, keepdim=True)
@@ -235,8 +270,9 @@ def _search_all(a: torch.Tensor, ex: torch.Tensor, ex_sq: torch.Tensor, epsilon:
     return _pick(d <= best * (1.0 + epsilon) + _EXPAND_TOL * (a_sq + 1.0), gen)
 
 
-def _search_candidates(a: torch.Tensor, ex: torch.Tensor, cand: torch.Tensor, valid: torch.Tensor,
-                       epsilon: float, gen: torch.Generator) -> torch.Tensor:
+def _search_candidates(
+    a: torch.Tensor, ex: torch.Tensor, cand: torch.Tensor, valid: torch.Tensor, epsilon: float, gen: torch.Generator
+) -> torch.Tensor:
     """Exemplar texel (B,) among candidates (B, K) (valid (B, K) marks the usable ones) for
     each output vector (B, D): random among those within (1 + eps) of the best SSD."""
     d = (ex[cand] - a[:, None, :]).square().sum(-1).masked_fill_(~valid, torch.inf)
@@ -256,8 +292,15 @@ def _unique(cand: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return valid & ~dup
 
 
-def _coherence_sets(vec: torch.Tensor, k: int, shape: tuple[int, int], radius: int,
-                    warm: torch.Tensor | None, gen: torch.Generator, chunk: int) -> torch.Tensor:
+def _coherence_sets(
+    vec: torch.Tensor,
+    k: int,
+    shape: tuple[int, int],
+    radius: int,
+    warm: torch.Tensor | None,
+    gen: torch.Generator,
+    chunk: int,
+) -> torch.Tensor:
     """k-coherence sets (N, k) int64 of the exemplar texels (row-major flat indices): column
     0 the texel itself, then k - 1 texels with similar neighbourhood vectors (N, D), nearest
     first, none within ``radius`` texels (Chebyshev, wrapped): those are shifted copies of
@@ -276,7 +319,7 @@ def _coherence_sets(vec: torch.Tensor, k: int, shape: tuple[int, int], radius: i
     ey, ex = ids // w, ids % w
     cur = warm[:, 1:].clone() if warm is not None else torch.randint(n, (n, m), generator=gen)
     step = max(1, chunk // (6 * m * vec.shape[1]))
-    for jump in (_SET_JUMPS_WARM if warm is not None else _SET_JUMPS_COLD):
+    for jump in _SET_JUMPS_WARM if warm is not None else _SET_JUMPS_COLD:
         offers = [cur]
         for dy, dx in ((jump, 0), (-jump, 0), (0, jump), (0, -jump)):
             other = cur[((ey + dy) % h) * w + (ex + dx) % w]
@@ -295,9 +338,17 @@ def _coherence_sets(vec: torch.Tensor, k: int, shape: tuple[int, int], radius: i
     return torch.cat((ids[:, None], cur), dim=1)
 
 
-def _coherent_candidates(src: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor, sets: torch.Tensor,
-                         spacing: int, shape: tuple[int, int], periodic: bool, n_random: int,
-                         gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def _coherent_candidates(
+    src: torch.Tensor,
+    ys: torch.Tensor,
+    xs: torch.Tensor,
+    sets: torch.Tensor,
+    spacing: int,
+    shape: tuple[int, int],
+    periodic: bool,
+    n_random: int,
+    gen: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidates (B, 9 k + n_random) and their validity for output texels (ys, xs): the
     k-coherence sets of each 3 x 3 neighbour's source shifted back by the neighbour's offset
     (``spacing`` exemplar texels per grid step), plus random texels."""
@@ -322,8 +373,7 @@ def _coherent_candidates(src: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor, 
     return cand, _unique(cand, valid)
 
 
-def _block_start(grid: tuple[int, int], spacing: int, shape: tuple[int, int],
-                 gen: torch.Generator) -> torch.Tensor:
+def _block_start(grid: tuple[int, int], spacing: int, shape: tuple[int, int], gen: torch.Generator) -> torch.Tensor:
     """Source map (2, ny, nx) of the coarsest level: square blocks of _START_BLOCK of the
     exemplar's smaller side, each a verbatim copy from a random place.
 
@@ -343,8 +393,7 @@ def _block_start(grid: tuple[int, int], spacing: int, shape: tuple[int, int],
     return torch.stack((sy, sx))
 
 
-def _upsample(src: torch.Tensor, fine: tuple[int, int], size: tuple[int, int],
-              shape: tuple[int, int]) -> torch.Tensor:
+def _upsample(src: torch.Tensor, fine: tuple[int, int], size: tuple[int, int], shape: tuple[int, int]) -> torch.Tensor:
     """Source map of the finer grid ``fine`` from ``src`` (2, cy, cx): each child continues
     its parent's copy, displaced by its offset from the parent in output texels (the grids
     span the same output of ``size``, corners aligned; texel 2i of a grid twice as fine as
@@ -451,8 +500,7 @@ def synthesize(
     if extra is not None:
         extra = _map("extra", extra, 3)
         if tuple(extra.shape[1:]) != (he, we):
-            raise BtfInputError(f"extra must be (C, {he}, {we}) like the exemplar, got "
-                                f"{tuple(extra.shape)}")
+            raise BtfInputError(f"extra must be (C, {he}, {we}) like the exemplar, got {tuple(extra.shape)}")
         channels = torch.cat((channels, extra))
         scale = torch.cat((scale, torch.full((extra.shape[0],), extra_weight)))
     # centred, unit-std features: a constant channel becomes 0 (matching ignores it) and the
@@ -494,13 +542,14 @@ def synthesize(
                 ys, xs = grid[0].flatten(), grid[1].flatten()
                 picked = []
                 for i0 in range(0, ys.numel(), step):  # blocks bound the distance matrices
-                    by, bx = ys[i0:i0 + step], xs[i0:i0 + step]
+                    by, bx = ys[i0 : i0 + step], xs[i0 : i0 + step]
                     a = _output_vectors(level_feats, by, bx, offs, weights, proj, periodic)
                     if exhaustive:
                         picked.append(_search_all(a, vec, vec_sq, epsilon, gen))
                     else:
-                        cand, valid = _coherent_candidates(src, by, bx, sets, spacing, (he, we),
-                                                           periodic, n_random, gen)
+                        cand, valid = _coherent_candidates(
+                            src, by, bx, sets, spacing, (he, we), periodic, n_random, gen
+                        )
                         picked.append(_search_candidates(a, vec, cand, valid, epsilon, gen))
                 if not picked:
                     continue
@@ -516,8 +565,15 @@ def synthesize(
 # ----------------------------------------------------------------------------- failure check
 
 
-def check_synthesis(height: torch.Tensor, exemplar: torch.Tensor, *, patch: int = 7, lag: int = 16,
-                    factor: float = 2.0, margin: float = 0.1) -> str | None:
+def check_synthesis(
+    height: torch.Tensor,
+    exemplar: torch.Tensor,
+    *,
+    patch: int = 7,
+    lag: int = 16,
+    factor: float = 2.0,
+    margin: float = 0.1,
+) -> str | None:
     """A warning (also logged) when a synthesis is far worse than the exemplar is to itself.
 
     Two failures, each judged against the exemplar's own figure with its columns split in
@@ -556,21 +612,130 @@ def check_synthesis(height: torch.Tensor, exemplar: torch.Tensor, *, patch: int 
     margin = _number("margin", margin, 0.0)
     half = ex.shape[1] // 2
     if min(ex.shape[0], half) < max(patch, 3):
-        raise BtfInputError(f"check_synthesis: half the exemplar ({ex.shape[0]}x{half}) is "
-                            f"smaller than the patch ({patch}x{patch})")
+        raise BtfInputError(
+            f"check_synthesis: half the exemplar ({ex.shape[0]}x{half}) is smaller than the patch ({patch}x{patch})"
+        )
     lag = min(_int("lag", lag, 1), (min(ex.shape[0], half, *out.shape) - 1) // 2)
     left, right = ex[:, :half], ex[:, half:]
     figures = {
-        "patch distance": (float(nearest_patches(out, right, patch=patch).output_dist.mean()),
-                           float(nearest_patches(left, right, patch=patch).output_dist.mean())),
-        "autocorrelation distance": (autocorrelation_distance(out, ex, lag=lag),
-                                     autocorrelation_distance(left, right, lag=lag)),
+        "patch distance": (
+            float(nearest_patches(out, right, patch=patch).output_dist.mean()),
+            float(nearest_patches(left, right, patch=patch).output_dist.mean()),
+        ),
+        "autocorrelation distance": (
+            autocorrelation_distance(out, ex, lag=lag),
+            autocorrelation_distance(left, right, lag=lag),
+        ),
     }
-    failed = [f"{name} {got:.3f} against the exemplar's own {own:.3f} (limit {factor:g} x own + "
-              f"{margin:g})" for name, (got, own) in figures.items() if got > factor * own + margin]
+    failed = [
+        f"{name} {got:.3f} against the exemplar's own {own:.3f} (limit {factor:g} x own + {margin:g})"
+        for name, (got, own) in figures.items()
+        if got > factor * own + margin
+    ]
     if not failed:
         return None
-    msg = (f"synthesis looks incoherent: {'; '.join(failed)}; try a larger patch, more levels, "
-           f"less jitter or a smaller epsilon, or a larger exemplar")
+    msg = (
+        f"synthesis looks incoherent: {'; '.join(failed)}; try a larger patch, more levels, "
+        f"less jitter or a smaller epsilon, or a larger exemplar"
+    )
     log.warning(msg)
     return msg
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+@dataclass
+class Surface:
+    """A new surface: height (H, W) texels, zero-mean (CONVENTIONS), and its albedo (C, H, W)
+    where one was synthesized with it."""
+
+    height: torch.Tensor
+    albedo: torch.Tensor | None = None
+
+
+@dataclass
+class HeightsynthOutputs:
+    """What the heightsynth stage hands on: the surface, the library's synthesis (exemplar
+    values kept) and the exemplar it grew from, and what metrics.json records of the stage."""
+
+    surface: Surface
+    synthesis: Synthesis
+    exemplar: torch.Tensor
+    figures: dict
+
+
+def run(hc: HeightsynthConfig, recovered: HfsResult | None = None) -> HeightsynthOutputs:
+    """Grow a new height map (and albedo) from heightsynth.exemplar, else from the recovered height."""
+    albedo = None
+    if hc.exemplar:
+        exemplar = read_height(hc.exemplar)
+        if not torch.isfinite(exemplar).all():
+            raise BtfInputError(f"heightsynth.exemplar: {hc.exemplar} holds NaN or Inf heights")
+        source = str(hc.exemplar)
+    elif recovered is not None:
+        exemplar = recovered.height
+        albedo = recovered.albedo if hc.albedo else None
+        source = "recovered height (stage hfs)"
+    else:
+        raise BtfInputError("stages: 'heightsynth' needs heightsynth.exemplar=PATH or the 'hfs' stage before it")
+    t0 = time.perf_counter()
+    result = synthesize(
+        exemplar,
+        tuple(hc.size),
+        patch=hc.patch,
+        epsilon=hc.epsilon,
+        levels=hc.levels,
+        passes=hc.passes,
+        candidates=hc.candidates,
+        random_candidates=hc.random_candidates,
+        jitter=hc.jitter,
+        method=hc.method,
+        extra=albedo,
+        periodic=hc.periodic,
+        seed=hc.seed,
+    )
+    figures: dict = {
+        "exemplar": source,
+        "exemplar_size": list(exemplar.shape),
+        "size": list(hc.size),
+        "method": hc.method,
+        "time_synthesis_s": time.perf_counter() - t0,
+    }
+    mean = result.height.mean().item()
+    figures["mean_removed"] = mean
+    return HeightsynthOutputs(Surface(result.height - mean, result.extra), result, exemplar, figures)
+
+
+def score(outputs: HeightsynthOutputs) -> dict:
+    """The synthesis's texture statistics against its exemplar, and a warning where they differ."""
+    t0 = time.perf_counter()
+    height = outputs.synthesis.height
+    figures = {
+        "statistics": texture_metrics(height, outputs.exemplar),
+        "warning": check_synthesis(height, outputs.exemplar),
+    }
+    figures["time_metrics_s"] = time.perf_counter() - t0
+    return figures
+
+
+def write_outputs(folder: Path, outputs: HeightsynthOutputs, hc: HeightsynthConfig) -> None:
+    """The new height (and albedo) and a picture of it beside its exemplar, into `folder`."""
+    write_height(folder / "height_synth.exr", outputs.surface.height)
+    if outputs.surface.albedo is not None:
+        write_albedo(folder / "albedo_synth.exr", outputs.surface.albedo)
+    height_panels(
+        folder / "exemplar_vs_synth.png",
+        [outputs.exemplar, outputs.synthesis.height],
+        ["exemplar", "synthesized"],
+        title=f"heightsynth ({hc.method}, patch {hc.patch}, seed {hc.seed}); same gray scale",
+    )
+
+
+def load_outputs(run_dir: Path) -> Surface | None:
+    """The surface an earlier run synthesized into `run_dir`, or None."""
+    height = run_dir / "heightsynth" / "height_synth.exr"
+    if not height.is_file():
+        return None
+    albedo = run_dir / "heightsynth" / "albedo_synth.exr"
+    return Surface(read_height(height), read_albedo(albedo) if albedo.is_file() else None)

@@ -25,19 +25,27 @@ Frankot-Chellappa.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
-from dataclasses import dataclass, field
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 
 import kornia
 import torch
 import torch.nn.functional as F
 
+from .brdf import Brdf, ggx_lobe
+from .config import RenderConfig, SolverConfig
+from .datasets import GroundTruth, random_configs, render_options
 from .errors import BtfInputError
 from .geometry import config_directions
 from .hfs_options import HfsOptions
-from .metrics import normals_from_height
-from .render import Brdf, ggx_lobe, render
+from .io import SampleSet, atomic_write, read_albedo, read_height, write_albedo, write_exr, write_height
+from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
+from .render import render
+from .viz import contact_sheet, energy_plot
 
 log = logging.getLogger(__name__)
 
@@ -64,13 +72,14 @@ class HfsResult:
     """height (H, W) texels, zero-mean; albedo (C, H, W); classes (K, H, W) uint8 (0 normal,
     1 shadow, 2 highlight); weights (K, H, W); residual (K, H, W) RMS over channels;
     energy: one row per L-BFGS iteration (level, stage, iteration, energy); warnings; brdf:
-    the fitted glossy lobe (specular 0 when off), on the renderer's scale."""
+    the fitted glossy lobe (specular 0 when off), on the renderer's scale. classes, weights
+    and residual are None where no solve made them (the baseline, a recovery read back)."""
 
     height: torch.Tensor
     albedo: torch.Tensor
-    classes: torch.Tensor
-    weights: torch.Tensor
-    residual: torch.Tensor
+    classes: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
+    residual: torch.Tensor | None = None
     energy: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     brdf: Brdf = Brdf()
@@ -96,8 +105,10 @@ def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
     sv = torch.linalg.svdvals(lights.double())
     ratio = (sv[-1] / sv[0]).item()
     if ratio < 0.02:
-        msg = (f"the {k} lights are nearly coplanar (singular-value ratio {ratio:.3g} < 0.02): "
-               "their directions do not determine the normals")
+        msg = (
+            f"the {k} lights are nearly coplanar (singular-value ratio {ratio:.3g} < 0.02): "
+            "their directions do not determine the normals"
+        )
         if not regularised:
             raise BtfInputError(msg)
         return [msg + "; the smoothness term decides what the images cannot"]
@@ -107,9 +118,14 @@ def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
 # ----------------------------------------------------------------------------- baseline
 
 
-def photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
-                       intensity: torch.Tensor | None = None, *, drop_dark: float = 0.0,
-                       drop_bright: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def photometric_stereo(
+    images: torch.Tensor,
+    lights: torch.Tensor,
+    intensity: torch.Tensor | None = None,
+    *,
+    drop_dark: float = 0.0,
+    drop_bright: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham).
 
     images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
@@ -135,8 +151,9 @@ def photometric_stereo(images: torch.Tensor, lights: torch.Tensor,
     n = n / n.norm(dim=0, keepdim=True)
     shading = (lights @ n).clamp_min(0) * keep.float()
     flat = images.reshape(k, c, -1)
-    albedo = ((flat * e[:, :, None] * shading[:, None]).sum(0)
-              / ((e[:, :, None] * shading[:, None]) ** 2).sum(0).clamp_min(1e-8))
+    albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(
+        0
+    ).clamp_min(1e-8)
     return n.reshape(3, h, w), albedo.reshape(c, h, w)
 
 
@@ -147,12 +164,12 @@ def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
     normals_from_height(integrate_normals(n)) reproduces integrable normals.
     """
     nz = normals[2].clamp_min(1e-3)
-    p = -normals[0] / nz          # dh/dx
-    q = normals[1] / nz           # dh/drow = -dh/dy
+    p = -normals[0] / nz  # dh/dx
+    q = normals[1] / nz  # dh/drow = -dh/dy
     h, w = p.shape
     ku = torch.fft.fftfreq(w, dtype=torch.float64)[None, :] * 2 * math.pi
     kv = torch.fft.fftfreq(h, dtype=torch.float64)[:, None] * 2 * math.pi
-    du = 1j * torch.sin(ku)       # central difference along columns, in Fourier space
+    du = 1j * torch.sin(ku)  # central difference along columns, in Fourier space
     dv = 1j * torch.sin(kv)
     den = du.abs() ** 2 + dv.abs() ** 2
     num = du.conj() * torch.fft.fft2(p.double()) + dv.conj() * torch.fft.fft2(q.double())
@@ -160,8 +177,9 @@ def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
     return torch.fft.ifft2(z).real.float()
 
 
-def baseline(images: torch.Tensor, configs: torch.Tensor,
-             intensity: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def baseline(
+    images: torch.Tensor, configs: torch.Tensor, intensity: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The baseline a user would pick: LS photometric stereo + Frankot-Chellappa. (height, albedo)."""
     n, albedo = photometric_stereo(images, light_matrix(configs), intensity)
     return integrate_normals(n), albedo
@@ -173,7 +191,7 @@ def baseline(images: torch.Tensor, configs: torch.Tensor,
 def _second_differences(z: torch.Tensor) -> torch.Tensor:
     zxx = torch.roll(z, -1, 1) - 2 * z + torch.roll(z, 1, 1)
     zyy = torch.roll(z, -1, 0) - 2 * z + torch.roll(z, 1, 0)
-    zxy = (torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z)
+    zxy = torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z
     return zxx.square() + zyy.square() + 2 * zxy.square()
 
 
@@ -182,7 +200,7 @@ def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
     mean = images.mean((0, 1))
     mean = mean / mean.mean().clamp_min(1e-8)
     grad = kornia.filters.spatial_gradient(mean[None, None], normalized=True)[0, 0]
-    return torch.exp(-(grad.square().sum(0)) / sigma ** 2)
+    return torch.exp(-(grad.square().sum(0)) / sigma**2)
 
 
 def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None) -> torch.Tensor:
@@ -250,8 +268,7 @@ def _predict(albedo, e, shade, spec):
     return e[:, :, None, None] * (diffuse if spec is None else diffuse + spec[:, None])
 
 
-def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *,
-             grid=ROUGHNESS_GRID) -> Lobe:
+def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID) -> Lobe:
     """The global GGX lobe (specular >= 0, roughness in grid's range) that best explains the images.
 
     For each roughness the albedo per pixel and channel and the one specular are a linear
@@ -389,8 +406,14 @@ def _check_finite(z: torch.Tensor, where: str) -> None:
         raise RuntimeError(f"height from shading: {where} holds {int(bad.sum())} non-finite heights")
 
 
-def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tensor | None = None,
-          mask: torch.Tensor | None = None, opts: HfsOptions = HfsOptions()) -> HfsResult:
+def solve(
+    images: torch.Tensor,
+    configs: torch.Tensor,
+    *,
+    intensity: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    opts: HfsOptions = HfsOptions(),
+) -> HfsResult:
     """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
 
     mask (H, W) bool: pixels outside carry no data term. Deterministic (no random choice).
@@ -415,8 +438,9 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
     if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
-    z, albedo, lobe, classes, weights, energy = _solve_from(init, _levels(h, w, opts.levels), images, e, lights,
-                                                            views, configs, valid, opts)
+    z, albedo, lobe, classes, weights, energy = _solve_from(
+        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, opts
+    )
     residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs), lobe)
     lit = (classes != SHADOW) & (valid > 0.5)
     rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
@@ -426,8 +450,9 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
         # descent does not leave (it may even hide the lobe); a flat start climbing the
         # pyramid often does better. Keep whichever explains the samples that neither
         # solution calls shadow better.
-        other = _solve_from("flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), images, e, lights, views,
-                            configs, valid, opts)
+        other = _solve_from(
+            "flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), images, e, lights, views, configs, valid, opts
+        )
         other_residual = _residual(images, e, lights, *other[:2], _hit_grid(other[0], configs), other[2])
         common = lit & (other[3] != SHADOW)
         mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
@@ -436,8 +461,10 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
             (z, albedo, lobe, classes, weights, energy), residual = other, other_residual
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > 0.5:
-        warnings.append(f"{100 * outliers:.0f}% of the samples are shadow or highlight outliers: "
-                        "the dominant-diffuse assumption may not hold")
+        warnings.append(
+            f"{100 * outliers:.0f}% of the samples are shadow or highlight outliers: "
+            "the dominant-diffuse assumption may not hold"
+        )
     rel = (residual[classes == NORMAL].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
     if rel > 0.25:
         model = "diffuse + lobe" if lobe is not None and lobe.specular > 0 else "diffuse"
@@ -445,9 +472,16 @@ def solve(images: torch.Tensor, configs: torch.Tensor, *, intensity: torch.Tenso
     for msg in warnings:
         log.warning("%s", msg)
     z = z - z.mean()
-    return HfsResult(height=z, albedo=torch.nan_to_num(albedo), classes=classes, weights=weights,
-                     residual=torch.nan_to_num(residual), energy=energy, warnings=warnings,
-                     brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness))
+    return HfsResult(
+        height=z,
+        albedo=torch.nan_to_num(albedo),
+        classes=classes,
+        weights=weights,
+        residual=torch.nan_to_num(residual),
+        energy=energy,
+        warnings=warnings,
+        brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness),
+    )
 
 
 def _solve_from(start, levels, images, e, lights, views, configs, valid, opts):
@@ -463,7 +497,8 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, opts):
         if z.shape != im.shape[-2:]:
             z = _up_height(z, im.shape[-2:])
         z, albedo, lobe, classes, weights = _solve_level(
-            im, e, lights, views, configs, z, rho, va > 0.5, edge_weights(im, opts.edge_sigma), opts, level, energy)
+            im, e, lights, views, configs, z, rho, va > 0.5, edge_weights(im, opts.edge_sigma), opts, level, energy
+        )
     return z, albedo, lobe, classes, weights, energy
 
 
@@ -478,8 +513,9 @@ def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, h
         return None, albedo, classes, weights
     lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits)
     with torch.no_grad():
-        albedo = energy_terms(z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0,
-                              hits, lobe)[2]
+        albedo = energy_terms(
+            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe
+        )[2]
     classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast)
     return lobe, albedo, classes, weights
 
@@ -493,16 +529,24 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
     hits = _hit_grid(z0, configs)
     # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
     # each image's overall brightness.
-    lobe, _, classes, weights = _refit(images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts,
-                                       hits, valid, fit=bool(z0.std() > 0))
+    lobe, _, classes, weights = _refit(
+        images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, fit=bool(z0.std() > 0)
+    )
     lam = opts.smoothness
     for stage in range(opts.stages):
         w_all = weights * valid
         # One iteration a call, so every accepted step is logged; max_eval must be given, or
         # torch derives 1 from max_iter and the line search never searches.
-        optimizer = torch.optim.LBFGS([z], lr=1, max_iter=1, max_eval=opts.line_search_evals,
-                                      history_size=opts.history, tolerance_grad=1e-10,
-                                      tolerance_change=1e-14, line_search_fn="strong_wolfe")
+        optimizer = torch.optim.LBFGS(
+            [z],
+            lr=1,
+            max_iter=1,
+            max_eval=opts.line_search_evals,
+            history_size=opts.history,
+            tolerance_grad=1e-10,
+            tolerance_change=1e-14,
+            line_search_fn="strong_wolfe",
+        )
         # L-BFGS starts each step by evaluating the point its last line search accepted, which
         # that search has evaluated already (bit for bit: both are x + t d): remember recent
         # evaluations instead of paying a forward and backward pass twice per iteration.
@@ -517,12 +561,12 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
                 z.grad = hit[2].clone()
                 return hit[1]
             optimizer.zero_grad()
-            data, smooth, _ = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                           smooth_w, lam, hits, lobe)
+            data, smooth, _ = energy_terms(
+                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe
+            )
             loss = data + smooth
             loss.backward()
-            recent.insert(0, (z.detach().clone(), loss.detach(), z.grad.clone(),
-                              (data.item(), smooth.item())))
+            recent.insert(0, (z.detach().clone(), loss.detach(), z.grad.clone(), (data.item(), smooth.item())))
             del recent[4:]
             return loss.detach()
 
@@ -537,18 +581,27 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
                 with torch.no_grad():
                     z.copy_(before)  # keep the last accepted, finite step
                 break
-            energy.append({"level": level, "stage": stage, "iteration": it, "energy": value,
-                           "data": data_value, "smoothness": smooth_value, "lambda": lam})
+            energy.append(
+                {
+                    "level": level,
+                    "stage": stage,
+                    "iteration": it,
+                    "energy": value,
+                    "data": data_value,
+                    "smoothness": smooth_value,
+                    "lambda": lam,
+                }
+            )
             if last - value <= 1e-9 * max(1.0, abs(last)):
                 break
             last = value
         _check_finite(z.detach(), f"level {level}, stage {stage} (after {len(energy)} iterations in all)")
         with torch.no_grad():
             hits = _hit_grid(z.detach(), configs)
-            _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior,
-                                        smooth_w, lam, hits, lobe)
-            lobe, albedo, classes, weights = _refit(images, e, lights, views, configs, z.detach(), albedo,
-                                                    rho0, smooth_w, opts, hits, valid)
+            _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe)
+            lobe, albedo, classes, weights = _refit(
+                images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid
+            )
         lam *= opts.smoothness_decay
     return z.detach(), albedo.detach(), lobe, classes, weights
 
@@ -558,3 +611,136 @@ def _residual(images, e, lights, z, albedo, hits, lobe):
         shade, spec = _shading(z, lights, hits, lobe)
         pred = _predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
         return (images - pred).square().mean(1).sqrt()
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def solver_options(sc: SolverConfig) -> HfsOptions:
+    """The solver config as HfsOptions (every field but method and heldout)."""
+    return HfsOptions(**{f.name: getattr(sc, f.name) for f in fields(HfsOptions)})
+
+
+def recover(samples: SampleSet, sc: SolverConfig) -> HfsResult:
+    """Height and albedo of a sample set by the configured solver (hfs or baseline)."""
+    if sc.method == "hfs":
+        return solve(
+            samples.images,
+            samples.configs.to(torch.float32),
+            intensity=samples.light_intensity,
+            mask=samples.mask,
+            opts=solver_options(sc),
+        )
+    if sc.method == "baseline":
+        if (samples.configs[:, 2] > 0).any():
+            log.warning("the baseline treats every sample as seen from the normal (theta_v = 0)")
+        height, albedo = baseline(samples.images, samples.configs.to(torch.float32), samples.light_intensity)
+        return HfsResult(height=height - height.mean(), albedo=albedo)
+    raise BtfInputError(f"solver.method must be hfs or baseline; got '{sc.method}'")
+
+
+@dataclass
+class HfsOutputs:
+    """What the hfs stage hands on: the recovery, and what metrics.json records of the stage."""
+
+    result: HfsResult
+    figures: dict
+
+
+def run(samples: SampleSet, sc: SolverConfig) -> HfsOutputs:
+    """The hfs stage: height and albedo recovered from the samples (:func:`recover`)."""
+    t0 = time.perf_counter()
+    result = recover(samples, sc)
+    # The baseline sorts out no sample: none is an outlier.
+    outliers = 0.0 if result.classes is None else (result.classes != NORMAL).float().mean().item()
+    return HfsOutputs(
+        result,
+        {
+            "method": sc.method,
+            "time_solve_s": time.perf_counter() - t0,
+            "images": len(samples),
+            "warnings": result.warnings,
+            "outlier_share": outliers,
+            "brdf": asdict(result.brdf),
+        },
+    )
+
+
+#: Colours of the sample classes in classes.png (linear RGB): normal, shadow, highlight.
+CLASS_COLORS = ((0.55, 0.55, 0.55), (0.05, 0.05, 0.4), (1.0, 0.8, 0.1))
+
+
+def write_outputs(folder: Path, result: HfsResult, configs_deg: torch.Tensor, *, contact_max: int) -> None:
+    """Height and albedo maps into `folder`; classes, weights, residuals and energy where the solve made them."""
+    write_height(folder / "height.exr", result.height)
+    write_albedo(
+        folder / "albedo.exr", result.albedo if result.albedo.shape[0] == 3 else result.albedo.expand(3, -1, -1)
+    )
+    if result.residual is not None:
+        write_exr(folder / "residual.exr", result.residual[:, None].amax(0))
+        peak = float(result.residual.max().clamp_min(1e-8))
+        contact_sheet(
+            folder / "residual.png",
+            (result.residual[:, None] / peak),
+            configs_deg,
+            title=f"|residual| per sample (white = {peak:.3g})",
+            max_images=contact_max,
+        )
+    if result.classes is not None:
+        colors = torch.tensor(CLASS_COLORS)
+        contact_sheet(
+            folder / "classes.png",
+            colors[result.classes.long()].permute(0, 3, 1, 2) ** 2.2,
+            configs_deg,
+            title="sample classes: gray normal, blue shadow, yellow highlight",
+            max_images=contact_max,
+        )
+    if result.weights is not None:
+        contact_sheet(
+            folder / "weights.png", result.weights[:, None], configs_deg, title="sample weights", max_images=contact_max
+        )
+    if result.energy:
+        write_energy(folder, result.energy)
+
+
+def write_energy(folder: Path, energy: list[dict]) -> None:
+    """energy.csv (one row per L-BFGS iteration) and energy.png (energy against iteration)."""
+    keys = list(energy[0])
+    lines = [",".join(keys)] + [
+        ",".join(f"{row[k]:.9g}" if isinstance(row[k], float) else str(row[k]) for k in keys) for row in energy
+    ]
+    with atomic_write(folder / "energy.csv") as tmp:
+        Path(tmp).write_text("\n".join(lines) + "\n")
+    energy_plot(folder / "energy.png", energy)
+
+
+def score(result: HfsResult, truth: GroundTruth, *, heldout: int, seed: int, render_cfg: RenderConfig) -> dict:
+    """Normal errors, height RMSE and relighting PSNR under `heldout` new lights (fixed view).
+
+    The recovery is relit with its own (fitted) brdf; the truth with the true one.
+    """
+    height, albedo = result.height, result.albedo
+    figures = normal_error_stats(normals_from_height(height), normals_from_height(truth.height))
+    figures["height_rmse"] = height_rmse(height, truth.height)
+    if heldout > 0:
+        opts = render_options(render_cfg, truth.height.numel() * 2 * heldout)
+        lights = torch.deg2rad(random_configs(heldout, seed=seed + 1000, max_theta_l=75, fixed_view=True))
+        truth_images = render(
+            truth.height, truth.albedo, lights.float(), brdf=truth.brdf, boundary=truth.boundary, **opts
+        ).images
+        relit = render(height, albedo, lights.float(), brdf=result.brdf, boundary=truth.boundary, **opts).images
+        figures["relight_psnr_db"] = psnr(relit, truth_images)
+    return figures
+
+
+def load_outputs(run_dir: Path) -> HfsResult | None:
+    """The height, albedo and fitted brdf an earlier run recovered into `run_dir`, or None."""
+    if not (run_dir / "hfs" / "height.exr").is_file():
+        return None
+    metrics = run_dir / "metrics.json"
+    brdf = json.loads(metrics.read_text())["stages"].get("hfs", {}).get("brdf", {}) if metrics.is_file() else {}
+    return HfsResult(
+        height=read_height(run_dir / "hfs" / "height.exr"),
+        albedo=read_albedo(run_dir / "hfs" / "albedo.exr"),
+        brdf=Brdf(**brdf),
+    )

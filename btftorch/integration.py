@@ -40,8 +40,9 @@ def _adjoint(ex: torch.Tensor, ey: torch.Tensor) -> torch.Tensor:
     return F.pad(ex, (1, 0)) - F.pad(ex, (0, 1)) + F.pad(ey, (0, 0, 1, 0)) - F.pad(ey, (0, 0, 0, 1))
 
 
-def integrate_normals_masked(normals: torch.Tensor, mask: torch.Tensor | None = None, *,
-                             tolerance: float = 1e-6, max_iterations: int = 500) -> torch.Tensor:
+def integrate_normals_masked(
+    normals: torch.Tensor, mask: torch.Tensor | None = None, *, tolerance: float = 1e-6, max_iterations: int = 500
+) -> torch.Tensor:
     """The height (H, W) texels whose slopes best fit unit normals (3, H, W) on the valid
     pixels of `mask` (H, W) bool (None: all), free at every edge of the domain (see the
     module docstring). tolerance: relative residual of the normal equations at which the
@@ -78,7 +79,7 @@ def integrate_normals_masked(normals: torch.Tensor, mask: torch.Tensor | None = 
     pre = precondition(residual)
     direction = pre.clone()
     rho = float((residual * pre).sum())
-    stop = tolerance ** 2 * max(float((target * target).sum()), 1e-300)
+    stop = tolerance**2 * max(float((target * target).sum()), 1e-300)
     for _ in range(max_iterations):
         if float((residual * residual).sum()) <= stop:
             break

@@ -96,8 +96,9 @@ def atomic_write(path: str | os.PathLike) -> Iterator[str]:
             tmp.unlink(missing_ok=True)
         if isinstance(err, OSError) and not isinstance(err, BtfOutputError):
             other = err.filename if err.filename not in (None, str(tmp), str(path)) else None
-            raise BtfOutputError(f"cannot write '{path}': {err.strerror or err}"
-                                 + (f" ({other})" if other else "")) from err
+            raise BtfOutputError(
+                f"cannot write '{path}': {err.strerror or err}" + (f" ({other})" if other else "")
+            ) from err
         raise
 
 
@@ -390,10 +391,15 @@ class SampleSet:
     def subset(self, index: torch.Tensor) -> "SampleSet":
         """The samples at `index` (a LongTensor of positions), with the same mask and space."""
         pick = index.tolist()
-        return SampleSet(images=self.images[index], configs=self.configs[index],
-                         light_intensity=None if self.light_intensity is None else self.light_intensity[index],
-                         mask=self.mask, space=self.space, files=[self.files[i] for i in pick] if self.files else [],
-                         meta=dict(self.meta))
+        return SampleSet(
+            images=self.images[index],
+            configs=self.configs[index],
+            light_intensity=None if self.light_intensity is None else self.light_intensity[index],
+            mask=self.mask,
+            space=self.space,
+            files=[self.files[i] for i in pick] if self.files else [],
+            meta=dict(self.meta),
+        )
 
 
 @dataclass
@@ -561,15 +567,18 @@ def _diligent_entries(folder: Path) -> list[_Entry]:
     omega = torch.tensor(_table(folder / DILIGENT_LIGHTS, 3, len(names)), dtype=torch.float64)
     norms = omega.norm(dim=-1)
     if (norms == 0).any():
-        raise BtfInputError(f"{folder / DILIGENT_LIGHTS}: image '{names[int((norms == 0).int().argmax())]}' has a "
-                            "zero light vector")
+        raise BtfInputError(
+            f"{folder / DILIGENT_LIGHTS}: image '{names[int((norms == 0).int().argmax())]}' has a zero light vector"
+        )
     intensity_path = folder / DILIGENT_INTENSITIES
     intensities = _table(intensity_path, 3, len(names)) if intensity_path.is_file() else [None] * len(names)
     if any(i is not None and min(i) <= 0 for i in intensities):
         raise BtfInputError(f"{intensity_path}: light intensities must be positive")
     theta, phi = angles(omega / norms[:, None])
-    return [_Entry(n, (t, p, 0.0, 0.0), divide_by=None if i is None else tuple(i))
-            for n, t, p, i in zip(names, torch.rad2deg(theta).tolist(), torch.rad2deg(phi).tolist(), intensities)]
+    return [
+        _Entry(n, (t, p, 0.0, 0.0), divide_by=None if i is None else tuple(i))
+        for n, t, p, i in zip(names, torch.rad2deg(theta).tolist(), torch.rad2deg(phi).tolist(), intensities)
+    ]
 
 
 def read_normal_map(path: str | os.PathLike) -> torch.Tensor:
@@ -620,8 +629,10 @@ def _clamp_to_horizon(entries: list[_Entry], folder: Path) -> list[str]:
         theta_l = entry.degrees[0]
         if 90.0 <= theta_l < 90.0 + HORIZON_TOLERANCE_DEG:
             entry.degrees = (HORIZON_THETA_DEG, *entry.degrees[1:])
-            warnings.append(f"{folder / entry.file}: light {theta_l - 90:.2f} deg below the horizon (theta_l "
-                            f"{theta_l:.2f}), taken as a calibration rounding: clamped to {HORIZON_THETA_DEG} deg")
+            warnings.append(
+                f"{folder / entry.file}: light {theta_l - 90:.2f} deg below the horizon (theta_l "
+                f"{theta_l:.2f}), taken as a calibration rounding: clamped to {HORIZON_THETA_DEG} deg"
+            )
     return warnings
 
 
@@ -643,7 +654,8 @@ def _refuse_duplicates(entries: list[_Entry], folder: Path) -> None:
             raise BtfInputError(
                 f"{folder}: '{first.file}' and '{entry.file}' are the same configuration "
                 f"(theta_l, phi_l, theta_v, phi_v = {', '.join(f'{a:g}' for a in first.degrees)} and "
-                f"{', '.join(f'{a:g}' for a in entry.degrees)} degrees): keep one")
+                f"{', '.join(f'{a:g}' for a in entry.degrees)} degrees): keep one"
+            )
         seen[key] = entry
 
 
@@ -719,8 +731,13 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
     """
     folder = Path(folder)
     listing = _list_sampleset(folder, mask)
-    entries, color_space, space, meta, mask_path = (listing.entries, listing.color_space, listing.space,
-                                                    listing.meta, listing.mask_path)
+    entries, color_space, space, meta, mask_path = (
+        listing.entries,
+        listing.color_space,
+        listing.space,
+        listing.meta,
+        listing.mask_path,
+    )
     for warning in listing.warnings:
         log.warning("%s", warning)
     degrees = torch.tensor([e.degrees for e in entries], dtype=torch.float64)
@@ -747,13 +764,16 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
             raise BtfInputError(f"'{path}' has NaN or infinite pixel values")
         if entry.divide_by is not None:
             if image.shape[0] != 3:
-                raise BtfInputError(f"'{path}': an RGB light intensity needs an RGB image, got {image.shape[0]} "
-                                    "channel(s)")
+                raise BtfInputError(
+                    f"'{path}': an RGB light intensity needs an RGB image, got {image.shape[0]} channel(s)"
+                )
             image = image / torch.tensor(entry.divide_by, dtype=torch.float32)[:, None, None]
         peak = float(image.abs().max())
         if peak > PIXEL_MAX:
-            raise BtfInputError(f"'{path}' has a pixel value of magnitude {peak:g}, beyond {PIXEL_MAX:g} (the float16 "
-                                "range, far past any radiance relative to white): a corrupt or unscaled file")
+            raise BtfInputError(
+                f"'{path}' has a pixel value of magnitude {peak:g}, beyond {PIXEL_MAX:g} (the float16 "
+                "range, far past any radiance relative to white): a corrupt or unscaled file"
+            )
         images[i] = image
 
     lights = None
@@ -801,8 +821,15 @@ def write_sampleset(
     if samples.mask is not None:
         write_image(folder / MASK_NAME, samples.mask[None].float(), bits=8, srgb=False)
     c, h, w = samples.images.shape[1:]
-    write_manifest(folder, names, samples.configs, size=(c, h, w), space=samples.space,
-                   light_intensity=samples.light_intensity, meta={**samples.meta, **(meta or {})})
+    write_manifest(
+        folder,
+        names,
+        samples.configs,
+        size=(c, h, w),
+        space=samples.space,
+        light_intensity=samples.light_intensity,
+        meta={**samples.meta, **(meta or {})},
+    )
 
 
 def sample_names(configs: torch.Tensor, ext: str) -> list[str]:
@@ -815,8 +842,10 @@ def sample_names(configs: torch.Tensor, ext: str) -> list[str]:
     """
     ext = ext.lower().lstrip(".")
     # Names from degrees rounded to 1e-9 so that 7.5 rad->deg->7.499999999 still reads "7.5".
-    names = [canonical_name(round(tl, 9), round(pl % 360.0, 9), round(tv, 9), round(pv % 360.0, 9), ext)
-             for tl, pl, tv, pv in torch.rad2deg(configs.double()).tolist()]
+    names = [
+        canonical_name(round(tl, 9), round(pl % 360.0, 9), round(tv, 9), round(pv % 360.0, 9), ext)
+        for tl, pl, tv, pv in torch.rad2deg(configs.double()).tolist()
+    ]
     seen: dict[str, int] = {}
     for i, name in enumerate(names):
         if name in seen:
@@ -825,9 +854,16 @@ def sample_names(configs: torch.Tensor, ext: str) -> list[str]:
     return names
 
 
-def write_manifest(folder: str | os.PathLike, names: list[str], configs: torch.Tensor, *,
-                   size: tuple[int, int, int], space: str = "rectified",
-                   light_intensity: torch.Tensor | None = None, meta: dict | None = None) -> None:
+def write_manifest(
+    folder: str | os.PathLike,
+    names: list[str],
+    configs: torch.Tensor,
+    *,
+    size: tuple[int, int, int],
+    space: str = "rectified",
+    light_intensity: torch.Tensor | None = None,
+    meta: dict | None = None,
+) -> None:
     """``manifest.json`` of images already in ``folder`` (names, configs (N, 4) radians, size
     (C, H, W)); the colour space follows the files' extension. Written atomically."""
     entries = []
@@ -871,9 +907,11 @@ def merge_samplesets(folders: list[str | os.PathLike], out: str | os.PathLike) -
         if first is None:
             first = manifest
         elif any(manifest.get(k) != first.get(k) for k in keys) or shape != tuple(
-                first.get("meta", {}).get(k) for k in ("width", "height", "channels")):
-            raise BtfInputError(f"{folder}: its images (size, channels, colour or image space) differ from "
-                                f"those of {folders[0]}")
+            first.get("meta", {}).get(k) for k in ("width", "height", "channels")
+        ):
+            raise BtfInputError(
+                f"{folder}: its images (size, channels, colour or image space) differ from those of {folders[0]}"
+            )
         for entry in manifest["samples"]:
             if entry["file"] in seen:
                 raise BtfInputError(f"{entry['file']} is in both {seen[entry['file']]} and {folder}")

@@ -15,16 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import BtfInputError
-
-
-def height_slopes(height: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Surface-frame slopes (dh/dx, dh/dy) of a periodic height map (..., H, W) in texels.
-
-    Central differences; y is up, so dh/dy = -dh/drow.
-    """
-    dh_dx = 0.5 * (torch.roll(height, -1, -1) - torch.roll(height, 1, -1))
-    dh_dy = -0.5 * (torch.roll(height, -1, -2) - torch.roll(height, 1, -2))
-    return dh_dx, dh_dy
+from .heightfield import height_slopes
 
 
 def normals_from_height(height: torch.Tensor) -> torch.Tensor:
@@ -67,8 +58,14 @@ def ssim_map(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, 
     return kornia.metrics.ssim(images.float(), reference.float(), window, max_val=peak)
 
 
-def ssim(images: torch.Tensor, reference: torch.Tensor, *, window: int = 7, peak: float = 1.0,
-         mask: torch.Tensor | None = None) -> float:
+def ssim(
+    images: torch.Tensor,
+    reference: torch.Tensor,
+    *,
+    window: int = 7,
+    peak: float = 1.0,
+    mask: torch.Tensor | None = None,
+) -> float:
     """Mean SSIM (kornia, Gaussian window) of images (N, C, H, W) against a reference of the same shape.
 
     mask: (H, W) bool, the valid texels; the mean is then over the texels whose whole window
@@ -91,7 +88,7 @@ def masked_psnr(images: torch.Tensor, reference: torch.Tensor, mask: torch.Tenso
     """
     m = (mask[None] if mask.ndim == 2 else mask)[:, None].expand_as(images)
     mse = (images - reference)[m].double().square().mean().clamp_min(1e-12)
-    return float(10 * torch.log10(peak ** 2 / mse))
+    return float(10 * torch.log10(peak**2 / mse))
 
 
 # ----------------------------------------------------------------------------- texture statistics
@@ -117,8 +114,9 @@ def _texture(name: str, x) -> torch.Tensor:
 def _pair(a, b, names=("a", "b")) -> tuple[torch.Tensor, torch.Tensor]:
     a, b = _texture(names[0], a), _texture(names[1], b)
     if a.shape[0] != b.shape[0]:
-        raise BtfInputError(f"{names[0]} and {names[1]} must have the same number of channels, "
-                            f"got {a.shape[0]} and {b.shape[0]}")
+        raise BtfInputError(
+            f"{names[0]} and {names[1]} must have the same number of channels, got {a.shape[0]} and {b.shape[0]}"
+        )
     return a, b
 
 
@@ -167,8 +165,10 @@ def radial_log_spectrum(texture: torch.Tensor, *, bins: int = 32) -> tuple[torch
     bins = _positive_int("bins", bins)
     c, h, w = x.shape
     power = torch.fft.fft2(x - x.mean(dim=(1, 2), keepdim=True)).abs().square() / (h * w)
-    f = torch.sqrt(torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
-                   + torch.fft.fftfreq(w, dtype=torch.float64)[None, :] ** 2)
+    f = torch.sqrt(
+        torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
+        + torch.fft.fftfreq(w, dtype=torch.float64)[None, :] ** 2
+    )
     ring = torch.ceil(f * (2 * bins)).long() - 1  # ring i holds (i, i + 1] / (2 bins)
     inside = (f > 0) & (ring < bins)
     ring = ring[inside]
@@ -200,8 +200,7 @@ def spectrum_distance(a: torch.Tensor, b: torch.Tensor, *, bins: int = 32) -> fl
     lb, cb = radial_log_spectrum(tb, bins=bins)
     both = (ca > 0) & (cb > 0)
     if not bool(both.any()):
-        raise BtfInputError(f"spectrum_distance: no frequency ring in common with bins={bins}; "
-                            f"use fewer bins")
+        raise BtfInputError(f"spectrum_distance: no frequency ring in common with bins={bins}; use fewer bins")
     floor = math.log10(max(float(ta.var()), float(tb.var()), 1e-300)) - 6.0
     diff = la[:, both].clamp_min(floor) - lb[:, both].clamp_min(floor)
     return float(diff.square().mean().sqrt())
@@ -225,8 +224,7 @@ def autocorrelation(texture: torch.Tensor, *, lag: int = 16) -> torch.Tensor:
     _, h, w = x.shape
     lag = _positive_int("lag", lag)
     if 2 * lag >= min(h, w):
-        raise BtfInputError(f"lag must be below half the texture's smaller side, got lag={lag} "
-                            f"for a {h}x{w} texture")
+        raise BtfInputError(f"lag must be below half the texture's smaller side, got lag={lag} for a {h}x{w} texture")
     x = x - x.mean(dim=(1, 2), keepdim=True)
     acov = torch.fft.ifft2(torch.fft.fft2(x).abs().square()).real / (h * w)
     var = acov[:, :1, :1]
@@ -271,8 +269,9 @@ def _patches(x: torch.Tensor, patch: int) -> torch.Tensor:
     return F.unfold(x[None].float(), patch)[0].T.contiguous()
 
 
-def nearest_patches(output: torch.Tensor, exemplar: torch.Tensor, *, patch: int = 7,
-                    chunk: int = 1 << 22) -> NearestPatches:
+def nearest_patches(
+    output: torch.Tensor, exemplar: torch.Tensor, *, patch: int = 7, chunk: int = 1 << 22
+) -> NearestPatches:
     """Nearest patches both ways between ``output`` and ``exemplar`` ((H, W) or (C, H, W)).
 
     Each channel of both textures is centred and divided by the exemplar's standard
@@ -291,8 +290,7 @@ def nearest_patches(output: torch.Tensor, exemplar: torch.Tensor, *, patch: int 
     patch = _positive_int("patch", patch)
     for name, t in (("output", out), ("exemplar", ex)):
         if min(t.shape[1:]) < patch:
-            raise BtfInputError(f"{name} ({t.shape[1]}x{t.shape[2]}) is smaller than the patch "
-                                f"({patch}x{patch})")
+            raise BtfInputError(f"{name} ({t.shape[1]}x{t.shape[2]}) is smaller than the patch ({patch}x{patch})")
     mean = ex.mean(dim=(1, 2), keepdim=True)
     std = ex.std(dim=(1, 2), keepdim=True).clamp_min(1e-12)
     po = _patches((out - mean) / std, patch)
@@ -302,7 +300,7 @@ def nearest_patches(output: torch.Tensor, exemplar: torch.Tensor, *, patch: int 
     out_d, out_i = [], []
     ex_d = torch.full((pe.shape[0],), torch.inf)
     for i0 in range(0, po.shape[0], step):  # blocks of output patches bound the memory
-        d = torch.cdist(po[i0:i0 + step], pe, compute_mode="use_mm_for_euclid_dist")
+        d = torch.cdist(po[i0 : i0 + step], pe, compute_mode="use_mm_for_euclid_dist")
         best = d.min(dim=1)
         out_d.append(best.values)
         out_i.append(best.indices)
@@ -405,8 +403,9 @@ def copy_regions(offset: torch.Tensor, *, exemplar_area: int, large: float = 0.0
     }
 
 
-def texture_metrics(output: torch.Tensor, exemplar: torch.Tensor, *, patch: int = 7, lag: int = 16,
-                    bins: int = 32, large: float = 0.05) -> dict[str, float]:
+def texture_metrics(
+    output: torch.Tensor, exemplar: torch.Tensor, *, patch: int = 7, lag: int = 16, bins: int = 32, large: float = 0.05
+) -> dict[str, float]:
     """All texture figures of ``output`` against ``exemplar`` ((H, W) or (C, H, W)) as floats.
 
     ``hist_w1`` (value units), ``spectrum_dist`` (decades), ``autocorr_dist``, ``coherence``
@@ -432,8 +431,7 @@ def texture_metrics(output: torch.Tensor, exemplar: torch.Tensor, *, patch: int 
         "coherence": float(nn.output_dist.mean()),
         "completeness": float(nn.exemplar_dist.mean()),
     }
-    figures.update(copy_regions(copy_offsets(nn.source), exemplar_area=ex.shape[1] * ex.shape[2],
-                                large=large))
+    figures.update(copy_regions(copy_offsets(nn.source), exemplar_area=ex.shape[1] * ex.shape[2], large=large))
     return figures
 
 

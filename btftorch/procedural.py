@@ -410,9 +410,7 @@ def grooves(
     num = 2 * (mx * c * h_ - my * r * w_) + h_ * w_
     k = torch.div(num, den, rounding_mode="floor")
     s = ((num - k * den).to(_F64) / den - 0.5) * per  # signed distance across the groove
-    profile = torch.where(
-        s.abs() < gw / 2, torch.cos(math.pi * s / gw) ** 2, torch.zeros_like(s)
-    )
+    profile = torch.where(s.abs() < gw / 2, torch.cos(math.pi * s / gw) ** 2, torch.zeros_like(s))
     n_grooves = math.gcd(abs(mx), abs(my))  # distinct grooves on the torus
     per_groove = 1.0 - depth_spread * torch.rand(n_grooves, generator=gen, dtype=_F64)
     along = 1.0 + 0.5 * depth_spread * _smooth_noise(shape, gen, 2.0 * per)
@@ -452,9 +450,9 @@ def cracks(
     bend = _non_negative("bend", bend)
     roughness = _non_negative("roughness", roughness)
     gen = _generator(seed)
-    warp = torch.stack(
-        [_smooth_noise(shape, gen, cell_size / 3.0), _smooth_noise(shape, gen, cell_size / 3.0)]
-    ) * (bend * cell_size)
+    warp = torch.stack([_smooth_noise(shape, gen, cell_size / 3.0), _smooth_noise(shape, gen, cell_size / 3.0)]) * (
+        bend * cell_size
+    )
     labels, border, _ = _voronoi(shape, cell_size, gen, jitter=0.9, warp=warp)
     depth = 1.0 + 0.25 * _smooth_noise(shape, gen, cell_size / 4.0).clamp(-2.0, 2.0)
     t = (1.0 - border / (0.5 * crack_width)).clamp_min(0.0)
@@ -484,8 +482,7 @@ def _check_params(func: Callable, params: dict, what: str) -> None:
     unknown = sorted(set(params) - set(allowed))
     if unknown:
         raise BtfInputError(
-            f"unknown parameter(s) {', '.join(map(repr, unknown))} for {what}; "
-            f"known: {', '.join(allowed)}"
+            f"unknown parameter(s) {', '.join(map(repr, unknown))} for {what}; known: {', '.join(allowed)}"
         )
 
 
@@ -496,9 +493,7 @@ def make_height(family: str, size, *, seed: int, **params):
     """
     func = FAMILIES.get(family) if isinstance(family, str) else None
     if func is None:
-        raise BtfInputError(
-            f"unknown height family {family!r}; known families: {', '.join(FAMILIES)}"
-        )
+        raise BtfInputError(f"unknown height family {family!r}; known families: {', '.join(FAMILIES)}")
     _check_params(func, params, f"height family {family!r}")
     return func(size, seed=seed, **params)
 
@@ -549,9 +544,7 @@ def albedo_per_feature(
     gen = _generator(seed)
     uniq, inv = torch.unique(labels, return_inverse=True)
     n = uniq.numel()
-    z = torch.randn((n, 1), generator=gen, dtype=_F64) + 0.3 * torch.randn(
-        (n, 3), generator=gen, dtype=_F64
-    )
+    z = torch.randn((n, 1), generator=gen, dtype=_F64) + 0.3 * torch.randn((n, 3), generator=gen, dtype=_F64)
     colors = base_t[None, :] * (1.0 + spread * z)  # (n, 3)
     a = colors[inv].permute(2, 0, 1)  # (3, H, W)
     a = a * (1.0 + noise * torch.randn(a.shape, generator=gen, dtype=_F64))
@@ -601,9 +594,7 @@ def make_albedo(kind: str, height: torch.Tensor, *, seed: int, labels=None, **pa
         if labels is None:
             labels = voronoi_labels(tuple(height.shape), seed=seed, cell_size=cell_size)
         elif tuple(labels.shape) != tuple(height.shape):
-            raise BtfInputError(
-                f"labels shape {tuple(labels.shape)} differs from height shape {tuple(height.shape)}"
-            )
+            raise BtfInputError(f"labels shape {tuple(labels.shape)} differs from height shape {tuple(height.shape)}")
         return albedo_per_feature(labels, seed=seed, **params)
     if kind == "height":
         _check_params(albedo_from_height, params, "albedo kind 'height'")

@@ -17,24 +17,27 @@ that stays above a cell's max over the interval it spends in the cell skips the 
 climbs one level; otherwise it descends, and at level 0 the first intersection with the
 bilinear patch is solved exactly (a quadratic in t). The first level tested follows the
 length of the interval the ray has to cover. A plain fixed-step marcher over the same
-surface is kept as the reference.
+surface is kept as the reference. Both run on the core they share with the surface caster
+(:mod:`btftorch.march`: batch driver, bisection, shadow bias; :mod:`btftorch.heightfield`:
+samplers, slopes).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from .brdf import Brdf, radiance
 from .conventions import BOUNDARIES
 from .errors import BtfInputError
 from .geometry import config_directions
-from .metrics import height_slopes
+from .heightfield import bilinear, bilinear_corners, height_slopes, neighbourhoods, refine_bicubic, wrap
+from .march import bisect, drive, float32_spacing, shadow_bias
 
 log = logging.getLogger(__name__)
 
@@ -45,30 +48,24 @@ log = logging.getLogger(__name__)
 _ADVANCE = 1e-4
 #: ... plus this share of the magnitudes in o + t d: 16 float32 ulps, a margin over the few
 #: ulps that computing a position and its exit distance can lose.
-_ROUNDING = 2.0 ** -19
+_ROUNDING = 2.0**-19
 #: A march of more steps than this per ray is refused before it starts (a relief whose rays
 #: cross millions of cells: a height map given in the wrong unit); above _WARN_STEPS it
 #: is warned about.
 MAX_STEPS = 1_000_000
 _WARN_STEPS = 100_000
-#: Shadow rays start this high (texels) above their hit point, against self-shadowing.
-_SHADOW_BIAS = 2e-3
 #: Refinement of the grid for interpolation="bicubic".
 BICUBIC_SCALE = 4
 #: Pixels rendered together; bounds the working memory (about 150 bytes a pixel).
 DEFAULT_CHUNK = 1 << 19
-
-
-@dataclass(frozen=True)
-class Brdf:
-    """Lambert plus an isotropic GGX lobe (Smith shadowing, no Fresnel).
-
-    value = cos(theta_i) * (albedo + specular * pi * D * G / (4 cos(theta_i) cos(theta_o))),
-    so a white Lambertian texel facing the light is 1.0 and `specular` is on the same scale.
-    """
-
-    specular: float = 0.0
-    roughness: float = 0.3
+#: Bisection iterations of the fixed-step marcher's hits: within step / 2^10.
+_FIXED_REFINE = 10
+#: View rays start this far (texels) above the highest point and end as far below the lowest.
+_RELIEF_MARGIN = 1e-3
+#: A horizontal direction component below this is zero (phi = 90 degrees up to rounding), and a
+#: direction whose horizontal part is below _VERTICAL is vertical (no march).
+_SNAP = 1e-6
+_VERTICAL = 1e-7
 
 
 class RenderResult(NamedTuple):
@@ -90,7 +87,8 @@ class MaxMipmap(NamedTuple):
     """Max pyramid of a (periodic) height map, every level flattened into one tensor.
 
     flat: all levels, level 0 first, row-major. offsets, widths, rows: (levels,) int64.
-    corners: (H * W, 4) heights of each bilinear cell's corners (h00, h01, h10, h11).
+    corners: (4, H * W) heights of each bilinear cell's corners (h00, h01, h10, h11),
+    :func:`btftorch.heightfield.neighbourhoods`.
     size: (H, W) of the wrapped domain (cells == texels).
     """
 
@@ -105,11 +103,8 @@ class MaxMipmap(NamedTuple):
 def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
     """Max pyramid of a periodic (H, W) height map, down to one cell holding the global max."""
     h = height.to(torch.float32)
-    right = torch.roll(h, -1, dims=1)
-    down = torch.roll(h, -1, dims=0)
-    diag = torch.roll(down, -1, dims=1)
-    corners = torch.stack((h, right, down, diag), dim=-1)
-    level = corners.amax(dim=-1)
+    corners = neighbourhoods(h, 2)
+    level = corners.amax(dim=0).reshape(h.shape)
     levels = [level]
     while max(level.shape) > 1:
         level = F.max_pool2d(level[None, None], 2, stride=2, ceil_mode=True)[0, 0]
@@ -121,7 +116,7 @@ def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
         offsets=offsets,
         widths=torch.tensor([lv.shape[1] for lv in levels]),
         rows=torch.tensor([lv.shape[0] for lv in levels]),
-        corners=corners.reshape(-1, 4).contiguous(),
+        corners=corners,
         size=(h.shape[0], h.shape[1]),
     )
 
@@ -144,7 +139,7 @@ def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
     Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
     a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
     """
-    h00, h01, h10, h11 = corners.unbind(-1)
+    h00, h01, h10, h11 = corners.unbind(0)
     e1 = h01 - h00
     e2 = h10 - h00
     e3 = h00 - h01 - h10 + h11
@@ -167,19 +162,13 @@ def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
     return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
 
 
-def _wrap(x: torch.Tensor, period: float) -> torch.Tensor:
-    """x modulo period in [0, period); a tiny negative x would otherwise round to period."""
-    xw = x - torch.floor(x / period) * period
-    return torch.where(xw >= period, xw - period, xw)
-
-
 def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
     """Wrapped coordinate and index of the cell (of `size` texels) a ray moving by d enters at x.
 
     A point on a cell border belongs to the cell ahead of the ray, so the distance to the exit
     is never zero and a ray never stalls on a border.
     """
-    xw = _wrap(x, period)
+    xw = wrap(x, period)
     backward = d < 0
     xw = torch.where(backward & (xw == 0), torch.full_like(xw, period), xw)
     index = torch.where(backward, torch.ceil(xw / size) - 1, torch.floor(xw / size))
@@ -201,12 +190,12 @@ def _maxmip_rays(rays: _Rays) -> torch.Tensor:
     return torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs(), base_u, base_v, per_u, per_v))
 
 
-def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int,
-                 top: int):
+def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
     """One traversal step of every ray; returns the new state.
 
     rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
-    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit. A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
+    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit.
+    A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
     Written without data-dependent shapes so that torch.compile fuses it into one loop.
 
     Progress: the cell is found from the position pushed ahead (_ahead) by more than float32
@@ -242,7 +231,7 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     may_hit = (z_low <= cell_max) & active
     finest = may_hit & (level == 0)
     cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
-    s = _first_root(corners[cell0], u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
+    s = _first_root(torch.index_select(corners, 1, cell0), u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
     found = finest & torch.isfinite(s)
     t_hit = torch.where(found, t + s, t_hit)
     advance = active & (~may_hit | (finest & ~found))
@@ -260,15 +249,6 @@ def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int,
     return torch.stack((t, level_f, t_hit))
 
 
-def _bilinear(corners, u, v, rows_h: int, cols_w: int):
-    uw, vw = _wrap(u, cols_w), _wrap(v, rows_h)
-    cu, cv = torch.floor(uw), torch.floor(vw)
-    cell = cv.to(torch.int64).clamp_max(rows_h - 1) * cols_w + cu.to(torch.int64).clamp_max(cols_w - 1)
-    h00, h01, h10, h11 = corners[cell].unbind(-1)
-    a, b = uw - cu, vw - cv
-    return torch.lerp(torch.lerp(h00, h01, a), torch.lerp(h10, h11, a), b)
-
-
 def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
     """One fixed step of every ray: sample at t, record a hit, move on (or park past t_max).
 
@@ -276,7 +256,7 @@ def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
     """
     ou, ov, oz, du, dv, dz, t_max = rays.unbind(0)
     t, t_hit = state.unbind(0)
-    below = (_bilinear(corners, ou + t * du, ov + t * dv, rows_h, cols_w) >= oz + t * dz) & (t <= t_max)
+    below = (bilinear_corners(corners, (rows_h, cols_w), ou + t * du, ov + t * dv) >= oz + t * dz) & (t <= t_max)
     t_hit = torch.where(below, t, t_hit)
     # Parked at 2 t_max + 1 when done (see _maxmip_step).
     t = torch.where(below | (t >= t_max), 2 * t_max + 1, torch.clamp_max(t + step, t_max))
@@ -286,12 +266,10 @@ def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
 def _bisect(rays, lo, hi, corners, iterations: int, rows_h: int, cols_w: int):
     """Refine hits bracketed in [lo, hi] (R,) of rays (7, R) by bisection."""
     ou, ov, oz, du, dv, dz, _ = rays.unbind(0)
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        below = _bilinear(corners, ou + mid * du, ov + mid * dv, rows_h, cols_w) >= oz + mid * dz
-        hi = torch.where(below, mid, hi)
-        lo = torch.where(below, lo, mid)
-    return hi
+    size = (rows_h, cols_w)
+    return bisect(
+        lambda t: bilinear_corners(corners, size, ou + t * du, ov + t * dv) >= oz + t * dz, lo, hi, iterations
+    )
 
 
 _COMPILED: dict[str, object] = {}
@@ -317,36 +295,23 @@ def _kernel(name: str, compiled: bool):
     return _COMPILED[name]
 
 
-def _run(step, rays: torch.Tensor, state: torch.Tensor, consts: tuple, *, compact_every: int,
-         max_steps: int) -> tuple[torch.Tensor, int]:
+def _run(
+    step, rays: torch.Tensor, state: torch.Tensor, consts: tuple, *, compact_every: int, max_steps: int
+) -> tuple[torch.Tensor, int]:
     """Drive `step` until every ray is past t_max (row 6 of rays); returns t_hit (R,), steps.
 
-    rays (F, R) per-ray constants; state (S, R) with t first and t_hit last. Finished rays
-    are dropped once they are a quarter of the batch, which keeps the batch small and in
-    cache without paying for a compaction every step. max_steps: the proven bound of the
-    traversal for these rays; a ray still marching past it is a bug, not a slow scene.
+    rays (F, R) per-ray constants; state (S, R) with t first and t_hit last; max_steps: the
+    proven bound of the traversal for these rays (see :func:`btftorch.march.drive`).
     """
-    out = torch.full((rays.shape[1],), math.inf)
-    ids = torch.arange(rays.shape[1])
-    steps = 0
-    while ids.numel():
-        if steps >= max_steps:
-            raise RuntimeError(f"{ids.numel()} rays still marching after {steps} steps, past the traversal's "
-                               f"bound {max_steps} (a bug): the first has constants {rays[:, 0].tolist()} and "
-                               f"state {state[:, 0].tolist()}")
-        for _ in range(compact_every):
-            state = step(rays, state, *consts)
-        steps += compact_every
-        done = state[0] > rays[6]
-        n_done = int(done.sum())
-        if n_done * 4 >= ids.numel() or n_done == ids.numel():
-            gone = done.nonzero().squeeze(1)
-            out[ids[gone]] = state[-1, gone]
-            keep = (~done).nonzero().squeeze(1)
-            ids = ids[keep]
-            rays = rays[:, keep]
-            state = state[:, keep]
-    return out, steps
+    final, steps, _ = drive(
+        lambda r, s: step(r, s, *consts),
+        rays,
+        state,
+        finished=lambda r, s: s[0] > r[6],
+        max_iterations=max_steps,
+        compact_every=compact_every,
+    )
+    return final[-1], steps
 
 
 def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, levels: int) -> torch.Tensor:
@@ -368,8 +333,9 @@ def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, l
     return 2 * borders + levels + 1
 
 
-def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False,
-                 compact_every: int = 4) -> tuple[torch.Tensor, int]:
+def march_maxmip(
+    pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False, compact_every: int = 4
+) -> tuple[torch.Tensor, int]:
     """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps.
 
     Every ray ends within :func:`march_steps_bound` steps (checked: past it is a bug)."""
@@ -381,12 +347,18 @@ def march_maxmip(pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False,
     state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
     bound = int(march_steps_bound(rays.t_max, rays.du, rays.dv, top).max()) + compact_every if n else 0
-    return _run(_kernel("maxmip", compiled), packed, state, consts, compact_every=compact_every,
-                max_steps=bound)
+    return _run(_kernel("maxmip", compiled), packed, state, consts, compact_every=compact_every, max_steps=bound)
 
 
-def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int = 10,
-                compiled: bool = False, compact_every: int = 8) -> tuple[torch.Tensor, int]:
+def march_fixed(
+    pyr: MaxMipmap,
+    rays: _Rays,
+    *,
+    step: float = 0.1,
+    refine: int = _FIXED_REFINE,
+    compiled: bool = False,
+    compact_every: int = 8,
+) -> tuple[torch.Tensor, int]:
     """Reference marcher: samples every `step` texels, then bisects the bracketing step."""
     rows_h, cols_w = pyr.size
     n = rays.ou.shape[0]
@@ -395,46 +367,23 @@ def march_fixed(pyr: MaxMipmap, rays: _Rays, *, step: float = 0.1, refine: int =
     # A step below float32's spacing of t would leave t where it is: never shorter than two
     # ulps of the longest ray; then one step a `step`, and the parking step.
     t_max = float(rays.t_max.max()) if n else 0.0
-    step = max(step, 2 * math.ulp(max(t_max, 1.0)) * 2.0 ** 29)  # float32 keeps 29 bits fewer than float64
+    step = max(step, 2 * float32_spacing(t_max))
     bound = math.ceil(t_max / step) + 2 + compact_every
-    t_hit, steps = _run(_kernel("fixed", compiled), packed, state, (pyr.corners, step, rows_h, cols_w),
-                        compact_every=compact_every, max_steps=bound)
+    t_hit, steps = _run(
+        _kernel("fixed", compiled),
+        packed,
+        state,
+        (pyr.corners, step, rows_h, cols_w),
+        compact_every=compact_every,
+        max_steps=bound,
+    )
     hit = (torch.isfinite(t_hit) & (t_hit > 0)).nonzero().squeeze(1)
     if hit.numel():
         hi = t_hit[hit]
-        t_hit[hit] = _kernel("bisect", compiled)(packed[:, hit], (hi - step).clamp_min(0), hi,
-                                                 pyr.corners, refine, rows_h, cols_w)
+        t_hit[hit] = _kernel("bisect", compiled)(
+            packed[:, hit], (hi - step).clamp_min(0), hi, pyr.corners, refine, rows_h, cols_w
+        )
     return t_hit, steps
-
-
-def _bilinear_height(pyr: MaxMipmap, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return _bilinear(pyr.corners, u, v, *pyr.size)
-
-
-def _catmull_rom(t: torch.Tensor) -> torch.Tensor:
-    """Weights (len(t), 4) of samples at -1, 0, 1, 2 for positions t in [0, 1)."""
-    t2, t3 = t * t, t * t * t
-    return 0.5 * torch.stack((-t3 + 2 * t2 - t, 3 * t3 - 5 * t2 + 2, -3 * t3 + 4 * t2 + t, t3 - t2), dim=1)
-
-
-def _refine_axis(x: torch.Tensor, scale: int, dim: int) -> torch.Tensor:
-    taps = torch.stack([torch.roll(x, -k, dims=dim) for k in (-1, 0, 1, 2)], dim=-1)
-    weights = _catmull_rom(torch.arange(scale, dtype=x.dtype) / scale)  # (scale, 4)
-    # (..., n, ..., scale) -> (..., n, scale, ...): fine index = scale * i + phase.
-    fine = torch.einsum("...k,sk->...s", taps, weights).movedim(-1, x.ndim + dim + 1)
-    shape = list(x.shape)
-    shape[dim] *= scale
-    return fine.reshape(shape)
-
-
-def refine_bicubic(image: torch.Tensor, scale: int) -> torch.Tensor:
-    """Periodic Catmull-Rom refinement of (H, W) or (C, H, W): (.., scale H, scale W).
-
-    The bicubic interpolant through the texel centres, sampled every 1 / scale texel: fine
-    texel (scale r, scale c) is texel (r, c) exactly. Third-order accurate, so slopes taken
-    on the fine grid follow smooth surfaces closely.
-    """
-    return _refine_axis(_refine_axis(image, scale, -1), scale, -2)
 
 
 def _pad_for_clamp(height: torch.Tensor, margin: int) -> torch.Tensor:
@@ -447,91 +396,49 @@ def _texel_field(height: torch.Tensor, albedo: torch.Tensor) -> torch.Tensor:
     return torch.cat((dh_dx[None], dh_dy[None], albedo), 0).permute(1, 2, 0).contiguous()
 
 
-def _sample_field(field: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Bilinear, periodic sample of an (H, W, K) field at grid points (R,): (R, K)."""
-    rows_h, cols_w = field.shape[:2]
-    uw, vw = _wrap(u, cols_w), _wrap(v, rows_h)
-    cu, cv = torch.floor(uw), torch.floor(vw)
-    a, b = (uw - cu)[:, None], (vw - cv)[:, None]
-    c0 = cu.to(torch.int64).clamp_max(cols_w - 1)
-    r0 = cv.to(torch.int64).clamp_max(rows_h - 1)
-    c1 = (c0 + 1) % cols_w
-    r1 = (r0 + 1) % rows_h
-    flat = field.reshape(rows_h * cols_w, -1)
-    top = torch.lerp(flat[r0 * cols_w + c0], flat[r0 * cols_w + c1], a)
-    bottom = torch.lerp(flat[r1 * cols_w + c0], flat[r1 * cols_w + c1], a)
-    return torch.lerp(top, bottom, b)
-
-
-def shade(normal: torch.Tensor, albedo: torch.Tensor, omega_l: torch.Tensor, omega_v: torch.Tensor,
-          brdf: Brdf) -> torch.Tensor:
-    """Radiance (..., C) of texels with unit normals (..., 3) and albedo (..., C).
-
-    omega_l, omega_v (..., 3) broadcast against the normals: unit light and view directions.
-    """
-    return _shade(normal, albedo, omega_l, omega_v, brdf.specular, brdf.roughness)
-
-
-def ggx_lobe(cos_i: torch.Tensor, cos_o: torch.Tensor, cos_h: torch.Tensor, roughness: float) -> torch.Tensor:
-    """The specular term of :class:`Brdf` per unit `specular`: pi D G / (4 cos_o), 0 where cos_i <= 0.
-
-    Cosines of the normal with the light, view and half vectors (any matching shapes).
-    Multiplied by `specular` and added to albedo * cos_i, it is the rendered radiance.
-    """
-    alpha2 = max(roughness, 1e-3) ** 2
-    cos_o = cos_o.clamp_min(1e-6)
-    d = alpha2 / (math.pi * (cos_h.clamp_min(0).square() * (alpha2 - 1) + 1).square())
-
-    def smith(c):
-        c = c.clamp_min(1e-6)
-        return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
-
-    lobe = math.pi * d * smith(cos_i) * smith(cos_o) / (4 * cos_o)
-    return torch.where(cos_i > 0, lobe, torch.zeros_like(lobe))
-
-
-def _shade(normal, albedo, omega_l, omega_v, specular: float, roughness: float):
-    cos_i = (normal * omega_l).sum(-1)
-    value = albedo * cos_i.clamp_min(0)[..., None]
-    if specular > 0:
-        half = F.normalize(omega_l + omega_v, dim=-1)
-        lobe = ggx_lobe(cos_i, (normal * omega_v).sum(-1), (normal * half).sum(-1), roughness)
-        value = value + specular * lobe[..., None]
-    return value
-
-
-def _shade_hits(field, hit_u, hit_v, in_shadow, omega_l, omega_v, specular: float, roughness: float):
+def _shade_hits(field, hit_u, hit_v, in_shadow, omega_l, omega_v, brdf: Brdf):
     """Radiance (K, P, C) at hit points (K, P) from the texel field, for K direction pairs (K, 3)."""
     k, p = hit_u.shape
-    data = _sample_field(field, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p, -1)
+    data = bilinear(field, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p, -1)
     normal = F.normalize(torch.cat((-data[..., :2], torch.ones_like(data[..., :1])), -1), dim=-1)
-    value = _shade(normal, data[..., 2:], omega_l[:, None], omega_v[:, None], specular, roughness)
+    value = radiance(normal, data[..., 2:], omega_l[:, None], omega_v[:, None], brdf)
     return value * (~in_shadow)[..., None]
 
 
 def _check_inputs(height, albedo, configs, light_intensity, boundary):
     if height.ndim != 2:
-        raise ValueError(f"height must be (H, W), got shape {tuple(height.shape)}")
+        raise BtfInputError(f"height must be (H, W), got shape {tuple(height.shape)}")
     if albedo.ndim != 3 or albedo.shape[1:] != height.shape:
-        raise ValueError(f"albedo must be (C, {height.shape[0]}, {height.shape[1]}), got {tuple(albedo.shape)}")
+        raise BtfInputError(f"albedo must be (C, {height.shape[0]}, {height.shape[1]}), got {tuple(albedo.shape)}")
     if configs.ndim != 2 or configs.shape[1] != 4:
-        raise ValueError(f"configs must be (N, 4) radians, got {tuple(configs.shape)}")
+        raise BtfInputError(f"configs must be (N, 4) radians, got {tuple(configs.shape)}")
     if not (torch.isfinite(height).all() and torch.isfinite(configs).all()):
         raise BtfInputError("height and configs must be finite")
     thetas = configs[:, [0, 2]]
     if (thetas < 0).any() or (thetas >= math.pi / 2).any():
-        raise ValueError("theta_l and theta_v must lie in [0, pi/2)")
+        raise BtfInputError("configs: theta_l and theta_v must lie in [0, pi/2)")
     if light_intensity is not None and light_intensity.shape != (configs.shape[0], albedo.shape[0]):
-        raise ValueError(f"light_intensity must be (N, C) = ({configs.shape[0]}, {albedo.shape[0]})")
+        raise BtfInputError(f"light_intensity must be (N, C) = ({configs.shape[0]}, {albedo.shape[0]})")
     if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+        raise BtfInputError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
 
 
-def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
-           brdf: Brdf = Brdf(), light_intensity: torch.Tensor | None = None,
-           boundary: str = "periodic", shadows: bool = True, method: str = "maxmip",
-           step: float = 0.1, interpolation: str = "bilinear", compiled: bool = False,
-           chunk: int = DEFAULT_CHUNK, progress: bool = False) -> RenderResult:
+def render(
+    height: torch.Tensor,
+    albedo: torch.Tensor,
+    configs: torch.Tensor,
+    *,
+    brdf: Brdf = Brdf(),
+    light_intensity: torch.Tensor | None = None,
+    boundary: str = "periodic",
+    shadows: bool = True,
+    method: str = "maxmip",
+    step: float = 0.1,
+    interpolation: str = "bilinear",
+    compiled: bool = False,
+    chunk: int = DEFAULT_CHUNK,
+    progress: bool = False,
+) -> RenderResult:
     """Rectified images of a height map under N (light, view) configurations.
 
     height (H, W) in texels; albedo (C, H, W); configs (N, 4) radians
@@ -552,9 +459,9 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     """
     _check_inputs(height, albedo, configs, light_intensity, boundary)
     if method not in ("maxmip", "fixed"):
-        raise ValueError(f"method must be 'maxmip' or 'fixed', got {method!r}")
+        raise BtfInputError(f"method must be 'maxmip' or 'fixed', got {method!r}")
     if interpolation not in ("bilinear", "bicubic"):
-        raise ValueError(f"interpolation must be 'bilinear' or 'bicubic', got {interpolation!r}")
+        raise BtfInputError(f"interpolation must be 'bilinear' or 'bicubic', got {interpolation!r}")
     rows_h, cols_w = height.shape
     height = height.to(torch.float32)
     albedo = albedo.to(torch.float32)
@@ -572,20 +479,32 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         albedo = refine_bicubic(albedo, scale).clamp_min(0)
     pyr = build_max_mipmap(height)
     field = _texel_field(height, albedo)
-    z_top = float(height.max()) + 1e-3
-    z_bottom = float(height.min()) - 1e-3
-    check_march_cost(z_top - z_bottom, configs, shadows=shadows, levels=pyr.offsets.numel() - 1,
-                     step=None if method == "maxmip" else step * scale, texel=1.0 / scale)
+    z_top = float(height.max()) + _RELIEF_MARGIN
+    z_bottom = float(height.min()) - _RELIEF_MARGIN
+    check_march_cost(
+        z_top - z_bottom,
+        configs,
+        shadows=shadows,
+        levels=pyr.offsets.numel() - 1,
+        step=None if method == "maxmip" else step * scale,
+        texel=1.0 / scale,
+    )
     if method == "maxmip":
         march = lambda p, r: march_maxmip(p, r, compiled=compiled)  # noqa: E731
+        hit_uncertainty = 0.0  # the bilinear patch is intersected exactly
     else:
         march = lambda p, r: march_fixed(p, r, step=step * scale, compiled=compiled)  # noqa: E731
+        hit_uncertainty = step / 2**_FIXED_REFINE
+    bias = shadow_bias(hit_uncertainty) * scale  # grid texels
 
     n_cfg = configs.shape[0]
     n_chan = albedo.shape[0]
     omega_l, omega_v = (w.to(torch.float32) for w in config_directions(configs.to(torch.float64)))
-    rr, cc = torch.meshgrid((torch.arange(rows_h, dtype=torch.float32) + margin) * scale,
-                            (torch.arange(cols_w, dtype=torch.float32) + margin) * scale, indexing="ij")
+    rr, cc = torch.meshgrid(
+        (torch.arange(rows_h, dtype=torch.float32) + margin) * scale,
+        (torch.arange(cols_w, dtype=torch.float32) + margin) * scale,
+        indexing="ij",
+    )
     rr, cc = rr.reshape(-1), cc.reshape(-1)
     pixels = rr.numel()
     images = torch.empty(n_cfg, n_chan, pixels)
@@ -601,10 +520,9 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
         max_steps = max(max_steps, steps)
         in_shadow = torch.zeros_like(hit_u, dtype=torch.bool)
         if shadows:
-            in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top)
+            in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top, bias)
             max_steps = max(max_steps, steps)
-        value = _kernel("shade", compiled)(field, hit_u, hit_v, in_shadow, wl, wv, brdf.specular,
-                                           brdf.roughness)
+        value = _kernel("shade", compiled)(field, hit_u, hit_v, in_shadow, wl, wv, brdf)
         if light_intensity is not None:
             value = value * light_intensity[idx].to(torch.float32)[:, None, :]
         images[idx] = value.permute(0, 2, 1)
@@ -618,8 +536,9 @@ def render(height: torch.Tensor, albedo: torch.Tensor, configs: torch.Tensor, *,
     )
 
 
-def march_cost(relief: float, configs: torch.Tensor, *, shadows: bool = True, levels: int = 0,
-               step: float | None = None) -> tuple[int, float]:
+def march_cost(
+    relief: float, configs: torch.Tensor, *, shadows: bool = True, levels: int = 0, step: float | None = None
+) -> tuple[int, float]:
     """(most steps a ray may take, its horizontal travel in texels) to render a height map of
     `relief` texels (max - min) under configs (N, 4) radians: view rays travel relief x
     tan(theta_v), shadow rays relief x tan(theta_l). step None: the max-mipmap marcher
@@ -637,8 +556,9 @@ def march_cost(relief: float, configs: torch.Tensor, *, shadows: bool = True, le
     return int(march_steps_bound(torch.tensor([travel]), diagonal, diagonal, levels)), travel
 
 
-def check_march_cost(relief: float, configs: torch.Tensor, *, shadows: bool, levels: int,
-                     step: float | None, texel: float = 1.0) -> None:
+def check_march_cost(
+    relief: float, configs: torch.Tensor, *, shadows: bool, levels: int, step: float | None, texel: float = 1.0
+) -> None:
     """Refuse a render whose rays would take more than MAX_STEPS steps each (warn above
     _WARN_STEPS): the relief, in texels, is then far beyond what the map's size makes
     plausible, most often a height map in another unit. texel: grid texels per map texel."""
@@ -646,17 +566,21 @@ def check_march_cost(relief: float, configs: torch.Tensor, *, shadows: bool, lev
     if steps <= _WARN_STEPS:
         return
     theta = math.degrees(float((configs[:, [0, 2]] if shadows else configs[:, 2:3]).max()))
-    what = (f"height: a relief of {relief * texel:.4g} texels seen or lit at up to {theta:.1f} deg makes rays "
-            f"travel up to {travel * texel:.4g} texels, {steps} marching steps each")
+    what = (
+        f"height: a relief of {relief * texel:.4g} texels seen or lit at up to {theta:.1f} deg makes rays "
+        f"travel up to {travel * texel:.4g} texels, {steps} marching steps each"
+    )
     if steps > MAX_STEPS:
-        raise BtfInputError(f"{what} (more than {MAX_STEPS}): heights are in texels (1 = one texel width); "
-                            "scale the height map or lower theta")
+        raise BtfInputError(
+            f"{what} (more than {MAX_STEPS}): heights are in texels (1 = one texel width); "
+            "scale the height map or lower theta"
+        )
     log.warning("%s: the render will be slow", what)
 
 
 def _snap(d: torch.Tensor) -> torch.Tensor:
     """Direction components that are zero up to rounding (phi = 90 degrees), made exactly zero."""
-    return torch.where(d.abs() < 1e-6, torch.zeros_like(d), d)
+    return torch.where(d.abs() < _SNAP, torch.zeros_like(d), d)
 
 
 def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
@@ -664,7 +588,7 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
     k, p = omega_v.shape[0], cc.numel()
     sin_v = torch.hypot(omega_v[:, 0], omega_v[:, 1])
     tan_v = sin_v / omega_v[:, 2]
-    oblique = sin_v > 1e-7
+    oblique = sin_v > _VERTICAL
     # Horizontal travel toward -omega_v, in grid axes (u = x, v = -y).
     du = _snap(torch.where(oblique, -omega_v[:, 0] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
     dv = _snap(torch.where(oblique, omega_v[:, 1] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
@@ -678,40 +602,49 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
         sel = oblique.nonzero().squeeze(1)
         m = sel.numel()
         ex = lambda x: x[sel, None].expand(m, p).reshape(-1)  # noqa: E731 - per-direction to per-ray
-        rays = _Rays(ou[sel].reshape(-1), ov[sel].reshape(-1), torch.full((m * p,), z_top),
-                     ex(du), ex(dv), ex(-1 / tan_v), ex((z_top - z_bottom) * tan_v))
+        rays = _Rays(
+            ou[sel].reshape(-1),
+            ov[sel].reshape(-1),
+            torch.full((m * p,), z_top),
+            ex(du),
+            ex(dv),
+            ex(-1 / tan_v),
+            ex((z_top - z_bottom) * tan_v),
+        )
         t, steps = march(pyr, rays)
         # A view ray always meets the surface before z_bottom; inf only from rounding.
         t = torch.where(torch.isfinite(t), t, rays.t_max)
         hit_u[sel] = (rays.ou + t * rays.du).reshape(m, p)
         hit_v[sel] = (rays.ov + t * rays.dv).reshape(m, p)
-    hit_z = _bilinear_height(pyr, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p)
+    hit_z = bilinear_corners(pyr.corners, pyr.size, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p)
     return hit_u, hit_v, hit_z, steps
 
 
-def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top):
-    """Cast-shadow flags (K, P) of hit points for K light directions."""
+def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
+    """Cast-shadow flags (K, P) of hit points for K light directions, the rays starting
+    `bias` grid texels above them."""
     k, p = hit_u.shape
     sin_l = torch.hypot(omega_l[:, 0], omega_l[:, 1])
     tan_l = sin_l / omega_l[:, 2]
     du = _snap(omega_l[:, 0] / sin_l.clamp_min(1e-12))
     dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(1e-12))
-    oz = hit_z + _SHADOW_BIAS
+    oz = hit_z + bias
     t_max = (z_top - oz).clamp_min(0) * tan_l[:, None]
     in_shadow = torch.zeros(k, p, dtype=torch.bool)
-    candidate = (t_max > 0) & (sin_l[:, None] > 1e-7)
+    candidate = (t_max > 0) & (sin_l[:, None] > _VERTICAL)
     if not candidate.any():
         return in_shadow, 0
     sel = candidate.reshape(-1).nonzero().squeeze(1)
     ex = lambda x: x[:, None].expand(k, p).reshape(-1)[sel]  # noqa: E731 - per-direction to per-ray
-    rays = _Rays(hit_u.reshape(-1)[sel], hit_v.reshape(-1)[sel], oz.reshape(-1)[sel],
-                 ex(du), ex(dv), ex(1 / tan_l), t_max.reshape(-1)[sel])
+    rays = _Rays(
+        hit_u.reshape(-1)[sel],
+        hit_v.reshape(-1)[sel],
+        oz.reshape(-1)[sel],
+        ex(du),
+        ex(dv),
+        ex(1 / tan_l),
+        t_max.reshape(-1)[sel],
+    )
     t, steps = march(pyr, rays)
     in_shadow.view(-1)[sel] = torch.isfinite(t)
     return in_shadow, steps
-
-
-def render_template(height: torch.Tensor, configs: torch.Tensor, *, brdf: Brdf = Brdf(),
-                    **kwargs) -> RenderResult:
-    """Gray template: :func:`render` with a uniform white albedo; images (N, 1, H, W)."""
-    return render(height, torch.ones(1, *height.shape), configs, brdf=brdf, **kwargs)

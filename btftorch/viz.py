@@ -21,8 +21,15 @@ def display(image: torch.Tensor) -> torch.Tensor:
     return linear_to_srgb(image[:3].clamp(0, 1)).permute(1, 2, 0)
 
 
-def contact_sheet(path: str | os.PathLike, images: torch.Tensor, configs_deg: torch.Tensor, *,
-                  title: str = "", max_images: int = 48, columns: int | None = None) -> None:
+def contact_sheet(
+    path: str | os.PathLike,
+    images: torch.Tensor,
+    configs_deg: torch.Tensor,
+    *,
+    title: str = "",
+    max_images: int = 48,
+    columns: int | None = None,
+) -> None:
     """A PNG grid of images (N, C, H, W) labelled with their angles (N, 4 degrees).
 
     At most `max_images` are shown, evenly spread over the set.
@@ -67,8 +74,9 @@ def height_panels(path: str | os.PathLike, maps: list, titles: list[str], *, tit
     lo = min(float(m.min()) for m in maps)
     hi = max(float(m.max()) for m in maps)
     widths = [m.shape[1] for m in maps]
-    fig, axes = plt.subplots(1, len(maps), figsize=(3.2 * len(maps), 3.6), squeeze=False,
-                             gridspec_kw={"width_ratios": widths})
+    fig, axes = plt.subplots(
+        1, len(maps), figsize=(3.2 * len(maps), 3.6), squeeze=False, gridspec_kw={"width_ratios": widths}
+    )
     for ax, m, t in zip(axes.flat, maps, titles):
         ax.imshow(m.numpy(), cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
         ax.set_title(f"{t} ({m.shape[0]}x{m.shape[1]})", fontsize=8)
@@ -83,8 +91,11 @@ def scene_panels(path: str | os.PathLike, rows: list, *, title: str = "") -> Non
     absolute difference, sRGB-encoded."""
     fig, axes = plt.subplots(len(rows), 3, figsize=(9, 3 * len(rows)), squeeze=False)
     for ax_row, (name, geometric, btf) in zip(axes, rows):
-        for ax, image, label in zip(ax_row, (geometric, btf, (geometric - btf).abs() * 4),
-                                    (f"{name}: geometric", f"{name}: BTF", "|difference| x 4")):
+        for ax, image, label in zip(
+            ax_row,
+            (geometric, btf, (geometric - btf).abs() * 4),
+            (f"{name}: geometric", f"{name}: BTF", "|difference| x 4"),
+        ):
             ax.imshow(display(image).numpy())
             ax.set_title(label, fontsize=9)
             ax.axis("off")

@@ -41,26 +41,45 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-
 from _bench import names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch import btfsynth, hfs, heightsynth  # noqa: E402
+from btftorch import btfsynth, heightsynth, hfs  # noqa: E402
 from btftorch.blockcopy import to_gray  # noqa: E402
+from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth, ubo81_configs  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr, ssim, texture_metrics  # noqa: E402
-from btftorch.pipeline import cpu_name  # noqa: E402
-from btftorch.render import Brdf, render  # noqa: E402
+from btftorch.render import render  # noqa: E402
+from btftorch.runs import cpu_name  # noqa: E402
 
 FAMILIES = {
     "stones": dict(brdf=Brdf(specular=0.15, roughness=0.3), isotropic=True),
     "cracks": dict(brdf=Brdf(specular=0.15, roughness=0.3), isotropic=True),
     "grooves": dict(brdf=Brdf(specular=0.15, roughness=0.3), isotropic=False),
 }
-FIELDS = ["part", "family", "method", "size", "inputs", "heldout", "k", "block_sizes", "psnr_db", "ssim",
-          "psnr_shadow_db", "shadow_share", "time_per_image_s", "images", "time_total_s", "peak_rss_mib",
-          "hfs_time_s", "warnings", "threads", "torch_version"]
+FIELDS = [
+    "part",
+    "family",
+    "method",
+    "size",
+    "inputs",
+    "heldout",
+    "k",
+    "block_sizes",
+    "psnr_db",
+    "ssim",
+    "psnr_shadow_db",
+    "shadow_share",
+    "time_per_image_s",
+    "images",
+    "time_total_s",
+    "peak_rss_mib",
+    "hfs_time_s",
+    "warnings",
+    "threads",
+    "torch_version",
+]
 #: (label, synthesize keywords); "auto" is chosen by btfsynth.select_method first.
 VARIANTS = {
     "blockcopy/template": dict(method="blockcopy", shading="template"),
@@ -86,18 +105,41 @@ def heldout_configs(count: int, seed: int) -> torch.Tensor:
     return torch.deg2rad(full[pick].double())
 
 
-def predict(label: str, targets, samples, configs, *, rec, isotropic: bool, periodic: bool = True, k: int = 3,
-            block_sizes=(16, 8, 4), search_radius=16, hfs_opts=None, **extra):
+def predict(
+    label: str,
+    targets,
+    samples,
+    configs,
+    *,
+    rec,
+    isotropic: bool,
+    periodic: bool = True,
+    k: int = 3,
+    block_sizes=(16, 8, 4),
+    search_radius=16,
+    hfs_opts=None,
+    **extra,
+):
     """(images, seconds per image, warnings, chosen label) of one variant."""
-    options = dict(height=rec.height, albedo=rec.albedo, brdf=rec.brdf, k=k, isotropic=isotropic,
-                   periodic=periodic, block_sizes=block_sizes, search_radius=search_radius, **extra)
+    options = dict(
+        height=rec.height,
+        albedo=rec.albedo,
+        brdf=rec.brdf,
+        k=k,
+        isotropic=isotropic,
+        periodic=periodic,
+        block_sizes=block_sizes,
+        search_radius=search_radius,
+        **extra,
+    )
     t0 = time.perf_counter()
     if VARIANTS[label] is None:  # as the pipeline's method=auto: the height refitted without the held-out
         keep, held = btfsynth.holdout_split(configs, 4)
         fit = hfs.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
         trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
-        (method, shading), _ = btfsynth.select_method(samples[keep], configs[keep], samples[held], configs[held],
-                                                      **trial)
+        (method, shading), _ = btfsynth.select_method(
+            samples[keep], configs[keep], samples[held], configs[held], **trial
+        )
         chosen = f"{method}/{shading}"
     else:
         method, shading, chosen = VARIANTS[label]["method"], VARIANTS[label].get("shading", "template"), label
@@ -135,20 +177,38 @@ def family_case(fam: str, size: int, inputs: int, heldout: int, seed: int):
 def part_accuracy(args) -> list[dict]:
     rows = []
     for fam in args.families:
-        spec, _, cfg_in, samples, rec, hfs_time, targets, ref = family_case(fam, args.size, args.inputs,
-                                                                           args.heldout, args.seed)
-        print(f"[{fam}] hfs {hfs_time:.1f} s, lobe {rec.brdf.specular:.3f}/{rec.brdf.roughness:.2f}; "
-              f"{100 * ref.shadow.float().mean():.1f}% of held-out pixels in cast shadow", flush=True)
+        spec, _, cfg_in, samples, rec, hfs_time, targets, ref = family_case(
+            fam, args.size, args.inputs, args.heldout, args.seed
+        )
+        print(
+            f"[{fam}] hfs {hfs_time:.1f} s, lobe {rec.brdf.specular:.3f}/{rec.brdf.roughness:.2f}; "
+            f"{100 * ref.shadow.float().mean():.1f}% of held-out pixels in cast shadow",
+            flush=True,
+        )
         for label in args.methods:
-            out, per_image, warnings, chosen = predict(label, targets, samples, cfg_in, rec=rec, k=args.k,
-                                                       isotropic=spec["isotropic"])
-            row = dict(part="accuracy", family=fam, method=chosen if label != "auto" else f"auto={chosen}",
-                       size=args.size, inputs=args.inputs, heldout=len(targets), k=args.k,
-                       **score(out, ref.images, ref.shadow), time_per_image_s=per_image, hfs_time_s=hfs_time,
-                       warnings=" | ".join(warnings), **common())
+            out, per_image, warnings, chosen = predict(
+                label, targets, samples, cfg_in, rec=rec, k=args.k, isotropic=spec["isotropic"]
+            )
+            row = dict(
+                part="accuracy",
+                family=fam,
+                method=chosen if label != "auto" else f"auto={chosen}",
+                size=args.size,
+                inputs=args.inputs,
+                heldout=len(targets),
+                k=args.k,
+                **score(out, ref.images, ref.shadow),
+                time_per_image_s=per_image,
+                hfs_time_s=hfs_time,
+                warnings=" | ".join(warnings),
+                **common(),
+            )
             rows.append(row)
-            print(f"  {row['method']:<26} PSNR {row['psnr_db']:6.2f} dB  SSIM {row['ssim']:.3f}  shadow PSNR "
-                  f"{row['psnr_shadow_db']:6.2f} dB  {per_image:.3f} s/image", flush=True)
+            print(
+                f"  {row['method']:<26} PSNR {row['psnr_db']:6.2f} dB  SSIM {row['ssim']:.3f}  shadow PSNR "
+                f"{row['psnr_shadow_db']:6.2f} dB  {per_image:.3f} s/image",
+                flush=True,
+            )
     return rows
 
 
@@ -172,26 +232,48 @@ def part_real(args) -> list[dict]:
         t0 = time.perf_counter()
         rec = hfs.solve(images[pick], configs[pick].float(), opts=photo_options())
         hfs_time = time.perf_counter() - t0
-        print(f"[{item}] {images.shape[-1]}x{images.shape[-2]}, {len(pick)} inputs, {len(rest)} held out, "
-              f"hfs_photo {hfs_time:.1f} s", flush=True)
+        print(
+            f"[{item}] {images.shape[-1]}x{images.shape[-2]}, {len(pick)} inputs, {len(rest)} held out, "
+            f"hfs_photo {hfs_time:.1f} s",
+            flush=True,
+        )
         for label in args.methods:
             # A captured object is one surface, not a tile; its lights are absolute (no rotation).
-            out, per_image, warnings, chosen = predict(label, configs[rest], images[pick], configs[pick], rec=rec,
-                                                       k=args.k, isotropic=False, periodic=False,
-                                                       hfs_opts=photo_options())
-            row = dict(part="real", family=item, method=chosen if label != "auto" else f"auto={chosen}",
-                       size=images.shape[-1], inputs=len(pick), heldout=len(rest), k=args.k,
-                       **score(out, images[rest]), time_per_image_s=per_image, hfs_time_s=hfs_time, **common())
+            out, per_image, warnings, chosen = predict(
+                label,
+                configs[rest],
+                images[pick],
+                configs[pick],
+                rec=rec,
+                k=args.k,
+                isotropic=False,
+                periodic=False,
+                hfs_opts=photo_options(),
+            )
+            row = dict(
+                part="real",
+                family=item,
+                method=chosen if label != "auto" else f"auto={chosen}",
+                size=images.shape[-1],
+                inputs=len(pick),
+                heldout=len(rest),
+                k=args.k,
+                **score(out, images[rest]),
+                time_per_image_s=per_image,
+                hfs_time_s=hfs_time,
+                **common(),
+            )
             rows.append(row)
-            print(f"  {row['method']:<26} PSNR {row['psnr_db']:6.2f} dB  SSIM {row['ssim']:.3f}  "
-                  f"{per_image:.3f} s/image", flush=True)
+            print(
+                f"  {row['method']:<26} PSNR {row['psnr_db']:6.2f} dB  SSIM {row['ssim']:.3f}  {per_image:.3f} s/image",
+                flush=True,
+            )
     return rows
 
 
 def part_speed(args) -> list[dict]:
     rows = []
-    _, _, cfg_in, samples, rec, _, targets, ref = family_case("stones", 256, args.inputs, args.speed_images,
-                                                              args.seed)
+    _, _, cfg_in, samples, rec, _, targets, ref = family_case("stones", 256, args.inputs, args.speed_images, args.seed)
     for k in (1, 3):
         for label in ("blockcopy/template", "blockcopy/reference"):
             times = []
@@ -199,11 +281,25 @@ def part_speed(args) -> list[dict]:
                 out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, k=k, isotropic=True)
                 times.append(per_image)
             per_image = sorted(times)[len(times) // 2]
-            rows.append(dict(part="speed", family="stones", method=label, size=256, inputs=args.inputs,
-                             heldout=len(targets), k=k, **score(out, ref.images), time_per_image_s=per_image,
-                             **common()))
-            print(f"  256x256 {label:<20} k={k}: {per_image:.3f} s/image (median of {args.repeats}), "
-                  f"PSNR {rows[-1]['psnr_db']:.2f} dB", flush=True)
+            rows.append(
+                dict(
+                    part="speed",
+                    family="stones",
+                    method=label,
+                    size=256,
+                    inputs=args.inputs,
+                    heldout=len(targets),
+                    k=k,
+                    **score(out, ref.images),
+                    time_per_image_s=per_image,
+                    **common(),
+                )
+            )
+            print(
+                f"  256x256 {label:<20} k={k}: {per_image:.3f} s/image (median of {args.repeats}), "
+                f"PSNR {rows[-1]['psnr_db']:.2f} dB",
+                flush=True,
+            )
     size = args.full_size
     _, truth, cfg_in, samples, rec, _, _, _ = family_case("stones", size, args.inputs, 1, args.seed)
     full = torch.deg2rad(ubo81_configs().double())
@@ -222,38 +318,77 @@ def part_speed(args) -> list[dict]:
         wanted = set(check.tolist())
         reset_peak_rss()
         t0 = time.perf_counter()
-        btfsynth.synthesize(full, samples, cfg_in, height=rec.height, albedo=rec.albedo, brdf=rec.brdf,
-                            method="blockcopy", shading="template", k=3, economy=economy, write=write,
-                            progress=True)
+        btfsynth.synthesize(
+            full,
+            samples,
+            cfg_in,
+            height=rec.height,
+            albedo=rec.albedo,
+            brdf=rec.brdf,
+            method="blockcopy",
+            shading="template",
+            k=3,
+            economy=economy,
+            write=write,
+            progress=True,
+        )
         total = time.perf_counter() - t0
         made = torch.stack([kept[i] for i in check.tolist()])
         peak = status_kib("VmHWM")
-        rows.append(dict(part="speed", family="stones", method=f"blockcopy/template economy={economy}", size=size,
-                         inputs=args.inputs, heldout=len(full), k=3, images=len(full), time_total_s=total,
-                         time_per_image_s=total / len(full), **score(made, truth_images),
-                         peak_rss_mib=peak / 1024 if peak else float("nan"), **common()))
-        print(f"  whole {len(full)}-image BTF at {size}x{size}, economy {economy}: {total:.0f} s "
-              f"({total / len(full):.3f} s/image), PSNR on {len(check)} of them {rows[-1]['psnr_db']:.2f} dB, "
-              f"peak RSS {rows[-1]['peak_rss_mib']:.0f} MiB", flush=True)
+        rows.append(
+            dict(
+                part="speed",
+                family="stones",
+                method=f"blockcopy/template economy={economy}",
+                size=size,
+                inputs=args.inputs,
+                heldout=len(full),
+                k=3,
+                images=len(full),
+                time_total_s=total,
+                time_per_image_s=total / len(full),
+                **score(made, truth_images),
+                peak_rss_mib=peak / 1024 if peak else float("nan"),
+                **common(),
+            )
+        )
+        print(
+            f"  whole {len(full)}-image BTF at {size}x{size}, economy {economy}: {total:.0f} s "
+            f"({total / len(full):.3f} s/image), PSNR on {len(check)} of them {rows[-1]['psnr_db']:.2f} dB, "
+            f"peak RSS {rows[-1]['peak_rss_mib']:.0f} MiB",
+            flush=True,
+        )
     return rows
 
 
 def part_sweep(args) -> list[dict]:
     rows = []
-    _, _, cfg_in, samples, rec, _, targets, ref = family_case("stones", args.size, args.inputs, args.sweep_heldout,
-                                                              args.seed)
+    _, _, cfg_in, samples, rec, _, targets, ref = family_case(
+        "stones", args.size, args.inputs, args.sweep_heldout, args.seed
+    )
     grid = [(label, k, (16, 8, 4)) for label in ("blockcopy/template", "blockcopy/reference") for k in (1, 3, 5)]
-    grid += [(label, 3, bs) for label in ("blockcopy/template", "blockcopy/reference")
-             for bs in ((32, 16, 8), (8, 4))]
+    grid += [(label, 3, bs) for label in ("blockcopy/template", "blockcopy/reference") for bs in ((32, 16, 8), (8, 4))]
     grid += [(label, k, (16, 8, 4)) for label in ("blend",) for k in (1, 3, 5)] + [("render", 1, (16, 8, 4))]
     for label, k, bs in grid:
-        out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, k=k, isotropic=True,
-                                       block_sizes=bs)
-        rows.append(dict(part="sweep", family="stones", method=label, size=args.size, inputs=args.inputs,
-                         heldout=len(targets), k=k, block_sizes="-".join(map(str, bs)),
-                         **score(out, ref.images, ref.shadow), time_per_image_s=per_image, **common()))
-        print(f"  {label:<20} k={k} blocks {bs}: PSNR {rows[-1]['psnr_db']:6.2f} dB, {per_image:.3f} s/image",
-              flush=True)
+        out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, k=k, isotropic=True, block_sizes=bs)
+        rows.append(
+            dict(
+                part="sweep",
+                family="stones",
+                method=label,
+                size=args.size,
+                inputs=args.inputs,
+                heldout=len(targets),
+                k=k,
+                block_sizes="-".join(map(str, bs)),
+                **score(out, ref.images, ref.shadow),
+                time_per_image_s=per_image,
+                **common(),
+            )
+        )
+        print(
+            f"  {label:<20} k={k} blocks {bs}: PSNR {rows[-1]['psnr_db']:6.2f} dB, {per_image:.3f} s/image", flush=True
+        )
     return rows
 
 
@@ -264,8 +399,9 @@ def part_synth(args) -> list[dict]:
     grown = heightsynth.synthesize(rec.height, (args.synth_size, args.synth_size), extra=rec.albedo, seed=args.seed)
     grow_time = time.perf_counter() - t0
     rec = dataclasses.replace(rec, height=grown.height - grown.height.mean(), albedo=grown.extra)
-    targets = torch.deg2rad(torch.tensor([[45, 0, 0, 0], [60, 90, 30, 0], [30, 200, 45, 90], [70, 45, 15, 270]],
-                                         dtype=torch.float64))
+    targets = torch.deg2rad(
+        torch.tensor([[45, 0, 0, 0], [60, 90, 30, 0], [30, 200, 45, 90], [70, 45, 15, 270]], dtype=torch.float64)
+    )
     print(f"[synthesize mode] {args.synth_size}^2 height grown in {grow_time:.1f} s", flush=True)
     for label in ("blockcopy/template", "blockcopy/reference", "render"):
         out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, isotropic=True, mode="synthesize")
@@ -273,18 +409,30 @@ def part_synth(args) -> list[dict]:
         for m in range(len(targets)):
             nearest = btfsynth.warp_reference(samples[refs.index[m]], refs.rotation[m], refs.mirrored[m])[0]
             stats = texture_metrics(to_gray(out[m].clamp(0, 1))[0], to_gray(nearest.clamp(0, 1))[0])
-            rows.append(dict(part="synth", family="stones", method=label, size=args.synth_size, inputs=args.inputs,
-                             heldout=m, time_per_image_s=per_image, **{f"stat_{k}": v for k, v in stats.items()},
-                             **common()))
+            rows.append(
+                dict(
+                    part="synth",
+                    family="stones",
+                    method=label,
+                    size=args.synth_size,
+                    inputs=args.inputs,
+                    heldout=m,
+                    time_per_image_s=per_image,
+                    **{f"stat_{k}": v for k, v in stats.items()},
+                    **common(),
+                )
+            )
         last = [r for r in rows if r["method"] == label]
         keys = ("stat_hist_w1", "stat_spectrum_dist", "stat_autocorr_dist", "stat_coherence", "stat_completeness")
-        print(f"  {label:<20} {per_image:.2f} s/image; " + ", ".join(
-            f"{k[5:]} {sum(r[k] for r in last) / len(last):.4f}" for k in keys if k in last[0]), flush=True)
+        print(
+            f"  {label:<20} {per_image:.2f} s/image; "
+            + ", ".join(f"{k[5:]} {sum(r[k] for r in last) / len(last):.4f}" for k in keys if k in last[0]),
+            flush=True,
+        )
     return rows
 
 
-PARTS = {"accuracy": part_accuracy, "real": part_real, "speed": part_speed, "sweep": part_sweep,
-         "synth": part_synth}
+PARTS = {"accuracy": part_accuracy, "real": part_real, "speed": part_speed, "sweep": part_sweep, "synth": part_synth}
 
 
 def chart(out: Path, part: str, rows: list[dict], info: str) -> None:
@@ -293,9 +441,11 @@ def chart(out: Path, part: str, rows: list[dict], info: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [("psnr_db", "PSNR (dB)")] + ([("psnr_shadow_db", "PSNR in cast shadow (dB)")]
-                                         if any(r.get("psnr_shadow_db") == r.get("psnr_shadow_db")
-                                                and "psnr_shadow_db" in r for r in rows) else [])
+    keys = [("psnr_db", "PSNR (dB)")] + (
+        [("psnr_shadow_db", "PSNR in cast shadow (dB)")]
+        if any(r.get("psnr_shadow_db") == r.get("psnr_shadow_db") and "psnr_shadow_db" in r for r in rows)
+        else []
+    )
     fig, axes = plt.subplots(1, len(keys), figsize=(5.6 * len(keys), 4.2), squeeze=False)
     methods = sorted({r["method"] for r in rows})
     for ax, (key, label) in zip(axes[0], keys):
@@ -304,8 +454,7 @@ def chart(out: Path, part: str, rows: list[dict], info: str) -> None:
             ax.scatter([r["time_per_image_s"] for r in pts], [r[key] for r in pts], label=m, color=f"C{i % 10}")
             for r in pts:
                 tag = r["family"] if part != "sweep" else f"k{r['k']} {r.get('block_sizes', '')}"
-                ax.annotate(tag, (r["time_per_image_s"], r[key]), fontsize=6, xytext=(3, 3),
-                            textcoords="offset points")
+                ax.annotate(tag, (r["time_per_image_s"], r[key]), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
         ax.set_xlabel("time per image (s, log)")
         ax.set_ylabel(label)
@@ -344,8 +493,10 @@ def main() -> None:
     args.families, args.items, args.methods = names(args.families), names(args.items), names(args.methods)
     parts = list(PARTS) if args.part == "all" else names(args.part)
     out = Path(args.out)
-    info = (f"BTF synthesis: {args.inputs} inputs, k {args.k}; {cpu_name()}, {os.cpu_count()} cores, "
-            f"{torch.get_num_threads()} threads, torch {torch.__version__}")
+    info = (
+        f"BTF synthesis: {args.inputs} inputs, k {args.k}; {cpu_name()}, {os.cpu_count()} cores, "
+        f"{torch.get_num_threads()} threads, torch {torch.__version__}"
+    )
     for part in parts:
         t0 = time.perf_counter()
         print(f"== {part}", flush=True)

@@ -28,14 +28,23 @@ import torch  # noqa: E402
 
 from btftorch import blockcopy, btfsynth, datasets, render  # noqa: E402
 
-PARTS = ("render", "block_copy", "match", "_candidates", "warp_reference", "feature_priority", "align_gray",
-         "shade_by_template")
+PARTS = (
+    "render",
+    "block_copy",
+    "match",
+    "_candidates",
+    "warp_reference",
+    "feature_priority",
+    "align_gray",
+    "shade_by_template",
+)
 
 
 def profile() -> None:
     truth = datasets.synthetic_truth("bumps", (32, 32), seed=0)
-    samples = datasets.render_samples(truth, datasets.sample_configs("random", 6, seed=0, max_theta_l=75,
-                                                                     max_theta_v=60))
+    samples = datasets.render_samples(
+        truth, datasets.sample_configs("random", 6, seed=0, max_theta_l=75, max_theta_v=60)
+    )
     targets = torch.deg2rad(datasets.random_configs(57, seed=3)).double()
     options = dict(height=truth.height, albedo=truth.albedo, method="blockcopy", k=3, block_sizes=(8, 4))
     btfsynth.synthesize(targets[:4], samples.images, samples.configs, **options)  # warm-up
@@ -75,8 +84,9 @@ def main(argv=None) -> int:
             times = []
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
-                out = blockcopy.block_copy(template, reference, block_sizes=(8, 4), search_radius=16,
-                                           periodic=True).output
+                out = blockcopy.block_copy(
+                    template, reference, block_sizes=(8, 4), search_radius=16, periodic=True
+                ).output
                 times.append(time.perf_counter() - t0)
             first = out if first is None else first
             print(f"{side:4d}  {limit:5d}  {1000 * statistics.median(times):7.1f}  {torch.equal(out, first)}")

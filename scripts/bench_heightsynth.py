@@ -59,7 +59,6 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
-
 from _bench import ints, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
 from btftorch.heightsynth import check_synthesis, default_levels, synthesize  # noqa: E402
@@ -73,16 +72,32 @@ from btftorch.metrics import (  # noqa: E402
 )
 from btftorch.procedural import make_height  # noqa: E402
 
-FIGURES = ["hist_w1", "spectrum_dist", "autocorr_dist", "coherence", "completeness",
-           "largest_copy", "large_copy_share"]
-QUALITY_FIELDS = (["family", "method", "exemplar", "size", "runs", "time_median_s", "time_all_s",
-                   "peak_rss_mib", "ws_mib"] + FIGURES
-                  + ["src_largest_copy", "src_large_copy_share", "warning", "load_avg"])
-LARGE_FIELDS = ["family", "size", "runs", "time_median_s", "time_all_s", "peak_rss_mib", "ws_mib",
-                "hist_w1", "spectrum_dist", "autocorr_dist", "src_largest_copy",
-                "src_large_copy_share", "load_avg"]
-SWEEP_FIELDS = (["family", "swept", "patch", "levels", "candidates", "runs", "time_median_s"]
-                + FIGURES + ["src_largest_copy", "load_avg"])
+FIGURES = ["hist_w1", "spectrum_dist", "autocorr_dist", "coherence", "completeness", "largest_copy", "large_copy_share"]
+QUALITY_FIELDS = (
+    ["family", "method", "exemplar", "size", "runs", "time_median_s", "time_all_s", "peak_rss_mib", "ws_mib"]
+    + FIGURES
+    + ["src_largest_copy", "src_large_copy_share", "warning", "load_avg"]
+)
+LARGE_FIELDS = [
+    "family",
+    "size",
+    "runs",
+    "time_median_s",
+    "time_all_s",
+    "peak_rss_mib",
+    "ws_mib",
+    "hist_w1",
+    "spectrum_dist",
+    "autocorr_dist",
+    "src_largest_copy",
+    "src_large_copy_share",
+    "load_avg",
+]
+SWEEP_FIELDS = (
+    ["family", "swept", "patch", "levels", "candidates", "runs", "time_median_s"]
+    + FIGURES
+    + ["src_largest_copy", "load_avg"]
+)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -95,8 +110,10 @@ def machine() -> str:
             cpu = next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return (f"{cpu}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads, "
-            f"torch {torch.__version__}, Python {platform.python_version()}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads, "
+        f"torch {torch.__version__}, Python {platform.python_version()}"
+    )
 
 
 def load() -> str:
@@ -118,8 +135,7 @@ def exemplar_of(family: str, size: int) -> torch.Tensor:
 
 
 def source_copy(result_source: torch.Tensor, ex: torch.Tensor, large: float) -> dict:
-    fig = copy_regions(copy_offsets(result_source, period=tuple(ex.shape)),
-                       exemplar_area=ex.numel(), large=large)
+    fig = copy_regions(copy_offsets(result_source, period=tuple(ex.shape)), exemplar_area=ex.numel(), large=large)
     return {"src_largest_copy": fig["largest_copy"], "src_large_copy_share": fig["large_copy_share"]}
 
 
@@ -142,11 +158,15 @@ def worker(spec: dict) -> None:
         results.append((res.height.clone(), res.source.clone()))
         del res
     peak = status_kib("VmHWM")
-    torch.save({
-        "times": times, "results": results,
-        "peak_kib": peak if (reset and peak is not None) else max(ru_warm, _max_rss_kib()),
-        "before_kib": before if reset else None,
-    }, spec["out"])
+    torch.save(
+        {
+            "times": times,
+            "results": results,
+            "peak_kib": peak if (reset and peak is not None) else max(ru_warm, _max_rss_kib()),
+            "before_kib": before if reset else None,
+        },
+        spec["out"],
+    )
 
 
 def _max_rss_kib() -> int:
@@ -176,35 +196,64 @@ def quality_rows(args, tmp: Path) -> list[dict]:
     for fam in args.families:
         ex = exemplar_of(fam, args.exemplar)
         for method, runs in (("fast", args.repeats), ("exhaustive", args.ref_repeats)):
-            spec = dict(family=fam, exemplar=args.exemplar, size=args.size, runs=runs,
-                        kwargs={"method": method}, out=str(tmp / f"{fam}_{method}.pt"))
+            spec = dict(
+                family=fam,
+                exemplar=args.exemplar,
+                size=args.size,
+                runs=runs,
+                kwargs={"method": method},
+                out=str(tmp / f"{fam}_{method}.pt"),
+            )
             res = run_worker(spec)
             figs = [texture_metrics(h, ex, large=args.large) for h, _ in res["results"]]
             srcs = [source_copy(s, ex, args.large) for _, s in res["results"]]
-            row = dict(family=fam, method=method, exemplar=args.exemplar, size=args.size, runs=runs,
-                       time_median_s=statistics.median(res["times"]),
-                       time_all_s=" ".join(f"{t:.3f}" for t in res["times"]),
-                       peak_rss_mib=res["peak_mib"], ws_mib=res["ws_mib"], load_avg=load(),
-                       warning="yes" if check_synthesis(res["results"][-1][0], ex) else "no")
+            row = dict(
+                family=fam,
+                method=method,
+                exemplar=args.exemplar,
+                size=args.size,
+                runs=runs,
+                time_median_s=statistics.median(res["times"]),
+                time_all_s=" ".join(f"{t:.3f}" for t in res["times"]),
+                peak_rss_mib=res["peak_mib"],
+                ws_mib=res["ws_mib"],
+                load_avg=load(),
+                warning="yes" if check_synthesis(res["results"][-1][0], ex) else "no",
+            )
             for key in FIGURES:
                 row[key] = statistics.fmean(f[key] for f in figs)
             for key in ("src_largest_copy", "src_large_copy_share"):
                 row[key] = max(s[key] for s in srcs)
             rows.append(row)
-            print(f"[{fam}] {method:<10} {row['time_median_s']:7.2f} s  coherence "
-                  f"{row['coherence']:.3f}  completeness {row['completeness']:.3f}  copy nn "
-                  f"{row['largest_copy']:.3f} src {row['src_largest_copy']:.3f}  peak "
-                  f"{row['peak_rss_mib']:.0f} MiB", flush=True)
+            print(
+                f"[{fam}] {method:<10} {row['time_median_s']:7.2f} s  coherence "
+                f"{row['coherence']:.3f}  completeness {row['completeness']:.3f}  copy nn "
+                f"{row['largest_copy']:.3f} src {row['src_largest_copy']:.3f}  peak "
+                f"{row['peak_rss_mib']:.0f} MiB",
+                flush=True,
+            )
         gen = torch.Generator().manual_seed(0)
         shuffled = ex.flatten()[torch.randperm(ex.numel(), generator=gen)].reshape(ex.shape)
-        controls = {"control: new sample": make_height(fam, (args.size, args.size), seed=1),
-                    "control: tiled 2x2": ex.repeat(2, 2),
-                    "control: shuffled": shuffled.repeat(2, 2)}
+        controls = {
+            "control: new sample": make_height(fam, (args.size, args.size), seed=1),
+            "control: tiled 2x2": ex.repeat(2, 2),
+            "control: shuffled": shuffled.repeat(2, 2),
+        }
         for name, tex in controls.items():
-            row = dict(family=fam, method=name, exemplar=args.exemplar, size=tex.shape[0], runs=0,
-                       time_median_s="", time_all_s="", peak_rss_mib="", ws_mib="",
-                       src_largest_copy="", src_large_copy_share="",
-                       warning="yes" if check_synthesis(tex, ex) else "no")
+            row = dict(
+                family=fam,
+                method=name,
+                exemplar=args.exemplar,
+                size=tex.shape[0],
+                runs=0,
+                time_median_s="",
+                time_all_s="",
+                peak_rss_mib="",
+                ws_mib="",
+                src_largest_copy="",
+                src_large_copy_share="",
+                warning="yes" if check_synthesis(tex, ex) else "no",
+            )
             row.update(texture_metrics(tex, ex, large=args.large))
             rows.append(row)
     return rows
@@ -214,29 +263,49 @@ def large_rows(args, tmp: Path) -> list[dict]:
     rows = []
     for fam in args.large_families:
         ex = exemplar_of(fam, args.exemplar)
-        spec = dict(family=fam, exemplar=args.exemplar, size=args.large_size, runs=args.large_repeats,
-                    kwargs={"method": "fast"}, out=str(tmp / f"{fam}_large.pt"))
+        spec = dict(
+            family=fam,
+            exemplar=args.exemplar,
+            size=args.large_size,
+            runs=args.large_repeats,
+            kwargs={"method": "fast"},
+            out=str(tmp / f"{fam}_large.pt"),
+        )
         res = run_worker(spec)
         h, s = res["results"][-1]
-        row = dict(family=fam, size=args.large_size, runs=args.large_repeats,
-                   time_median_s=statistics.median(res["times"]),
-                   time_all_s=" ".join(f"{t:.3f}" for t in res["times"]),
-                   peak_rss_mib=res["peak_mib"], ws_mib=res["ws_mib"], load_avg=load(),
-                   hist_w1=histogram_wasserstein(h, ex), spectrum_dist=spectrum_distance(h, ex),
-                   autocorr_dist=autocorrelation_distance(h, ex), **source_copy(s, ex, args.large))
+        row = dict(
+            family=fam,
+            size=args.large_size,
+            runs=args.large_repeats,
+            time_median_s=statistics.median(res["times"]),
+            time_all_s=" ".join(f"{t:.3f}" for t in res["times"]),
+            peak_rss_mib=res["peak_mib"],
+            ws_mib=res["ws_mib"],
+            load_avg=load(),
+            hist_w1=histogram_wasserstein(h, ex),
+            spectrum_dist=spectrum_distance(h, ex),
+            autocorr_dist=autocorrelation_distance(h, ex),
+            **source_copy(s, ex, args.large),
+        )
         rows.append(row)
-        print(f"[{fam}] fast {args.large_size}x{args.large_size} {row['time_median_s']:7.2f} s  peak "
-              f"{row['peak_rss_mib']:.0f} MiB (ws {row['ws_mib']:.0f})  copy src "
-              f"{row['src_largest_copy']:.3f}", flush=True)
+        print(
+            f"[{fam}] fast {args.large_size}x{args.large_size} {row['time_median_s']:7.2f} s  peak "
+            f"{row['peak_rss_mib']:.0f} MiB (ws {row['ws_mib']:.0f})  copy src "
+            f"{row['src_largest_copy']:.3f}",
+            flush=True,
+        )
     return rows
 
 
 def sweep_rows(args) -> list[dict]:
     rows = []
     base = defaults()
-    grid = [("default", {})] + [("patch", {"patch": p}) for p in args.sweep_patch] \
-        + [("levels", {"levels": lv}) for lv in args.sweep_levels] \
+    grid = (
+        [("default", {})]
+        + [("patch", {"patch": p}) for p in args.sweep_patch]
+        + [("levels", {"levels": lv}) for lv in args.sweep_levels]
         + [("candidates", {"candidates": k}) for k in args.sweep_candidates]
+    )
     for fam in args.sweep_families:
         ex = exemplar_of(fam, args.exemplar)
         synthesize(ex, 32)  # warm-up
@@ -250,16 +319,25 @@ def sweep_rows(args) -> list[dict]:
                 f = texture_metrics(res.height, ex, large=args.large)
                 f.update(source_copy(res.source, ex, args.large))
                 figs.append(f)
-            row = dict(family=fam, swept=swept, patch=kw["patch"],
-                       levels=kw["levels"] or default_levels(tuple(ex.shape), kw["patch"]),
-                       candidates=kw["candidates"], runs=args.sweep_repeats,
-                       time_median_s=statistics.median(times), load_avg=load())
+            row = dict(
+                family=fam,
+                swept=swept,
+                patch=kw["patch"],
+                levels=kw["levels"] or default_levels(tuple(ex.shape), kw["patch"]),
+                candidates=kw["candidates"],
+                runs=args.sweep_repeats,
+                time_median_s=statistics.median(times),
+                load_avg=load(),
+            )
             for key in FIGURES + ["src_largest_copy"]:
                 row[key] = statistics.fmean(f[key] for f in figs)
             rows.append(row)
-            print(f"[sweep {fam}] {swept:<10} patch {row['patch']} levels {row['levels']} k "
-                  f"{row['candidates']}: {row['time_median_s']:.2f} s  coherence {row['coherence']:.3f}"
-                  f"  completeness {row['completeness']:.3f}  copy {row['largest_copy']:.3f}", flush=True)
+            print(
+                f"[sweep {fam}] {swept:<10} patch {row['patch']} levels {row['levels']} k "
+                f"{row['candidates']}: {row['time_median_s']:.2f} s  coherence {row['coherence']:.3f}"
+                f"  completeness {row['completeness']:.3f}  copy {row['largest_copy']:.3f}",
+                flush=True,
+            )
     return rows
 
 
@@ -279,8 +357,12 @@ def quality_chart(path: Path, rows: list[dict], info: str) -> None:
     plt = _plt()
     fams = list(dict.fromkeys(r["family"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows if r["method"] != "control: shuffled"))
-    panels = [("coherence", "coherence (exemplar std)"), ("completeness", "completeness (exemplar std)"),
-              ("largest_copy", "largest copy / exemplar area (nn)"), ("time_median_s", "time (s, log)")]
+    panels = [
+        ("coherence", "coherence (exemplar std)"),
+        ("completeness", "completeness (exemplar std)"),
+        ("largest_copy", "largest copy / exemplar area (nn)"),
+        ("time_median_s", "time (s, log)"),
+    ]
     fig, axs = plt.subplots(1, len(panels), figsize=(16, 4.6))
     width = 0.8 / len(methods)
     for ax, (key, label) in zip(axs, panels):
@@ -309,26 +391,35 @@ def quality_chart(path: Path, rows: list[dict], info: str) -> None:
 
 def sweep_chart(path: Path, rows: list[dict], info: str) -> None:
     plt = _plt()
-    panels = (("coherence", "coherence (exemplar std; lower is better)"),
-              ("completeness", "completeness (exemplar std; lower is better)"),
-              ("src_largest_copy", "largest copy / exemplar area (source map)"))
+    panels = (
+        ("coherence", "coherence (exemplar std; lower is better)"),
+        ("completeness", "completeness (exemplar std; lower is better)"),
+        ("src_largest_copy", "largest copy / exemplar area (source map)"),
+    )
     fig, axs = plt.subplots(1, len(panels), figsize=(18, 5.5))
     markers = {"patch": "o", "levels": "s", "candidates": "^"}
     for ax, (key, label) in zip(axs, panels):
         for fam in dict.fromkeys(r["family"] for r in rows):
             default = next(r for r in rows if r["family"] == fam and r["swept"] == "default")
-            ax.plot([default["time_median_s"]], [default[key]], "*", ms=14, markeredgecolor="k",
-                    label=f"{fam}: default")
+            ax.plot(
+                [default["time_median_s"]], [default[key]], "*", ms=14, markeredgecolor="k", label=f"{fam}: default"
+            )
             for swept, mk in markers.items():
                 # each series passes through the default, ordered by the swept value
                 pts = [r for r in rows if r["family"] == fam and r["swept"] == swept] + [default]
                 pts.sort(key=lambda r: r[swept])
-                ax.plot([r["time_median_s"] for r in pts], [r[key] for r in pts], mk + "-", ms=6,
-                        label=f"{fam}: {swept}")
+                ax.plot(
+                    [r["time_median_s"] for r in pts], [r[key] for r in pts], mk + "-", ms=6, label=f"{fam}: {swept}"
+                )
                 for r in pts:
                     if r is not default:
-                        ax.annotate(f"{swept[0]}={r[swept]}", (r["time_median_s"], r[key]),
-                                    textcoords="offset points", xytext=(4, 3), fontsize=7)
+                        ax.annotate(
+                            f"{swept[0]}={r[swept]}",
+                            (r["time_median_s"], r[key]),
+                            textcoords="offset points",
+                            xytext=(4, 3),
+                            fontsize=7,
+                        )
         ax.set_xscale("log")
         ax.set_xlabel("time (s, median, log)")
         ax.set_ylabel(label)
@@ -345,8 +436,9 @@ def sweep_chart(path: Path, rows: list[dict], info: str) -> None:
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--families", default="stones,bumps,cracks,weave")
     p.add_argument("--exemplar", type=int, default=128, help="exemplar side (texels)")
     p.add_argument("--size", type=int, default=256, help="output side of the quality table and sweep")
@@ -360,20 +452,25 @@ def parse_args(argv=None):
     p.add_argument("--sweep-levels", default="2,3,5")
     p.add_argument("--sweep-candidates", default="1,4,8")
     p.add_argument("--sweep-repeats", type=int, default=3)
-    p.add_argument("--large", type=float, default=0.05,
-                   help="copy regions of at least this fraction of the exemplar count as large")
+    p.add_argument(
+        "--large",
+        type=float,
+        default=0.05,
+        help="copy regions of at least this fraction of the exemplar count as large",
+    )
     p.add_argument("--out", default="docs/benchmarks", help="folder for the CSV and PNG files")
-    p.add_argument("--quick", action="store_true",
-                   help="smoke test: 64 exemplar, 128 output, 2 families, 1 run, 256 large, "
-                        "small sweep")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: 64 exemplar, 128 output, 2 families, 1 run, 256 large, small sweep",
+    )
     p.add_argument("--_worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
         args.families, args.exemplar, args.size = "stones,bumps", 64, 128
         args.repeats = args.ref_repeats = args.large_repeats = args.sweep_repeats = 1
         args.large_size, args.large_families = 256, "stones"
-        args.sweep_families, args.sweep_patch, args.sweep_levels, args.sweep_candidates = \
-            "stones", "3", "2", "4"
+        args.sweep_families, args.sweep_patch, args.sweep_levels, args.sweep_candidates = "stones", "3", "2", "4"
     for name in ("families", "large_families", "sweep_families"):
         setattr(args, name, names(getattr(args, name)))
     for name in ("sweep_patch", "sweep_levels", "sweep_candidates"):
@@ -399,8 +496,11 @@ def main(argv=None) -> None:
         out_dir = Path.cwd() / out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     info = machine()
-    print(f"btftorch height-synthesis benchmark: {args.exemplar}x{args.exemplar} exemplars -> "
-          f"{args.size}x{args.size}; {info}; load average {load()}", flush=True)
+    print(
+        f"btftorch height-synthesis benchmark: {args.exemplar}x{args.exemplar} exemplars -> "
+        f"{args.size}x{args.size}; {info}; load average {load()}",
+        flush=True,
+    )
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=".bench_hs_", dir=out_dir) as tmp:
         quality = quality_rows(args, Path(tmp))
@@ -413,33 +513,45 @@ def main(argv=None) -> None:
     title = f"height synthesis {args.exemplar}^2 -> {args.size}^2 (controls untimed)\n{info}"
     quality_chart(out_dir / "heightsynth_quality.png", quality, title)
     d = defaults()
-    sweep_chart(out_dir / "heightsynth_sweep.png", sweep,
-                f"speed vs quality, {args.exemplar}^2 -> {args.size}^2, one parameter at a time "
-                f"around patch {d['patch']}, levels {d['levels'] or 'auto'}, k {d['candidates']}"
-                f"\n{info}")
+    sweep_chart(
+        out_dir / "heightsynth_sweep.png",
+        sweep,
+        f"speed vs quality, {args.exemplar}^2 -> {args.size}^2, one parameter at a time "
+        f"around patch {d['patch']}, levels {d['levels'] or 'auto'}, k {d['candidates']}"
+        f"\n{info}",
+    )
 
-    print("\n| family | method | time s | peak MiB | ws MiB | hist W1 | spectrum | autocorr | "
-          "coherence | completeness | copy nn | copy src | warning |")
+    print(
+        "\n| family | method | time s | peak MiB | ws MiB | hist W1 | spectrum | autocorr | "
+        "coherence | completeness | copy nn | copy src | warning |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in quality:
-        print(f"| {r['family']} | {r['method']} | {_cell(r['time_median_s'], '.2f')} | "
-              f"{_cell(r['peak_rss_mib'], '.0f')} | {_cell(r['ws_mib'], '.0f')} | {r['hist_w1']:.3f} | "
-              f"{r['spectrum_dist']:.3f} | {r['autocorr_dist']:.3f} | {r['coherence']:.3f} | "
-              f"{r['completeness']:.3f} | {r['largest_copy']:.3f} | "
-              f"{_cell(r['src_largest_copy'], '.3f')} | {r['warning']} |")
+        print(
+            f"| {r['family']} | {r['method']} | {_cell(r['time_median_s'], '.2f')} | "
+            f"{_cell(r['peak_rss_mib'], '.0f')} | {_cell(r['ws_mib'], '.0f')} | {r['hist_w1']:.3f} | "
+            f"{r['spectrum_dist']:.3f} | {r['autocorr_dist']:.3f} | {r['coherence']:.3f} | "
+            f"{r['completeness']:.3f} | {r['largest_copy']:.3f} | "
+            f"{_cell(r['src_largest_copy'], '.3f')} | {r['warning']} |"
+        )
     print("\n| family | size | time s | peak MiB | ws MiB | hist W1 | spectrum | autocorr | copy src |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in large:
-        print(f"| {r['family']} | {r['size']} | {r['time_median_s']:.2f} | {r['peak_rss_mib']:.0f} | "
-              f"{_cell(r['ws_mib'], '.0f')} | {r['hist_w1']:.3f} | {r['spectrum_dist']:.3f} | "
-              f"{r['autocorr_dist']:.3f} | {r['src_largest_copy']:.3f} |")
-    print("\n| family | swept | patch | levels | k | time s | coherence | completeness | copy nn | "
-          "copy src | autocorr |")
+        print(
+            f"| {r['family']} | {r['size']} | {r['time_median_s']:.2f} | {r['peak_rss_mib']:.0f} | "
+            f"{_cell(r['ws_mib'], '.0f')} | {r['hist_w1']:.3f} | {r['spectrum_dist']:.3f} | "
+            f"{r['autocorr_dist']:.3f} | {r['src_largest_copy']:.3f} |"
+        )
+    print(
+        "\n| family | swept | patch | levels | k | time s | coherence | completeness | copy nn | copy src | autocorr |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sweep:
-        print(f"| {r['family']} | {r['swept']} | {r['patch']} | {r['levels']} | {r['candidates']} | "
-              f"{r['time_median_s']:.2f} | {r['coherence']:.3f} | {r['completeness']:.3f} | "
-              f"{r['largest_copy']:.3f} | {r['src_largest_copy']:.3f} | {r['autocorr_dist']:.3f} |")
+        print(
+            f"| {r['family']} | {r['swept']} | {r['patch']} | {r['levels']} | {r['candidates']} | "
+            f"{r['time_median_s']:.2f} | {r['coherence']:.3f} | {r['completeness']:.3f} | "
+            f"{r['largest_copy']:.3f} | {r['src_largest_copy']:.3f} | {r['autocorr_dist']:.3f} |"
+        )
 
     print("\ntargets (fast vs exhaustive, 256 x 256):")
     for fam in args.families:
@@ -451,14 +563,21 @@ def main(argv=None) -> None:
             "completeness within 10%": fast["completeness"] <= 1.1 * ref["completeness"],
             "largest copy < 0.1": max(fast["largest_copy"], fast["src_largest_copy"]) < 0.1,
         }
-        print(f"  {fam}: " + ", ".join(f"{k} {'PASS' if ok else 'FAIL'}" for k, ok in checks.items())
-              + f"; warning {fast['warning']}")
+        print(
+            f"  {fam}: "
+            + ", ".join(f"{k} {'PASS' if ok else 'FAIL'}" for k, ok in checks.items())
+            + f"; warning {fast['warning']}"
+        )
     for r in large:
-        print(f"  {r['family']} {r['size']}: peak {r['peak_rss_mib']:.0f} MiB < 4096 MiB "
-              f"{'PASS' if r['peak_rss_mib'] < 4096 else 'FAIL'}")
+        print(
+            f"  {r['family']} {r['size']}: peak {r['peak_rss_mib']:.0f} MiB < 4096 MiB "
+            f"{'PASS' if r['peak_rss_mib'] < 4096 else 'FAIL'}"
+        )
     print(f"load average at the end {load()} (2 cores: above 2 other jobs were competing)")
-    print(f"wrote heightsynth_quality.csv/.png, heightsynth_large.csv, heightsynth_sweep.csv/.png "
-          f"to {out_dir} in {time.perf_counter() - t_all:.0f} s")
+    print(
+        f"wrote heightsynth_quality.csv/.png, heightsynth_large.csv, heightsynth_sweep.csv/.png "
+        f"to {out_dir} in {time.perf_counter() - t_all:.0f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -23,14 +23,14 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-
 from _bench import write_csv  # noqa: E402
 
 from btftorch import hfs  # noqa: E402
+from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
-from btftorch.render import Brdf, render  # noqa: E402
+from btftorch.render import render  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,14 +90,20 @@ def main() -> None:
         lights = hfs.light_matrix(configs)
         pick = spread_lights(lights, args.inputs, args.seed)
         rest = torch.tensor([i for i in range(len(lights)) if i not in set(pick.tolist())])
-        row = {"item": item, "size": f"{images.shape[-1]}x{images.shape[-2]}", "inputs": len(pick),
-               "heldout": len(rest)}
+        row = {
+            "item": item,
+            "size": f"{images.shape[-1]}x{images.shape[-2]}",
+            "inputs": len(pick),
+            "heldout": len(rest),
+        }
         t0 = time.perf_counter()
         z_b, rho_b = hfs.baseline(images[pick], configs[pick])
         row["baseline_time_s"] = time.perf_counter() - t0
         row["baseline_psnr_db"] = relight_psnr(z_b, rho_b, configs[rest], images[rest])
-        line = (f"{item:6s} {row['size']:>8s} in {len(pick)} / held out {len(rest)}: baseline "
-                f"{row['baseline_psnr_db']:.2f} dB ({row['baseline_time_s']:.2f} s)")
+        line = (
+            f"{item:6s} {row['size']:>8s} in {len(pick)} / held out {len(rest)}: baseline "
+            f"{row['baseline_psnr_db']:.2f} dB ({row['baseline_time_s']:.2f} s)"
+        )
         for name, opts in (("hfs", hfs.HfsOptions()), ("hfs_photo", photo_options())):
             t0 = time.perf_counter()
             res = hfs.solve(images[pick], configs[pick], opts=opts)
@@ -105,9 +111,11 @@ def main() -> None:
             row[f"{name}_psnr_db"] = relight_psnr(res.height, res.albedo, configs[rest], images[rest], res.brdf)
             row[f"{name}_outlier_share"] = (res.classes != 0).float().mean().item()
             row[f"{name}_specular"], row[f"{name}_roughness"] = res.brdf.specular, res.brdf.roughness
-            line += (f" | {name} {row[f'{name}_psnr_db']:.2f} dB ({row[f'{name}_time_s']:.1f} s, outliers "
-                     f"{100 * row[f'{name}_outlier_share']:.0f}%, lobe {res.brdf.specular:.3f} / "
-                     f"{res.brdf.roughness:.2f})")
+            line += (
+                f" | {name} {row[f'{name}_psnr_db']:.2f} dB ({row[f'{name}_time_s']:.1f} s, outliers "
+                f"{100 * row[f'{name}_outlier_share']:.0f}%, lobe {res.brdf.specular:.3f} / "
+                f"{res.brdf.roughness:.2f})"
+            )
         rows.append(row)
         print(line, flush=True)
     out = Path(args.out)

@@ -47,9 +47,12 @@ def main(argv=None) -> int:
     configs = torch.deg2rad(configs).float()[::3]
     lod = surfaces.build_lod(truth.height, scale=64.0, amplitude=2.0 / 64)
     camera = surfaces.Camera(position=(0.0, 0.0, 5.0), fov=math.radians(30))
-    jobs = {"render_s": lambda: render.render(truth.height, truth.albedo, configs),
-            "sphere_s": lambda: surfaces.render_geometric(surfaces.sphere(1.0), lod, camera, (0.3, 0.5, 0.8),
-                                                          size=(192, 192), albedo=truth.albedo)}
+    jobs = {
+        "render_s": lambda: render.render(truth.height, truth.albedo, configs),
+        "sphere_s": lambda: surfaces.render_geometric(
+            surfaces.sphere(1.0), lod, camera, (0.3, 0.5, 0.8), size=(192, 192), albedo=truth.albedo
+        ),
+    }
     out = {"label": args.label}
     for name, job in jobs.items():
         job()

@@ -65,17 +65,28 @@ def main(argv=None) -> int:
         for method in ("lambert", "ptm"):
             t0 = time.perf_counter()
             if method == "lambert":
-                predicted = relight.relight_lambert(relight.fit_lambert(samples.images[chosen], lights[chosen]),
-                                                    lights[held])
+                predicted = relight.relight_lambert(
+                    relight.fit_lambert(samples.images[chosen], lights[chosen]), lights[held]
+                )
             else:
                 predicted = relight.relight_ptm(relight.fit_ptm(samples.images[chosen], lights[chosen]), lights[held])
             elapsed = time.perf_counter() - t0
             predicted = gained(predicted, captured).clamp(0, 1)
-            row = {"item": item, "method": method, "lights": args.lights, "seed": args.seed, "heldout": len(held),
-                   "psnr_db": psnr(predicted, captured), "ssim": ssim(predicted, captured), "time_s": elapsed}
+            row = {
+                "item": item,
+                "method": method,
+                "lights": args.lights,
+                "seed": args.seed,
+                "heldout": len(held),
+                "psnr_db": psnr(predicted, captured),
+                "ssim": ssim(predicted, captured),
+                "time_s": elapsed,
+            }
             rows.append(row)
-            print(f"{item:6s} {method:7s} {args.lights:6d}  {len(held):7d}  {row['psnr_db']:7.2f}  {row['ssim']:.4f}  "
-                  f"{elapsed:6.2f}")
+            print(
+                f"{item:6s} {method:7s} {args.lights:6d}  {len(held):7d}  {row['psnr_db']:7.2f}  {row['ssim']:.4f}  "
+                f"{elapsed:6.2f}"
+            )
     write_csv(Path(args.out) / "bench_relight.csv", list(rows[0]) if rows else ["item"], rows)
     return 0
 

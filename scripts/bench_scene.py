@@ -35,18 +35,31 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
-
 from _bench import floats, names, save_png, write_csv  # noqa: E402
 
 from btftorch import hfs, scene, surfaces  # noqa: E402
+from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
 from btftorch.metrics import psnr, ssim  # noqa: E402
-from btftorch.pipeline import cpu_name  # noqa: E402
-from btftorch.render import Brdf, render  # noqa: E402
+from btftorch.render import render  # noqa: E402
+from btftorch.runs import cpu_name  # noqa: E402
 from btftorch.viz import scene_panels  # noqa: E402
 
-FIELDS = ["shape", "method", "tolerance_deg", "configs_needed", "configs_full", "psnr_db", "ssim",
-          "time_geometric_s", "time_btf_synthesis_s", "time_btf_shading_s", "size", "threads", "torch_version"]
+FIELDS = [
+    "shape",
+    "method",
+    "tolerance_deg",
+    "configs_needed",
+    "configs_full",
+    "psnr_db",
+    "ssim",
+    "time_geometric_s",
+    "time_btf_synthesis_s",
+    "time_btf_shading_s",
+    "size",
+    "threads",
+    "torch_version",
+]
 QUADRICS = {"plane": lambda r: surfaces.plane(), "sphere": surfaces.sphere, "cylinder": surfaces.cylinder}
 
 
@@ -74,39 +87,72 @@ def main() -> None:
     rec = hfs.solve(samples, cfg_in.float())
     lod = surfaces.build_lod(truth.height, scale=args.texels_per_unit, amplitude=1 / args.texels_per_unit)
     camera = surfaces.Camera(position=(0.0, 0.0, 5.0), fov=math.radians(30))
-    light = (math.sin(math.radians(50)) * math.cos(math.radians(30)),
-             math.sin(math.radians(50)) * math.sin(math.radians(30)), math.cos(math.radians(50)))
+    light = (
+        math.sin(math.radians(50)) * math.cos(math.radians(30)),
+        math.sin(math.radians(50)) * math.sin(math.radians(30)),
+        math.cos(math.radians(50)),
+    )
     size = (args.size, args.size)
     rows, panels = [], []
     for shape in names(args.shapes):
         t0 = time.perf_counter()
-        geo = surfaces.render_geometric(QUADRICS[shape](1.0), lod, camera, light, albedo=truth.albedo, brdf=brdf,
-                                        size=size)
+        geo = surfaces.render_geometric(
+            QUADRICS[shape](1.0), lod, camera, light, albedo=truth.albedo, brdf=brdf, size=size
+        )
         t_geo = time.perf_counter() - t0
         for method in names(args.methods):
             tolerances = floats(args.tolerances) if method == "render" else [args.blockcopy_tolerance]
             for tol in tolerances:
-                out = scene.render_btf(shape, lod, camera, light, samples=samples, sample_configs=cfg_in, size=size,
-                                       tolerance=math.radians(tol), height=rec.height, albedo=rec.albedo,
-                                       brdf=rec.brdf, method=method, k=3)
+                out = scene.render_btf(
+                    shape,
+                    lod,
+                    camera,
+                    light,
+                    samples=samples,
+                    sample_configs=cfg_in,
+                    size=size,
+                    tolerance=math.radians(tol),
+                    height=rec.height,
+                    albedo=rec.albedo,
+                    brdf=rec.brdf,
+                    method=method,
+                    k=3,
+                )
                 m = geo.mask
                 a, b = out.images.clamp(0, 1), geo.images.clamp(0, 1)
-                row = dict(shape=shape, method=method, tolerance_deg=tol, configs_needed=len(out.configs),
-                           configs_full=81 * 81, psnr_db=psnr(a[:, m][None], b[:, m][None]),
-                           ssim=ssim(a[None], b[None]), time_geometric_s=t_geo,
-                           time_btf_synthesis_s=out.time_synthesis_s, time_btf_shading_s=out.time_shading_s,
-                           size=args.size, threads=torch.get_num_threads(), torch_version=torch.__version__)
+                row = dict(
+                    shape=shape,
+                    method=method,
+                    tolerance_deg=tol,
+                    configs_needed=len(out.configs),
+                    configs_full=81 * 81,
+                    psnr_db=psnr(a[:, m][None], b[:, m][None]),
+                    ssim=ssim(a[None], b[None]),
+                    time_geometric_s=t_geo,
+                    time_btf_synthesis_s=out.time_synthesis_s,
+                    time_btf_shading_s=out.time_shading_s,
+                    size=args.size,
+                    threads=torch.get_num_threads(),
+                    torch_version=torch.__version__,
+                )
                 rows.append(row)
-                print(f"{shape:8s} {method:9s} tol {tol:5.1f} deg: {row['configs_needed']:5d} configurations, "
-                      f"PSNR {row['psnr_db']:5.2f} dB, SSIM {row['ssim']:.3f}; geometric {t_geo:.2f} s, BTF "
-                      f"synthesis {out.time_synthesis_s:.1f} s + shading {out.time_shading_s:.2f} s", flush=True)
+                print(
+                    f"{shape:8s} {method:9s} tol {tol:5.1f} deg: {row['configs_needed']:5d} configurations, "
+                    f"PSNR {row['psnr_db']:5.2f} dB, SSIM {row['ssim']:.3f}; geometric {t_geo:.2f} s, BTF "
+                    f"synthesis {out.time_synthesis_s:.1f} s + shading {out.time_shading_s:.2f} s",
+                    flush=True,
+                )
                 if method == names(args.methods)[-1] and tol == tolerances[-1]:
                     panels.append((f"{shape} ({method}, {tol:g} deg)", geo.images, out.images))
     out_dir = Path(args.out)
     write_csv(out_dir / "bench_scene.csv", FIELDS, rows)
     scene_panels(out_dir / "scenes.png", panels, title="geometric (ray cast true relief) | BTF | |difference| x 4")
-    chart(out_dir, rows, f"{args.size}^2 pictures, {args.table}^2 stones table; {cpu_name()}, "
-                         f"{torch.get_num_threads()} threads, torch {torch.__version__}")
+    chart(
+        out_dir,
+        rows,
+        f"{args.size}^2 pictures, {args.table}^2 stones table; {cpu_name()}, "
+        f"{torch.get_num_threads()} threads, torch {torch.__version__}",
+    )
     print(f"wrote {out_dir}/bench_scene.csv, bench_scene.png, scenes.png")
 
 
@@ -118,12 +164,13 @@ def chart(out: Path, rows: list[dict], info: str) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for i, shape in enumerate(sorted({r["shape"] for r in rows})):
-        pts = sorted((r for r in rows if r["shape"] == shape and r["method"] == "render"),
-                     key=lambda r: r["tolerance_deg"])
-        axes[0].plot([r["tolerance_deg"] for r in pts], [r["configs_needed"] for r in pts], "o-", color=f"C{i}",
-                     label=shape)
-        axes[1].plot([r["tolerance_deg"] for r in pts], [r["psnr_db"] for r in pts], "o-", color=f"C{i}",
-                     label=shape)
+        pts = sorted(
+            (r for r in rows if r["shape"] == shape and r["method"] == "render"), key=lambda r: r["tolerance_deg"]
+        )
+        axes[0].plot(
+            [r["tolerance_deg"] for r in pts], [r["configs_needed"] for r in pts], "o-", color=f"C{i}", label=shape
+        )
+        axes[1].plot([r["tolerance_deg"] for r in pts], [r["psnr_db"] for r in pts], "o-", color=f"C{i}", label=shape)
     axes[0].axhline(81 * 81, color="gray", ls="--", label="ubo81 x ubo81")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("configurations needed")

@@ -53,7 +53,6 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
-
 from _bench import floats, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
 from btftorch import surfaces as S  # noqa: E402
@@ -61,10 +60,29 @@ from btftorch.datasets import synthetic_truth  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
 from btftorch.viz import display  # noqa: E402
 
-FIELDS = ["scene", "size", "step", "method", "runs", "time_median_s", "time_all_s", "ratio", "view_steps",
-          "shadow_steps", "hit_share", "shadow_share", "psnr_vs_other_db", "shadow_diff_share",
-          "hit_diff_share", "mask_diff_share", "psnr_vs_ref_db", "shadow_diff_vs_ref", "peak_rss_mib",
-          "ws_mib", "load_avg"]
+FIELDS = [
+    "scene",
+    "size",
+    "step",
+    "method",
+    "runs",
+    "time_median_s",
+    "time_all_s",
+    "ratio",
+    "view_steps",
+    "shadow_steps",
+    "hit_share",
+    "shadow_share",
+    "psnr_vs_other_db",
+    "shadow_diff_share",
+    "hit_diff_share",
+    "mask_diff_share",
+    "psnr_vs_ref_db",
+    "shadow_diff_vs_ref",
+    "peak_rss_mib",
+    "ws_mib",
+    "load_avg",
+]
 LIGHT = (-0.5, 0.6, 0.6)
 
 
@@ -110,10 +128,12 @@ def timed(render, repeats: int) -> tuple[list[float], S.GeometricRender, float, 
 def compare(a: S.GeometricRender, b: S.GeometricRender) -> dict:
     both = a.mask & b.mask
     far = (a.point - b.point).norm(dim=0) > 0.05
-    return {"psnr": psnr(a.images[None], b.images[None]),
-            "shadow": float((a.shadow ^ b.shadow)[both].float().mean()),
-            "hit": float(far[both].float().mean()),
-            "mask": float((a.mask ^ b.mask).float().mean())}
+    return {
+        "psnr": psnr(a.images[None], b.images[None]),
+        "shadow": float((a.shadow ^ b.shadow)[both].float().mean()),
+        "hit": float(far[both].float().mean()),
+        "mask": float((a.mask ^ b.mask).float().mean()),
+    }
 
 
 def pictures(path: Path, name: str, lod: S.GeometricRender, fixed: S.GeometricRender, step: float, info: str):
@@ -124,8 +144,11 @@ def pictures(path: Path, name: str, lod: S.GeometricRender, fixed: S.GeometricRe
 
     diff = ((lod.images - fixed.images).abs() * 10).clamp(0, 1)
     fig, axs = plt.subplots(1, 3, figsize=(15, 5.4))
-    for ax, img, title in zip(axs, (display(lod.images), display(fixed.images), diff.permute(1, 2, 0)),
-                              ("lod", "fixed", "10 x |lod - fixed| (linear)")):
+    for ax, img, title in zip(
+        axs,
+        (display(lod.images), display(fixed.images), diff.permute(1, 2, 0)),
+        ("lod", "fixed", "10 x |lod - fixed| (linear)"),
+    ):
         ax.imshow(img.numpy(), interpolation="nearest")
         ax.set_title(f"{name}, {title}, step {step:g} texel", fontsize=10)
         ax.axis("off")
@@ -163,8 +186,9 @@ def chart(path: Path, rows: list[dict], info: str) -> None:
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--scenes", default="sphere,cylinder,plane")
     p.add_argument("--size", type=int, default=512, help="image side (pixels)")
     p.add_argument("--steps", default="0.05,0.025,0.0125", help="steps (texels) of the sweep")
@@ -194,9 +218,12 @@ def main(argv=None) -> None:
     truth = synthetic_truth("stones", (256, 256), seed=0)
     lod = S.build_lod(truth.height, scale=1.0, amplitude=args.amplitude)
     size = (args.size, args.size)
-    print(f"btftorch surfaces benchmark: {args.size}x{args.size}, stones 256^2 table, amplitude "
-          f"{args.amplitude:g} (relief 0..{args.amplitude * float(lod.levels[0]):.1f}), shadows on; steps "
-          f"{args.steps}; {info}; load average {load()}", flush=True)
+    print(
+        f"btftorch surfaces benchmark: {args.size}x{args.size}, stones 256^2 table, amplitude "
+        f"{args.amplitude:g} (relief 0..{args.amplitude * float(lod.levels[0]):.1f}), shadows on; steps "
+        f"{args.steps}; {info}; load average {load()}",
+        flush=True,
+    )
     # Warm-up: thread pool and allocator, outside the timings.
     S.render_geometric(S.sphere(128.0), lod, scenes()["sphere"][1], LIGHT, albedo=truth.albedo, size=(32, 32))
     rows, t_all = [], time.perf_counter()
@@ -205,52 +232,90 @@ def main(argv=None) -> None:
         results = {}
         for step in args.steps:
             for method in ("lod", "fixed"):
-                render = lambda: S.render_geometric(quadric, lod, camera, LIGHT, albedo=truth.albedo,  # noqa: E731
-                                                    method=method, step=step, size=size)
+                render = lambda: S.render_geometric(  # noqa: E731
+                    quadric,
+                    lod,
+                    camera,
+                    LIGHT,
+                    albedo=truth.albedo,
+                    method=method,
+                    step=step,
+                    size=size,
+                )
                 times, res, peak, ws = timed(render, args.repeats)
                 results[step, method] = res
-                rows.append(dict(scene=name, size=args.size, step=step, method=method, runs=args.repeats,
-                                 time_median_s=statistics.median(times),
-                                 time_all_s=" ".join(f"{t:.3f}" for t in times), view_steps=res.view_steps,
-                                 shadow_steps=res.shadow_steps, hit_share=float(res.mask.float().mean()),
-                                 shadow_share=float(res.shadow.float().mean()), peak_rss_mib=peak, ws_mib=ws,
-                                 load_avg=load()))
-                print(f"[{name}] step {step:g} {method:5s} {rows[-1]['time_median_s']:7.2f} s  work "
-                      f"{res.view_steps + res.shadow_steps:>10d}  peak {peak:.0f} MiB", flush=True)
+                rows.append(
+                    dict(
+                        scene=name,
+                        size=args.size,
+                        step=step,
+                        method=method,
+                        runs=args.repeats,
+                        time_median_s=statistics.median(times),
+                        time_all_s=" ".join(f"{t:.3f}" for t in times),
+                        view_steps=res.view_steps,
+                        shadow_steps=res.shadow_steps,
+                        hit_share=float(res.mask.float().mean()),
+                        shadow_share=float(res.shadow.float().mean()),
+                        peak_rss_mib=peak,
+                        ws_mib=ws,
+                        load_avg=load(),
+                    )
+                )
+                print(
+                    f"[{name}] step {step:g} {method:5s} {rows[-1]['time_median_s']:7.2f} s  work "
+                    f"{res.view_steps + res.shadow_steps:>10d}  peak {peak:.0f} MiB",
+                    flush=True,
+                )
             lod_row, fixed_row = rows[-2], rows[-1]
             fig = compare(results[step, "lod"], results[step, "fixed"])
             lod_row["ratio"] = fixed_row["time_median_s"] / lod_row["time_median_s"]
             for r in (lod_row, fixed_row):
-                r.update(psnr_vs_other_db=fig["psnr"], shadow_diff_share=fig["shadow"], hit_diff_share=fig["hit"],
-                         mask_diff_share=fig["mask"])
+                r.update(
+                    psnr_vs_other_db=fig["psnr"],
+                    shadow_diff_share=fig["shadow"],
+                    hit_diff_share=fig["hit"],
+                    mask_diff_share=fig["mask"],
+                )
         ref = results[args.steps[-1], "fixed"]
         for r in rows:
             if r["scene"] == name:
                 fig = compare(results[r["step"], r["method"]], ref)
                 r.update(psnr_vs_ref_db=fig["psnr"], shadow_diff_vs_ref=fig["shadow"])
-        pictures(out / f"bench_surfaces_{name}.png", name, results[args.target_step, "lod"],
-                 results[args.target_step, "fixed"], args.target_step, info)
+        pictures(
+            out / f"bench_surfaces_{name}.png",
+            name,
+            results[args.target_step, "lod"],
+            results[args.target_step, "fixed"],
+            args.target_step,
+            info,
+        )
 
     write_csv(out / "bench_surfaces.csv", FIELDS, rows)
     chart(out / "bench_surfaces.png", rows, f"surfaces: {args.size}^2, stones, shadows on; {info}")
     print(f"\nref = the finest fixed picture of the scene (step {args.steps[-1]:g}); diffs among pixels both hit")
-    print("| scene | step | method | time s | ratio | work | PSNR lod/fixed dB | shadow diff | hit diff | "
-          "mask diff | PSNR vs ref dB | shadow diff vs ref | peak MiB |")
+    print(
+        "| scene | step | method | time s | ratio | work | PSNR lod/fixed dB | shadow diff | hit diff | "
+        "mask diff | PSNR vs ref dB | shadow diff vs ref | peak MiB |"
+    )
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         ratio = f"{r['ratio']:.2f}" if "ratio" in r else ""
-        print(f"| {r['scene']} | {r['step']:g} | {r['method']} | {r['time_median_s']:.2f} | {ratio} | "
-              f"{r['view_steps'] + r['shadow_steps']} | {r['psnr_vs_other_db']:.1f} | "
-              f"{100 * r['shadow_diff_share']:.3f}% | {100 * r['hit_diff_share']:.3f}% | "
-              f"{100 * r['mask_diff_share']:.3f}% | {r['psnr_vs_ref_db']:.1f} | "
-              f"{100 * r['shadow_diff_vs_ref']:.3f}% | {r['peak_rss_mib']:.0f} |")
+        print(
+            f"| {r['scene']} | {r['step']:g} | {r['method']} | {r['time_median_s']:.2f} | {ratio} | "
+            f"{r['view_steps'] + r['shadow_steps']} | {r['psnr_vs_other_db']:.1f} | "
+            f"{100 * r['shadow_diff_share']:.3f}% | {100 * r['hit_diff_share']:.3f}% | "
+            f"{100 * r['mask_diff_share']:.3f}% | {r['psnr_vs_ref_db']:.1f} | "
+            f"{100 * r['shadow_diff_vs_ref']:.3f}% | {r['peak_rss_mib']:.0f} |"
+        )
     print(f"\ntarget (lod >= 5 x faster than fixed at step {args.target_step:g}):")
     for r in rows:
         if r["method"] == "lod" and r["step"] == args.target_step:
             print(f"  {r['scene']}: {r['ratio']:.2f} x  {'PASS' if r['ratio'] >= 5 else 'FAIL'}")
     print(f"load average at the end {load()} (2 cores: above 2 other jobs were competing)")
-    print(f"wrote bench_surfaces.csv/.png and bench_surfaces_<scene>.png to {out} in "
-          f"{time.perf_counter() - t_all:.0f} s")
+    print(
+        f"wrote bench_surfaces.csv/.png and bench_surfaces_<scene>.png to {out} in {time.perf_counter() - t_all:.0f} s"
+    )
 
 
 if __name__ == "__main__":

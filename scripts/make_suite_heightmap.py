@@ -25,14 +25,15 @@ def dimples(size: int = 64, period: int = 16, radius: float = 6.5, amplitude: fl
     """The height map (size, size), float32; size must be a multiple of 2 * period."""
     if size % (2 * period):
         raise ValueError(f"size {size} must be a multiple of 2 x period {period} to tile")
-    y, x = torch.meshgrid(torch.arange(size, dtype=torch.float64) + 0.5,
-                          torch.arange(size, dtype=torch.float64) + 0.5, indexing="ij")
+    y, x = torch.meshgrid(
+        torch.arange(size, dtype=torch.float64) + 0.5, torch.arange(size, dtype=torch.float64) + 0.5, indexing="ij"
+    )
     row = torch.floor(y / period)
     shift = (row % 2) * (period / 2)
     dx = torch.remainder(x - shift, period) - period / 2
     dy = torch.remainder(y, period) - period / 2
     r2 = dx.square() + dy.square()
-    cap = torch.sqrt(torch.clamp(radius ** 2 - r2, min=0.0))  # a spherical cap below the plane
+    cap = torch.sqrt(torch.clamp(radius**2 - r2, min=0.0))  # a spherical cap below the plane
     ripple = 0.35 * radius * torch.sin(2 * math.pi * (x + 2 * y) / size)
     h = -cap + ripple
     h = h - h.mean()

@@ -66,8 +66,14 @@ from _bench import write_bytes, write_csv  # noqa: E402
 REFERENCE = ROOT / "benchmarks" / "regression_reference.json"
 
 #: Tiny sizes every synthetic job shares (synthetic only: heightmap and folder have no size or samples).
-TINY_SOLVER = ["configs=ubo81:729", "solver.max_iter=5", "solver.stages=1", "solver.heldout=4",
-               "heightsynth.size=[32,32]", "btfsynth.block_sizes=[8,4]"]
+TINY_SOLVER = [
+    "configs=ubo81:729",
+    "solver.max_iter=5",
+    "solver.stages=1",
+    "solver.heldout=4",
+    "heightsynth.size=[32,32]",
+    "btfsynth.block_sizes=[8,4]",
+]
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=6", *TINY_SOLVER]
 
 #: name -> overrides. "{run}" is this run's folder (a folder job reads an earlier job's samples).
@@ -81,13 +87,27 @@ JOBS: dict[str, list[str]] = {
     # a height map given as a file (64 x 64, shipped beside the suite configs)
     "heightmap_dimples_fast": ["suite=heightmap_dimples", "preset=fast", "dataset.samples.count=6", *TINY_SOLVER],
     # every stage: height synthesis and the scene too, block copying
-    "bumps_diffuse_all_stages": ["suite=bumps_diffuse", "preset=fast", *TINY, "btfsynth.method=blockcopy",
-                                 "stages=[dataset,hfs,heightsynth,btfsynth,scene]", "heightsynth.size=[32,32]",
-                                 "scene.size=[24,24]", "scene.shapes=[plane,sphere]", "scene.tolerance_deg=30",
-                                 "scene.texels_per_unit=16"],
+    "bumps_diffuse_all_stages": [
+        "suite=bumps_diffuse",
+        "preset=fast",
+        *TINY,
+        "btfsynth.method=blockcopy",
+        "stages=[dataset,hfs,heightsynth,btfsynth,scene]",
+        "heightsynth.size=[32,32]",
+        "scene.size=[24,24]",
+        "scene.shapes=[plane,sphere]",
+        "scene.tolerance_deg=30",
+        "scene.texels_per_unit=16",
+    ],
     # a folder dataset (the samples the first job wrote, as captured photos) with solver=hfs_photo
-    "folder_photo_fast": ["dataset=folder", "solver=hfs_photo", "preset=fast",
-                          "dataset.path={run}/stones_glossy_fast/samples", "dataset.downsample=1", *TINY_SOLVER],
+    "folder_photo_fast": [
+        "dataset=folder",
+        "solver=hfs_photo",
+        "preset=fast",
+        "dataset.path={run}/stones_glossy_fast/samples",
+        "dataset.downsample=1",
+        *TINY_SOLVER,
+    ],
 }
 
 #: (pattern on the dotted figure name, rule); the first match wins. Numbers only: strings,
@@ -174,18 +194,19 @@ def describe(rule: dict) -> str:
     tol_text = " + ".join(tol) or "0"
     if d == "info" and not tol:
         return "information: listed when it changes, never a failure"
-    return {"higher": f"higher is better: may not drop by more than {tol_text}",
-            "lower": f"lower is better: may not grow by more than {tol_text}",
-            "time": f"time: may not grow by more than {tol_text}",
-            "same": "must be equal",
-            "info": f"information: listed when it moves by more than {tol_text}, never a failure",
-            "ignore": "not compared"}[d]
+    return {
+        "higher": f"higher is better: may not drop by more than {tol_text}",
+        "lower": f"lower is better: may not grow by more than {tol_text}",
+        "time": f"time: may not grow by more than {tol_text}",
+        "same": "must be equal",
+        "info": f"information: listed when it moves by more than {tol_text}, never a failure",
+        "ignore": "not compared",
+    }[d]
 
 
 def job_figures(metrics: dict) -> dict:
     """The comparable figures of one job: status, total time and every stage figure, flattened."""
-    figures: dict = {"status": "failed" if metrics.get("failure") else
-                     ("skipped" if metrics.get("skipped") else "ok")}
+    figures: dict = {"status": "failed" if metrics.get("failure") else ("skipped" if metrics.get("skipped") else "ok")}
     if "time_total_s" in metrics:
         figures["time_total_s"] = metrics["time_total_s"]
     for key, value in flatten(metrics.get("stages") or {}).items():
@@ -292,8 +313,17 @@ def compare(reference: dict, current: dict, *, strict_times: bool = False, jobs:
         for key in sorted(set(ref_settings) | set(cur_settings)):
             a, b = ref_settings.get(key, _ABSENT), cur_settings.get(key, _ABSENT)
             if a != b:
-                rows.append(_row(job, f"setting {key}", a, b, "setting", "the job is no longer the same: "
-                                 "--update with a reason if intended", "must be equal"))
+                rows.append(
+                    _row(
+                        job,
+                        f"setting {key}",
+                        a,
+                        b,
+                        "setting",
+                        "the job is no longer the same: --update with a reason if intended",
+                        "must be equal",
+                    )
+                )
         figures = cur.get("figures") or {}
         load = load_factor(ref.get("calibration_s"), cur.get("calibration_s")) if times else 1.0
         for name, stored in sorted((ref.get("figures") or {}).items()):
@@ -301,8 +331,10 @@ def compare(reference: dict, current: dict, *, strict_times: bool = False, jobs:
             verdict, delta = compare_figure(name, stored, value, times=times, load=load)
             if name == "status" and verdict == "regressed" and value == "failed":
                 verdict = "failed"
-                delta = f"{stored.get('value')!r} -> 'failed' at {figures.get('failure.stage')}: " \
-                        f"{cur.get('failure_message', '')}"
+                delta = (
+                    f"{stored.get('value')!r} -> 'failed' at {figures.get('failure.stage')}: "
+                    f"{cur.get('failure_message', '')}"
+                )
             rows.append(_row(job, name, stored.get("value"), value, verdict, delta, stored.get("rule", "")))
         for name in sorted(set(figures) - set(ref.get("figures") or {})):
             if rule_for(name, figures[name])["direction"] != "ignore":
@@ -311,8 +343,15 @@ def compare(reference: dict, current: dict, *, strict_times: bool = False, jobs:
 
 
 def _row(job, figure, ref, cur, verdict, delta, rule) -> dict:
-    return {"job": job, "figure": figure, "reference": ref, "current": cur, "verdict": verdict, "delta": delta,
-            "rule": rule}
+    return {
+        "job": job,
+        "figure": figure,
+        "reference": ref,
+        "current": cur,
+        "verdict": verdict,
+        "delta": delta,
+        "rule": rule,
+    }
 
 
 def load_factor(then: float | None, now: float | None, *, lo: float = 1.0, hi: float = 4.0) -> float:
@@ -355,15 +394,20 @@ def make_reference(current: dict, old: dict | None, *, reason: str, jobs: list[s
             entry = reference_entry(key, value, kept.get(key))
             if entry is not None:
                 figures[key] = entry
-        out_jobs[name] = {"overrides": job.get("overrides", []), "calibration_s": job.get("calibration_s"),
-                          "settings": job.get("settings", {}), "figures": figures}
-    history = list(old.get("history") or []) + [{"date": now, "reason": reason, "git": git_describe(),
-                                                 "jobs": sorted(jobs) if jobs is not None else "all"}]
+        out_jobs[name] = {
+            "overrides": job.get("overrides", []),
+            "calibration_s": job.get("calibration_s"),
+            "settings": job.get("settings", {}),
+            "figures": figures,
+        }
+    history = list(old.get("history") or []) + [
+        {"date": now, "reason": reason, "git": git_describe(), "jobs": sorted(jobs) if jobs is not None else "all"}
+    ]
     return {
         "about": "Reference figures of scripts/regress.py (a small subset of the suite at tiny sizes). Each "
-                 "figure: value, direction (higher | lower | time | same | info), tolerance abs + rel x "
-                 "|value|, and the rule in words. Rewrite with scripts/regress.py --update --reason '...'; "
-                 "edit a tolerance here by hand and --update keeps it.",
+        "figure: value, direction (higher | lower | time | same | info), tolerance abs + rel x "
+        "|value|, and the rule in words. Rewrite with scripts/regress.py --update --reason '...'; "
+        "edit a tolerance here by hand and --update keeps it.",
         "updated": now,
         "reason": reason,
         "history": history,
@@ -375,10 +419,15 @@ def make_reference(current: dict, old: dict | None, *, reason: str, jobs: list[s
 
 def git_describe() -> str:
     try:
-        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        head = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return ""
@@ -392,7 +441,7 @@ def portable(value, run_dir: Path):
     if isinstance(value, str):
         for path, tag in ((str(run_dir), "{run}"), (str(ROOT), "{repo}")):
             if path and value.startswith(path):
-                value = tag + value[len(path):]
+                value = tag + value[len(path) :]
         return value
     if isinstance(value, list):
         return [portable(v, run_dir) for v in value]
@@ -462,8 +511,11 @@ def run_jobs(names: list[str], run_dir: Path) -> dict:
         missing = [p for p in plain.suite.requires if not Path(p).exists()]
         message = ""
         if missing:
-            metrics = {"machine": current["machine"], "stages": {},
-                       "skipped": {"reason": plain.suite.note, "missing": missing}}
+            metrics = {
+                "machine": current["machine"],
+                "stages": {},
+                "skipped": {"reason": plain.suite.note, "missing": missing},
+            }
             write_bytes(out / "metrics.json", json.dumps(metrics, indent=2).encode())
         else:
             try:
@@ -474,12 +526,19 @@ def run_jobs(names: list[str], run_dir: Path) -> dict:
                 metrics = json.loads(path.read_text()) if path.is_file() else {"failure": {"stage": "?"}}
         elapsed = time.perf_counter() - t0
         calibration = 0.5 * (calibration + calibrate())  # before and after the job
-        current["jobs"][name] = {"overrides": list(JOBS[name]), "settings": settings_of(cfg, run_dir),
-                                 "figures": job_figures(metrics), "failure_message": message,
-                                 "calibration_s": calibration}
+        current["jobs"][name] = {
+            "overrides": list(JOBS[name]),
+            "settings": settings_of(cfg, run_dir),
+            "figures": job_figures(metrics),
+            "failure_message": message,
+            "calibration_s": calibration,
+        }
         status = current["jobs"][name]["figures"]["status"]
-        print(f"  {name}: {status} in {elapsed:.1f} s (calibration {calibration:.3f} s)"
-              f"{(' - ' + message) if message else ''}", flush=True)
+        print(
+            f"  {name}: {status} in {elapsed:.1f} s (calibration {calibration:.3f} s)"
+            f"{(' - ' + message) if message else ''}",
+            flush=True,
+        )
     current["total_time_s"] = time.perf_counter() - start
     write_bytes(run_dir / "current.json", json.dumps(current, indent=2, default=str).encode())
     return current
@@ -509,22 +568,31 @@ def print_table(rows: list[dict], *, every: bool = False) -> None:
     if not shown:
         print("nothing moved beyond its tolerance")
         return
-    widths = [max(len(h), *(len(_short(r[k])) for r in shown)) for h, k in
-              (("job", "job"), ("figure", "figure"), ("reference", "reference"), ("now", "current"),
-               ("verdict", "verdict"))]
+    widths = [
+        max(len(h), *(len(_short(r[k])) for r in shown))
+        for h, k in (
+            ("job", "job"),
+            ("figure", "figure"),
+            ("reference", "reference"),
+            ("now", "current"),
+            ("verdict", "verdict"),
+        )
+    ]
     widths = [min(w, 48) for w in widths]
     head = ["job", "figure", "reference", "now", "verdict", "delta / rule"]
     print("  ".join(h.ljust(w) for h, w in zip(head, widths)) + "  " + head[-1])
     for r in shown:
         cells = [_short(r[k]) for k in ("job", "figure", "reference", "current", "verdict")]
-        tail = r["delta"] + (f" [{r['rule']}]" if r["verdict"] in FAILING + (SLOWER, "improved", "moved") and r["rule"]
-                             else "")
+        tail = r["delta"] + (
+            f" [{r['rule']}]" if r["verdict"] in FAILING + (SLOWER, "improved", "moved") and r["rule"] else ""
+        )
         print("  ".join(c[:w].ljust(w) for c, w in zip(cells, widths)) + "  " + tail)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--jobs", help=f"comma-separated subset of: {', '.join(JOBS)}")
     p.add_argument("--out", help="run folder (default outputs/regress/DATE_TIME)")
     p.add_argument("--reference", default=str(REFERENCE))
@@ -533,11 +601,14 @@ def main(argv=None) -> int:
     p.add_argument("--reason", help="why the reference changes (stored with the date)")
     p.add_argument("--all", action="store_true", help="print every figure, not only those that moved")
     p.add_argument("--strict-times", action="store_true", help="compare times even on another machine")
-    p.add_argument("--fail-on-times", action="store_true",
-                   help="a time past its tolerance fails the run (by hand on a quiet machine; never in CI)")
+    p.add_argument(
+        "--fail-on-times",
+        action="store_true",
+        help="a time past its tolerance fails the run (by hand on a quiet machine; never in CI)",
+    )
     args = p.parse_args(argv)
     if args.update and not (args.reason and args.reason.strip()):
-        p.error("--update needs --reason \"...\" (stored in the reference with the date)")
+        p.error('--update needs --reason "..." (stored in the reference with the date)')
     names = list(JOBS) if not args.jobs else [n.strip() for n in args.jobs.split(",") if n.strip()]
     unknown = [n for n in names if n not in JOBS]
     if unknown:
@@ -558,8 +629,11 @@ def main(argv=None) -> int:
         print(f"ran in {current['total_time_s']:.1f} s")
     subset = names if args.jobs else None
     if args.update:
-        bad = [n for n, j in current["jobs"].items() if (subset is None or n in subset)
-               and j["figures"].get("status") == "failed"]
+        bad = [
+            n
+            for n, j in current["jobs"].items()
+            if (subset is None or n in subset) and j["figures"].get("status") == "failed"
+        ]
         if bad:
             first = current["jobs"][bad[0]].get("failure_message")
             print(f"regress.py: not updating: {', '.join(bad)} failed ({first})")
@@ -569,28 +643,41 @@ def main(argv=None) -> int:
         print(f"wrote {reference_path} ({len(new['jobs'])} jobs): {args.reason.strip()}")
         return 0
     if reference is None:
-        print(f"regress.py: no reference at {reference_path}: run with --update --reason \"first reference\"")
+        print(f'regress.py: no reference at {reference_path}: run with --update --reason "first reference"')
         return 2
     if not machine_matches(reference.get("machine") or {}, current.get("machine") or {}):
         ref_m, cur_m = reference.get("machine") or {}, current.get("machine") or {}
-        print("note: the reference was written on " + ", ".join(f"{k} {ref_m.get(k)}" for k in MACHINE_KEYS)
-              + "; this run: " + ", ".join(f"{k} {cur_m.get(k)}" for k in MACHINE_KEYS)
-              + (": times compared anyway (--strict-times)" if args.strict_times else ": times not compared"))
+        print(
+            "note: the reference was written on "
+            + ", ".join(f"{k} {ref_m.get(k)}" for k in MACHINE_KEYS)
+            + "; this run: "
+            + ", ".join(f"{k} {cur_m.get(k)}" for k in MACHINE_KEYS)
+            + (": times compared anyway (--strict-times)" if args.strict_times else ": times not compared")
+        )
     rows = compare(reference, current, strict_times=args.strict_times, jobs=subset)
     print_table(rows, every=args.all)
-    write_csv(run_dir / "regress.csv", ["job", "figure", "reference", "current", "verdict", "delta", "rule"],
-              [{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()} for r in rows])
+    write_csv(
+        run_dir / "regress.csv",
+        ["job", "figure", "reference", "current", "verdict", "delta", "rule"],
+        [{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()} for r in rows],
+    )
     bad = failed(rows, times_fail=args.fail_on_times)
     counts = {v: sum(r["verdict"] == v for r in rows) for v in sorted({r["verdict"] for r in rows})}
-    print(f"{len(rows)} figures: " + ", ".join(f"{n} {v}" for v, n in counts.items())
-          + f"; reference of {reference.get('updated', '?')} ({reference.get('reason', '')})")
+    print(
+        f"{len(rows)} figures: "
+        + ", ".join(f"{n} {v}" for v, n in counts.items())
+        + f"; reference of {reference.get('updated', '?')} ({reference.get('reason', '')})"
+    )
     print(f"details: {run_dir / 'regress.csv'}; report: scripts/report.py {run_dir}")
     slower = [r for r in rows if r["verdict"] == SLOWER]
     if slower and not args.fail_on_times:
         print(f"{len(slower)} time(s) past their tolerance, reported only (--fail-on-times makes them fail)")
     if bad:
-        print(f"REGRESSION: {len(bad)} figure(s) failed their tolerance: "
-              + ", ".join(f"{r['job']} {r['figure']}" for r in bad[:10]) + (" ..." if len(bad) > 10 else ""))
+        print(
+            f"REGRESSION: {len(bad)} figure(s) failed their tolerance: "
+            + ", ".join(f"{r['job']} {r['figure']}" for r in bad[:10])
+            + (" ..." if len(bad) > 10 else "")
+        )
         return 1
     print("no regression")
     return 0

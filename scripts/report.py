@@ -65,20 +65,31 @@ THUMBNAILS = [
 #: Where scripts/bench_hfs.py --part stability writes its CSV (searched when --stability is not given).
 STABILITY_PLACES = ["outputs/bench_hfs/bench_hfs_stability.csv", "docs/benchmarks/bench_hfs_stability.csv"]
 STAGE_ORDER = ["dataset", "hfs", "heightsynth", "btfsynth", "scene"]
-STAGE_COLORS = {"dataset": "#8da0cb", "hfs": "#66c2a5", "heightsynth": "#e5c494", "btfsynth": "#fc8d62",
-                "scene": "#a6d854"}
+STAGE_COLORS = {
+    "dataset": "#8da0cb",
+    "hfs": "#66c2a5",
+    "heightsynth": "#e5c494",
+    "btfsynth": "#fc8d62",
+    "scene": "#a6d854",
+}
 PRESET_COLORS = {"fast": "#1b9e77", "balanced": "#7570b3", "best": "#d95f02", "none": "#666666"}
 PRESET_ORDER = ["fast", "balanced", "best"]
 #: Settings a stability sweep varies one at a time (btftorch --multirun +experiment=stability_*):
 #: override key -> axis label.
-STABILITY_KEYS = {"dataset.noise": "sample noise (sigma)", "dataset.samples.max_theta_l": "highest light (deg from normal)",
-                  "dataset.samples.count": "samples (images)", "dataset.samples.calibration_deg": "light calibration error (deg)",
-                  "dataset.brdf.specular": "specular strength"}
+STABILITY_KEYS = {
+    "dataset.noise": "sample noise (sigma)",
+    "dataset.samples.max_theta_l": "highest light (deg from normal)",
+    "dataset.samples.count": "samples (images)",
+    "dataset.samples.calibration_deg": "light calibration error (deg)",
+    "dataset.brdf.specular": "specular strength",
+}
 #: The figure of each stage a stability sweep charts: (figure key, label, stage).
-STABILITY_FIGURES = [("normal_mean_deg", "hfs: normal error, mean (deg)"),
-                     ("synth_coherence", "heightsynth: coherence"),
-                     ("btf_psnr_db", "btfsynth: held-out PSNR (dB)"),
-                     ("btf_psnr_shadow_db", "btfsynth: PSNR in cast shadow (dB)")]
+STABILITY_FIGURES = [
+    ("normal_mean_deg", "hfs: normal error, mean (deg)"),
+    ("synth_coherence", "heightsynth: coherence"),
+    ("btf_psnr_db", "btfsynth: held-out PSNR (dB)"),
+    ("btf_psnr_shadow_db", "btfsynth: PSNR in cast shadow (dB)"),
+]
 # (an experiment names the sweep; threads and resume change how a job runs, not its results)
 HIDDEN_OVERRIDE_PREFIXES = ("suite=", "preset=", "hydra.", "hydra/", "+hydra", "+experiment=", "threads=", "resume=")
 
@@ -160,18 +171,33 @@ def read_job(path: Path, base: Path | None = None) -> dict:
     dataset = config.get("dataset") or {}
     entry = suite.get("entry") or choices.get("suite") or _override_value(overrides, "suite")
     preset = suite.get("preset") or choices.get("preset") or _override_value(overrides, "preset") or "none"
-    family = suite.get("family") or dataset.get("family") or (
-        Path(str(dataset.get("path") or dataset.get("height") or "")).name or dataset.get("kind")) or "?"
+    family = (
+        suite.get("family")
+        or dataset.get("family")
+        or (Path(str(dataset.get("path") or dataset.get("height") or "")).name or dataset.get("kind"))
+        or "?"
+    )
     overrides = [_unescape(str(o)) for o in overrides]
     settings = [o for o in overrides if not o.startswith(HIDDEN_OVERRIDE_PREFIXES)]
     try:
         name = str(path.relative_to(base)) if base is not None else path.name
     except ValueError:
         name = str(path)
-    job = {"path": path, "name": name if name != "." else path.name, "overrides": [str(o) for o in overrides],
-           "settings": " ".join(str(s) for s in settings), "entry": entry or "-", "family": str(family),
-           "variant": suite.get("variant") or "", "preset": str(preset), "note": suite.get("note") or "",
-           "metrics": metrics, "status": "ok", "failure": None, "skip": None}
+    job = {
+        "path": path,
+        "name": name if name != "." else path.name,
+        "overrides": [str(o) for o in overrides],
+        "settings": " ".join(str(s) for s in settings),
+        "entry": entry or "-",
+        "family": str(family),
+        "variant": suite.get("variant") or "",
+        "preset": str(preset),
+        "note": suite.get("note") or "",
+        "metrics": metrics,
+        "status": "ok",
+        "failure": None,
+        "skip": None,
+    }
     requires = _resolve_paths(config, suite.get("requires") or [])
     missing = [p for p in requires if not Path(p).exists()]
     if metrics is None:
@@ -237,9 +263,14 @@ def figures_of(metrics: dict) -> dict:
         if key in (hfs.get("accuracy") or {}):
             f[key] = hfs["accuracy"][key]
     btf = stages.get("btfsynth") or {}
-    for key, name in (("psnr_db", "btf_psnr_db"), ("ssim", "btf_ssim"), ("psnr_shadow_db", "btf_psnr_shadow_db"),
-                      ("ssim_shadow", "btf_ssim_shadow"), ("shadow_share", "btf_shadow_share"),
-                      ("heldout_captures", "btf_heldout_captures")):
+    for key, name in (
+        ("psnr_db", "btf_psnr_db"),
+        ("ssim", "btf_ssim"),
+        ("psnr_shadow_db", "btf_psnr_shadow_db"),
+        ("ssim_shadow", "btf_ssim_shadow"),
+        ("shadow_share", "btf_shadow_share"),
+        ("heldout_captures", "btf_heldout_captures"),
+    ):
         if key in (btf.get("accuracy") or {}):
             f[name] = btf["accuracy"][key]
     if "method" in btf:
@@ -309,8 +340,9 @@ def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
     if not scored:
         return None
     families = sorted({j["family"] for j in scored})
-    groups = [("all jobs", scored)] + ([(f, [j for j in scored if j["family"] == f]) for f in families]
-                                       if len(families) > 1 else [])
+    groups = [("all jobs", scored)] + (
+        [(f, [j for j in scored if j["family"] == f]) for f in families] if len(families) > 1 else []
+    )
     cols = min(3, len(groups))
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.0 * rows), squeeze=False)
@@ -322,11 +354,24 @@ def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
             ax.plot(*zip(*line), color="#cccccc", lw=0.8, zorder=1)
         for preset in sorted({j["preset"] for j in group}):
             idx = [i for i, j in enumerate(group) if j["preset"] == preset]
-            ax.scatter([pts[i][0] for i in idx], [pts[i][1] for i in idx], s=28,
-                       color=PRESET_COLORS.get(preset, "#e7298a"), label=f"preset {preset}", zorder=3)
+            ax.scatter(
+                [pts[i][0] for i in idx],
+                [pts[i][1] for i in idx],
+                s=28,
+                color=PRESET_COLORS.get(preset, "#e7298a"),
+                label=f"preset {preset}",
+                zorder=3,
+            )
         front = [i for i, j in enumerate(group) if j.get("pareto")]
-        ax.scatter([pts[i][0] for i in front], [pts[i][1] for i in front], s=90, facecolors="none",
-                   edgecolors="black", zorder=4, label="on its entry's Pareto front")
+        ax.scatter(
+            [pts[i][0] for i in front],
+            [pts[i][1] for i in front],
+            s=90,
+            facecolors="none",
+            edgecolors="black",
+            zorder=4,
+            label="on its entry's Pareto front",
+        )
         if len(group) <= 12:
             for i in front:
                 ax.annotate(group[i]["name"], pts[i], textcoords="offset points", xytext=(4, 4), fontsize=7)
@@ -337,7 +382,7 @@ def pareto_chart(jobs: list[dict], title: str) -> bytes | None:
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    for ax in list(axes.flat)[len(groups):]:
+    for ax in list(axes.flat)[len(groups) :]:
         ax.axis("off")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
@@ -357,8 +402,15 @@ def _median(values: list[float]) -> float:
 def _preset_jobs(jobs: list[dict]) -> tuple[list[str], dict]:
     """The presets present, and {entry: {preset: job}} for the entries scored at all of them
     (jobs with no setting beyond suite and preset)."""
-    scored = [j for j in jobs if j["status"] == "ok" and not j["settings"] and j["preset"] in PRESET_ORDER
-              and "btf_psnr_db" in j["figures"] and "time_total_s" in j["figures"]]
+    scored = [
+        j
+        for j in jobs
+        if j["status"] == "ok"
+        and not j["settings"]
+        and j["preset"] in PRESET_ORDER
+        and "btf_psnr_db" in j["figures"]
+        and "time_total_s" in j["figures"]
+    ]
     presets = [p for p in PRESET_ORDER if any(j["preset"] == p for j in scored)]
     by_entry: dict = {}
     for j in scored:
@@ -386,16 +438,27 @@ def preset_summary(jobs: list[dict]) -> list[dict]:
                 row[f"median_{key}"] = _median(values)
                 row[f"mean_{key}"] = sum(values) / len(values)
         # Entries differ by many dB among themselves: the steps between presets are read per entry.
-        gains = [by_entry[e][p]["figures"]["btf_psnr_db"] - by_entry[e][reference]["figures"]["btf_psnr_db"]
-                 for e in entries]
-        ratios = [by_entry[e][p]["figures"]["time_total_s"] / by_entry[e][reference]["figures"]["time_total_s"]
-                  for e in entries]
-        row.update(reference=reference, median_gain_db=_median(gains), mean_gain_db=sum(gains) / len(gains),
-                   min_gain_db=min(gains), max_gain_db=max(gains), median_time_ratio=_median(ratios))
-        row["most_accurate"] = sum(max(presets, key=lambda q: by_entry[e][q]["figures"]["btf_psnr_db"]) == p
-                                   for e in entries)
-        row["fastest"] = sum(min(presets, key=lambda q: by_entry[e][q]["figures"]["time_total_s"]) == p
-                             for e in entries)
+        gains = [
+            by_entry[e][p]["figures"]["btf_psnr_db"] - by_entry[e][reference]["figures"]["btf_psnr_db"] for e in entries
+        ]
+        ratios = [
+            by_entry[e][p]["figures"]["time_total_s"] / by_entry[e][reference]["figures"]["time_total_s"]
+            for e in entries
+        ]
+        row.update(
+            reference=reference,
+            median_gain_db=_median(gains),
+            mean_gain_db=sum(gains) / len(gains),
+            min_gain_db=min(gains),
+            max_gain_db=max(gains),
+            median_time_ratio=_median(ratios),
+        )
+        row["most_accurate"] = sum(
+            max(presets, key=lambda q: by_entry[e][q]["figures"]["btf_psnr_db"]) == p for e in entries
+        )
+        row["fastest"] = sum(
+            min(presets, key=lambda q: by_entry[e][q]["figures"]["time_total_s"]) == p for e in entries
+        )
         rows.append(row)
     return rows
 
@@ -416,24 +479,49 @@ def preset_chart(jobs: list[dict], summary: list[dict], title: str) -> bytes | N
     for _, got in sorted(by_entry.items()):
         figures = {p: got[p]["figures"] for p in presets}
         base = figures[reference]["btf_psnr_db"]
-        ax.plot([figures[p]["time_total_s"] for p in presets], [figures[p]["btf_psnr_db"] - base for p in presets],
-                color="#bbbbbb", lw=0.8, zorder=1)
+        ax.plot(
+            [figures[p]["time_total_s"] for p in presets],
+            [figures[p]["btf_psnr_db"] - base for p in presets],
+            color="#bbbbbb",
+            lw=0.8,
+            zorder=1,
+        )
     for r in summary:
         low, high = r["median_gain_db"] - r["min_gain_db"], r["max_gain_db"] - r["median_gain_db"]
-        ax.errorbar(r["median_time_total_s"], r["median_gain_db"], yerr=[[low], [high]], fmt="none",
-                    ecolor=PRESET_COLORS.get(r["preset"], "#e7298a"), elinewidth=1.2, capsize=4, zorder=2)
-        ax.scatter(r["median_time_total_s"], r["median_gain_db"], s=140, zorder=3,
-                   color=PRESET_COLORS.get(r["preset"], "#e7298a"), edgecolors="black",
-                   label=f"{r['preset']}: median {r['median_time_total_s']:.0f} s, "
-                         f"{r['median_gain_db']:+.2f} dB (mean {r['mean_gain_db']:+.2f})")
-    ax.plot([r["median_time_total_s"] for r in summary], [r["median_gain_db"] for r in summary],
-            color="black", lw=1.5, zorder=2)
+        ax.errorbar(
+            r["median_time_total_s"],
+            r["median_gain_db"],
+            yerr=[[low], [high]],
+            fmt="none",
+            ecolor=PRESET_COLORS.get(r["preset"], "#e7298a"),
+            elinewidth=1.2,
+            capsize=4,
+            zorder=2,
+        )
+        ax.scatter(
+            r["median_time_total_s"],
+            r["median_gain_db"],
+            s=140,
+            zorder=3,
+            color=PRESET_COLORS.get(r["preset"], "#e7298a"),
+            edgecolors="black",
+            label=f"{r['preset']}: median {r['median_time_total_s']:.0f} s, "
+            f"{r['median_gain_db']:+.2f} dB (mean {r['mean_gain_db']:+.2f})",
+        )
+    ax.plot(
+        [r["median_time_total_s"] for r in summary],
+        [r["median_gain_db"] for r in summary],
+        color="black",
+        lw=1.5,
+        zorder=2,
+    )
     ax.axhline(0, color="black", lw=0.5)
     ax.set_xscale("log")
     ax.set_xlabel("total time per job (s, log)")
     ax.set_ylabel(f"BTF PSNR minus the same entry's at {reference} (dB)")
-    ax.set_title(f"presets over {summary[0]['entries']} suite entries (grey: one entry; bars: range over "
-                 "entries)", fontsize=9)
+    ax.set_title(
+        f"presets over {summary[0]['entries']} suite entries (grey: one entry; bars: range over entries)", fontsize=9
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.suptitle(title, fontsize=8)
@@ -460,9 +548,18 @@ def stability_rows(jobs: list[dict]) -> list[dict]:
         swept = _swept(j)
         if swept is None or j["status"] != "ok":
             continue
-        rows.append({"factor": swept[0], "value": swept[1], "entry": j["entry"], "preset": j["preset"],
-                     "job": j["name"], **{k: j["figures"].get(k) for k, _ in STABILITY_FIGURES},
-                     "time_total_s": j["figures"].get("time_total_s"), "btf_method": j["figures"].get("btf_method")})
+        rows.append(
+            {
+                "factor": swept[0],
+                "value": swept[1],
+                "entry": j["entry"],
+                "preset": j["preset"],
+                "job": j["name"],
+                **{k: j["figures"].get(k) for k, _ in STABILITY_FIGURES},
+                "time_total_s": j["figures"].get("time_total_s"),
+                "btf_method": j["figures"].get("btf_method"),
+            }
+        )
     return sorted(rows, key=lambda r: (r["factor"], r["entry"], r["preset"], r["value"]))
 
 
@@ -483,11 +580,19 @@ def stability_chart(rows: list[dict], title: str) -> bytes | None:
         for c, (key, label) in enumerate(STABILITY_FIGURES):
             ax = axes[i, c]
             for line in sorted({(r["entry"], r["preset"]) for r in mine}):
-                pts = [(r["value"], r[key]) for r in mine if (r["entry"], r["preset"]) == line
-                       and isinstance(r[key], (int, float)) and math.isfinite(r[key])]
+                pts = [
+                    (r["value"], r[key])
+                    for r in mine
+                    if (r["entry"], r["preset"]) == line and isinstance(r[key], (int, float)) and math.isfinite(r[key])
+                ]
                 if pts:
-                    ax.plot(*zip(*pts), marker="o", ms=4, color=PRESET_COLORS.get(line[1], "#e7298a"),
-                            label=f"{line[0]} [{line[1]}]")
+                    ax.plot(
+                        *zip(*pts),
+                        marker="o",
+                        ms=4,
+                        color=PRESET_COLORS.get(line[1], "#e7298a"),
+                        label=f"{line[0]} [{line[1]}]",
+                    )
             ax.set_xlabel(STABILITY_KEYS[factor], fontsize=8)
             ax.set_title(label, fontsize=9)
             ax.grid(alpha=0.3)
@@ -509,8 +614,17 @@ def stage_time_chart(jobs: list[dict], title: str) -> bytes | None:
     if not timed:
         return None
     stages = [s for s in STAGE_ORDER if any(f"time_{s}_s" in j["figures"] for j in timed)]
-    stages += sorted({k[5:-2] for j in timed for k in j["figures"] if k.startswith("time_") and k.endswith("_s")
-                      and k not in ("time_total_s", "btf_time_per_image_s") and k[5:-2] not in stages})
+    stages += sorted(
+        {
+            k[5:-2]
+            for j in timed
+            for k in j["figures"]
+            if k.startswith("time_")
+            and k.endswith("_s")
+            and k not in ("time_total_s", "btf_time_per_image_s")
+            and k[5:-2] not in stages
+        }
+    )
     fig, ax = plt.subplots(figsize=(9, 1.9 + 0.3 * len(timed)))
     y = list(range(len(timed)))[::-1]
     left = [0.0] * len(timed)
@@ -580,8 +694,9 @@ def find_stability(folders: list[Path], given: list[str] | None, skip: Path | No
         return [Path(g) for g in given if Path(g).is_file()]
     found: list[Path] = []
     for top in folders:
-        found += sorted(p for p in top.rglob("*stability*.csv")
-                        if skip is None or skip.resolve() not in p.resolve().parents)
+        found += sorted(
+            p for p in top.rglob("*stability*.csv") if skip is None or skip.resolve() not in p.resolve().parents
+        )
     if not found:
         for place in STABILITY_PLACES:
             for base in (Path.cwd(), ROOT):
@@ -629,27 +744,70 @@ def _table(header: list[str], rows: list[list], cls: str = "") -> str:
     return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
-FAMILY_COLUMNS = [
-    ("normal mean (deg)", "normal_mean_deg"), ("normal median (deg)", "normal_median_deg"),
-    ("height RMSE", "height_rmse"), ("relight PSNR (dB)", "relight_psnr_db"),
-    ("BTF PSNR (dB)", "btf_psnr_db"), ("BTF SSIM", "btf_ssim"), ("shadow PSNR (dB)", "btf_psnr_shadow_db"),
-    ("shadow SSIM", "btf_ssim_shadow"), ("shadow share", "btf_shadow_share"),
-    ("held-out captures", "btf_heldout_captures"), ("btfsynth method", "btf_method"),
-    ("auto best held-out (dB)", "auto_best_db"),
-    ("synth hist W1", "synth_hist_w1"), ("synth spectrum", "synth_spectrum_dist"),
-    ("synth coherence", "synth_coherence"), ("synth completeness", "synth_completeness"),
-    ("synth largest copy", "synth_largest_copy"), ("scene PSNR (dB)", "scene_psnr_db"),
-    ("total (s)", "time_total_s"), ("peak RSS (MiB)", "peak_rss_mib"),
-] + [(f"{s} (s)", f"time_{s}_s") for s in STAGE_ORDER] + [("s / BTF image", "btf_time_per_image_s")]
+FAMILY_COLUMNS = (
+    [
+        ("normal mean (deg)", "normal_mean_deg"),
+        ("normal median (deg)", "normal_median_deg"),
+        ("height RMSE", "height_rmse"),
+        ("relight PSNR (dB)", "relight_psnr_db"),
+        ("BTF PSNR (dB)", "btf_psnr_db"),
+        ("BTF SSIM", "btf_ssim"),
+        ("shadow PSNR (dB)", "btf_psnr_shadow_db"),
+        ("shadow SSIM", "btf_ssim_shadow"),
+        ("shadow share", "btf_shadow_share"),
+        ("held-out captures", "btf_heldout_captures"),
+        ("btfsynth method", "btf_method"),
+        ("auto best held-out (dB)", "auto_best_db"),
+        ("synth hist W1", "synth_hist_w1"),
+        ("synth spectrum", "synth_spectrum_dist"),
+        ("synth coherence", "synth_coherence"),
+        ("synth completeness", "synth_completeness"),
+        ("synth largest copy", "synth_largest_copy"),
+        ("scene PSNR (dB)", "scene_psnr_db"),
+        ("total (s)", "time_total_s"),
+        ("peak RSS (MiB)", "peak_rss_mib"),
+    ]
+    + [(f"{s} (s)", f"time_{s}_s") for s in STAGE_ORDER]
+    + [("s / BTF image", "btf_time_per_image_s")]
+)
 
-CSV_FIELDS = ["job", "entry", "family", "variant", "preset", "settings", "status", "failure_stage",
-              "failure_type", "failure_message", "skip_note", "pareto"] + [k for _, k in FAMILY_COLUMNS] + [
-              "scene_configs", "synth_warning", "folder"]
+CSV_FIELDS = (
+    [
+        "job",
+        "entry",
+        "family",
+        "variant",
+        "preset",
+        "settings",
+        "status",
+        "failure_stage",
+        "failure_type",
+        "failure_message",
+        "skip_note",
+        "pareto",
+    ]
+    + [k for _, k in FAMILY_COLUMNS]
+    + ["scene_configs", "synth_warning", "folder"]
+)
 
-PRESET_FIELDS = ["preset", "entries"] + [f"{stat}_{key}" for key in (
-    "time_total_s", "btf_psnr_db", "btf_psnr_shadow_db", "btf_ssim", "normal_mean_deg")
-    for stat in ("median", "mean")] + ["reference", "median_gain_db", "mean_gain_db", "min_gain_db", "max_gain_db",
-                                       "median_time_ratio", "most_accurate", "fastest"]
+PRESET_FIELDS = (
+    ["preset", "entries"]
+    + [
+        f"{stat}_{key}"
+        for key in ("time_total_s", "btf_psnr_db", "btf_psnr_shadow_db", "btf_ssim", "normal_mean_deg")
+        for stat in ("median", "mean")
+    ]
+    + [
+        "reference",
+        "median_gain_db",
+        "mean_gain_db",
+        "min_gain_db",
+        "max_gain_db",
+        "median_time_ratio",
+        "most_accurate",
+        "fastest",
+    ]
+)
 
 CSS = """
 body{font-family:sans-serif;margin:1.2em;color:#222;max-width:1600px}
@@ -668,16 +826,27 @@ pre{background:#f6f6f6;padding:4px;font-size:11px;white-space:pre-wrap;max-width
 """
 
 
-def build_report(folders: list[Path], out: Path, *, stability: list[str] | None = None, thumb: int = 240,
-                 thumbnails: bool = True) -> dict:
+def build_report(
+    folders: list[Path], out: Path, *, stability: list[str] | None = None, thumb: int = 240, thumbnails: bool = True
+) -> dict:
     """Write report.html, pareto.png, stage_times.png and jobs.csv into `out`; returns a summary."""
     out.mkdir(parents=True, exist_ok=True)
     base = folders[0] if len(folders) == 1 else None
     paths = find_jobs(folders, skip=out)
     jobs = [read_job(p, base if base is not None else p.parent) for p in paths]
-    machines = sorted({(_get(j["metrics"], "machine", "cpu", default="?"), _get(j["metrics"], "machine", "cpu_count"),
-                        _get(j["metrics"], "machine", "torch_threads"), _get(j["metrics"], "machine", "torch"))
-                       for j in jobs if j["metrics"]}, key=str)
+    machines = sorted(
+        {
+            (
+                _get(j["metrics"], "machine", "cpu", default="?"),
+                _get(j["metrics"], "machine", "cpu_count"),
+                _get(j["metrics"], "machine", "torch_threads"),
+                _get(j["metrics"], "machine", "torch"),
+            )
+            for j in jobs
+            if j["metrics"]
+        },
+        key=str,
+    )
     machine_text = "; ".join(f"{c}, {n} cores, {t} torch threads, torch {v}" for c, n, t, v in machines) or "unknown"
     title = f"{', '.join(str(f) for f in folders)}\n{machine_text}"
 
@@ -686,8 +855,10 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
     on_front = set()
     for entry in {j["entry"] for j in scored}:
         mine = [j for j in scored if j["entry"] == entry]
-        on_front |= {id(mine[i]) for i in pareto_front([(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"])
-                                                        for j in mine])}
+        on_front |= {
+            id(mine[i])
+            for i in pareto_front([(j["figures"]["time_total_s"], j["figures"]["btf_psnr_db"]) for j in mine])
+        }
     for j in jobs:
         j["pareto"] = id(j) in on_front
 
@@ -716,52 +887,79 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
     rows = []
     for j in jobs:
         f = j["figures"]
-        rows.append({"job": j["name"], "entry": j["entry"], "family": j["family"], "variant": j["variant"],
-                     "preset": j["preset"], "settings": j["settings"], "status": j["status"],
-                     "failure_stage": _get(j["failure"], "stage", default=""),
-                     "failure_type": _get(j["failure"], "type", default=""),
-                     "failure_message": _get(j["failure"], "message", default=""),
-                     "skip_note": _get(j["skip"], "note", default=""), "pareto": j["pareto"],
-                     "folder": str(j["path"]), **f})
+        rows.append(
+            {
+                "job": j["name"],
+                "entry": j["entry"],
+                "family": j["family"],
+                "variant": j["variant"],
+                "preset": j["preset"],
+                "settings": j["settings"],
+                "status": j["status"],
+                "failure_stage": _get(j["failure"], "stage", default=""),
+                "failure_type": _get(j["failure"], "type", default=""),
+                "failure_message": _get(j["failure"], "message", default=""),
+                "skip_note": _get(j["skip"], "note", default=""),
+                "pareto": j["pareto"],
+                "folder": str(j["path"]),
+                **f,
+            }
+        )
     write_csv(out / "jobs.csv", CSV_FIELDS, rows)
 
     stab = find_stability(folders, stability, skip=out)
     counts = {s: sum(j["status"] == s for j in jobs) for s in ("ok", "failed", "skipped", "no metrics")}
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>btftorch report</title>"
-             f"<style>{CSS}</style></head><body>",
-             "<h1>btftorch sweep report</h1>",
-             f"<p>{esc(', '.join(str(f) for f in folders))}<br>{len(jobs)} jobs: {counts['ok']} ok, "
-             f"{counts['failed']} failed, {counts['skipped']} skipped, {counts['no metrics']} without metrics.json"
-             f"<br>machine: {esc(machine_text)}<br>written {esc(_dt.datetime.now().isoformat(timespec='seconds'))}"
-             f" by scripts/report.py; figures also in pareto.png, stage_times.png, jobs.csv beside this page.</p>"]
+    parts = [
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>btftorch report</title>"
+        f"<style>{CSS}</style></head><body>",
+        "<h1>btftorch sweep report</h1>",
+        f"<p>{esc(', '.join(str(f) for f in folders))}<br>{len(jobs)} jobs: {counts['ok']} ok, "
+        f"{counts['failed']} failed, {counts['skipped']} skipped, {counts['no metrics']} without metrics.json"
+        f"<br>machine: {esc(machine_text)}<br>written {esc(_dt.datetime.now().isoformat(timespec='seconds'))}"
+        f" by scripts/report.py; figures also in pareto.png, stage_times.png, jobs.csv beside this page.</p>",
+    ]
 
     parts.append("<h2>Time against held-out BTF PSNR (Pareto front)</h2>")
     if "pareto.png" in charts:
-        parts.append("<p class='note'>Each point a job (colour: preset); grey lines join the jobs of one suite "
-                     "entry (the same data, so their PSNRs compare); circled: on its entry's Pareto front (no "
-                     "job of the same entry both faster and more accurate). Per-family panels follow the overall "
-                     "one. PSNR is stages.btfsynth.accuracy.psnr_db: against the ground-truth BTF for synthetic "
-                     "and height-map data, on held-out captures (dataset.holdout) for real ones.</p>")
+        parts.append(
+            "<p class='note'>Each point a job (colour: preset); grey lines join the jobs of one suite "
+            "entry (the same data, so their PSNRs compare); circled: on its entry's Pareto front (no "
+            "job of the same entry both faster and more accurate). Per-family panels follow the overall "
+            "one. PSNR is stages.btfsynth.accuracy.psnr_db: against the ground-truth BTF for synthetic "
+            "and height-map data, on held-out captures (dataset.holdout) for real ones.</p>"
+        )
         parts.append(_img(charts["pareto.png"], "Pareto chart", "chart"))
     else:
         parts.append("<p>No job has a held-out BTF PSNR (stages.btfsynth.accuracy.psnr_db): no Pareto chart.</p>")
 
     parts.append("<h2>Presets</h2>")
     if summary:
-        parts.append("<p class='note'>Over the suite entries every preset scored (jobs without other settings). "
-                     "Read it as the price of each step: PSNR is shown as the gain over the same entry's job at "
-                     f"{esc(summary[0]['reference'])} (entries differ by tens of dB among themselves), the "
-                     "black line joins the presets' medians, bars span the entries, a grey line is one entry. "
-                     "Most accurate / fastest: on how many entries that preset won.</p>")
+        parts.append(
+            "<p class='note'>Over the suite entries every preset scored (jobs without other settings). "
+            "Read it as the price of each step: PSNR is shown as the gain over the same entry's job at "
+            f"{esc(summary[0]['reference'])} (entries differ by tens of dB among themselves), the "
+            "black line joins the presets' medians, bars span the entries, a grey line is one entry. "
+            "Most accurate / fastest: on how many entries that preset won.</p>"
+        )
         if "presets.png" in charts:
             parts.append(_img(charts["presets.png"], "presets on the time-accuracy curve", "chart"))
-        cols = [("preset", "preset"), ("entries", "entries"), ("median total (s)", "median_time_total_s"),
-                ("mean total (s)", "mean_time_total_s"), ("median PSNR (dB)", "median_btf_psnr_db"),
-                ("mean PSNR (dB)", "mean_btf_psnr_db"), ("mean shadow PSNR (dB)", "mean_btf_psnr_shadow_db"),
-                ("mean SSIM", "mean_btf_ssim"), ("mean normal error (deg)", "mean_normal_mean_deg"),
-                ("median gain (dB)", "median_gain_db"), ("mean gain (dB)", "mean_gain_db"),
-                ("gain range (dB)", "gain_range"), ("median time ratio", "median_time_ratio"),
-                ("most accurate", "most_accurate"), ("fastest", "fastest")]
+        cols = [
+            ("preset", "preset"),
+            ("entries", "entries"),
+            ("median total (s)", "median_time_total_s"),
+            ("mean total (s)", "mean_time_total_s"),
+            ("median PSNR (dB)", "median_btf_psnr_db"),
+            ("mean PSNR (dB)", "mean_btf_psnr_db"),
+            ("mean shadow PSNR (dB)", "mean_btf_psnr_shadow_db"),
+            ("mean SSIM", "mean_btf_ssim"),
+            ("mean normal error (deg)", "mean_normal_mean_deg"),
+            ("median gain (dB)", "median_gain_db"),
+            ("mean gain (dB)", "mean_gain_db"),
+            ("gain range (dB)", "gain_range"),
+            ("median time ratio", "median_time_ratio"),
+            ("most accurate", "most_accurate"),
+            ("fastest", "fastest"),
+        ]
         for r in summary:
             r["gain_range"] = f"{r['min_gain_db']:+.2f} to {r['max_gain_db']:+.2f}"
         parts.append(_table([h for h, _ in cols], [[esc(_fmt(r.get(k))) for _, k in cols] for r in summary]))
@@ -782,8 +980,14 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
         header = ["job", "entry", "variant", "preset", "settings", "status"] + [h for h, _ in present]
         body = []
         for j in members:
-            cells = [esc(j["name"]), esc(j["entry"]), esc(j["variant"]), esc(j["preset"]), esc(j["settings"]),
-                     f"<span class='{j['status'].replace(' ', '')}'>{esc(j['status'])}</span>"]
+            cells = [
+                esc(j["name"]),
+                esc(j["entry"]),
+                esc(j["variant"]),
+                esc(j["preset"]),
+                esc(j["settings"]),
+                f"<span class='{j['status'].replace(' ', '')}'>{esc(j['status'])}</span>",
+            ]
             cells += [f"<span class='num'>{esc(_fmt(j['figures'].get(k)))}</span>" for _, k in present]
             body.append(cells)
         parts.append(_table(header, body))
@@ -794,40 +998,75 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
     parts.append("<h2>Failures</h2>")
     failed = [j for j in jobs if j["status"] == "failed"]
     if failed:
-        parts.append(_table(["job", "entry", "preset", "settings", "stage", "type", "message"],
-                            [[esc(j["name"]), esc(j["entry"]), esc(j["preset"]), esc(j["settings"]),
-                              esc(j["failure"].get("stage", "")), esc(j["failure"].get("type", "")),
-                              f"<pre>{esc(str(j['failure'].get('message', ''))[:2000])}</pre>"] for j in failed]))
-        parts.append("<p class='note'>Re-running the sweep into the same folder (hydra.sweep.dir=...) repeats the "
-                     "failed jobs; btfsynth keeps the images it already wrote.</p>")
+        parts.append(
+            _table(
+                ["job", "entry", "preset", "settings", "stage", "type", "message"],
+                [
+                    [
+                        esc(j["name"]),
+                        esc(j["entry"]),
+                        esc(j["preset"]),
+                        esc(j["settings"]),
+                        esc(j["failure"].get("stage", "")),
+                        esc(j["failure"].get("type", "")),
+                        f"<pre>{esc(str(j['failure'].get('message', ''))[:2000])}</pre>",
+                    ]
+                    for j in failed
+                ],
+            )
+        )
+        parts.append(
+            "<p class='note'>Re-running the sweep into the same folder (hydra.sweep.dir=...) repeats the "
+            "failed jobs; btfsynth keeps the images it already wrote.</p>"
+        )
     else:
         parts.append("<p>No job failed.</p>")
     nometrics = [j for j in jobs if j["status"] == "no metrics"]
     if nometrics:
         parts.append("<h3>Jobs without metrics.json (killed, still running, or stopped before the pipeline)</h3>")
-        parts.append(_table(["job", "entry", "settings", "log (last lines)"],
-                            [[esc(j["name"]), esc(j["entry"]), esc(j["settings"]),
-                              f"<pre>{esc(j.get('log_tail', ''))}</pre>"] for j in nometrics]))
+        parts.append(
+            _table(
+                ["job", "entry", "settings", "log (last lines)"],
+                [
+                    [esc(j["name"]), esc(j["entry"]), esc(j["settings"]), f"<pre>{esc(j.get('log_tail', ''))}</pre>"]
+                    for j in nometrics
+                ],
+            )
+        )
 
     parts.append("<h2>Skips</h2>")
     skipped = [j for j in jobs if j["status"] == "skipped"]
     if skipped:
-        parts.append(_table(["job", "entry", "note", "missing"],
-                            [[esc(j["name"]), esc(j["entry"]), esc(j["skip"].get("note", "")),
-                              esc(", ".join(j["skip"].get("missing", [])))] for j in skipped]))
+        parts.append(
+            _table(
+                ["job", "entry", "note", "missing"],
+                [
+                    [
+                        esc(j["name"]),
+                        esc(j["entry"]),
+                        esc(j["skip"].get("note", "")),
+                        esc(", ".join(j["skip"].get("missing", []))),
+                    ]
+                    for j in skipped
+                ],
+            )
+        )
     else:
         parts.append("<p>No job was skipped.</p>")
 
     parts.append("<h2>Stability of each stage (sweeps)</h2>")
     if "stability_sweeps.png" in charts:
-        parts.append("<p class='note'>Jobs whose only setting beyond suite and preset is one of "
-                     f"{esc(', '.join(STABILITY_KEYS))} (btftorch --multirun +experiment=stability_*): each row of "
-                     "panels one factor, each panel one stage's figure (hfs normal error, heightsynth coherence, "
-                     "btfsynth PSNR overall and in cast shadow). Figures also in stability_sweeps.csv.</p>")
+        parts.append(
+            "<p class='note'>Jobs whose only setting beyond suite and preset is one of "
+            f"{esc(', '.join(STABILITY_KEYS))} (btftorch --multirun +experiment=stability_*): each row of "
+            "panels one factor, each panel one stage's figure (hfs normal error, heightsynth coherence, "
+            "btfsynth PSNR overall and in cast shadow). Figures also in stability_sweeps.csv.</p>"
+        )
         parts.append(_img(charts["stability_sweeps.png"], "stability sweeps", "chart"))
     else:
-        parts.append("<p>No stability sweep among these jobs (a job varying one of "
-                     f"{esc(', '.join(STABILITY_KEYS))}).</p>")
+        parts.append(
+            f"<p>No stability sweep among these jobs (a job varying one of {esc(', '.join(STABILITY_KEYS))}).</p>"
+        )
 
     parts.append("<h2>Stability (height from shading)</h2>")
     if stab:
@@ -838,16 +1077,20 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
                 shutil.copyfile(path, copy)
                 if png.is_file():
                     shutil.copyfile(png, copy.with_suffix(".png"))
-            parts.append(f"<h3>{esc(path)}</h3><p class='note'>copied beside this page as "
-                         f"<a href='{esc(copy.name)}'>{esc(copy.name)}</a>"
-                         f"{' (chart: ' + esc(png.name) + ')' if png.is_file() else ' (no chart beside it)'}</p>")
+            parts.append(
+                f"<h3>{esc(path)}</h3><p class='note'>copied beside this page as "
+                f"<a href='{esc(copy.name)}'>{esc(copy.name)}</a>"
+                f"{' (chart: ' + esc(png.name) + ')' if png.is_file() else ' (no chart beside it)'}</p>"
+            )
             if png.is_file():
                 parts.append(_img(png.read_bytes(), "stability chart", "chart"))
             parts.append(_stability_table(path))
     else:
-        parts.append("<p>No stability CSV found (none in the folders, none at "
-                     f"{esc(', '.join(STABILITY_PLACES))}): run <code>scripts/bench_hfs.py --part stability</code> "
-                     "and pass it with --stability.</p>")
+        parts.append(
+            "<p>No stability CSV found (none in the folders, none at "
+            f"{esc(', '.join(STABILITY_PLACES))}): run <code>scripts/bench_hfs.py --part stability</code> "
+            "and pass it with --stability.</p>"
+        )
 
     if thumbnails:
         parts.append(f"<h2>Pictures (downscaled to {thumb} px)</h2>")
@@ -858,15 +1101,21 @@ def build_report(folders: list[Path], out: Path, *, stability: list[str] | None 
                 if p.is_file():
                     data = thumbnail(p, thumb)
                     if data:
-                        figs.append(f"<figure>{_img(data, caption, 'thumb')}<figcaption>{esc(caption)}"
-                                    "</figcaption></figure>")
+                        figs.append(
+                            f"<figure>{_img(data, caption, 'thumb')}<figcaption>{esc(caption)}</figcaption></figure>"
+                        )
             if figs:
                 parts.append(f"<h3>{esc(_label(j, 200))}</h3><div class='thumbs'>{''.join(figs)}</div>")
     parts.append("</body></html>")
     page = "\n".join(parts)
     write_bytes(out / "report.html", page.encode("utf-8"))
-    return {"jobs": len(jobs), **counts, "html": out / "report.html", "stability": [str(p) for p in stab],
-            "charts": sorted(charts)}
+    return {
+        "jobs": len(jobs),
+        **counts,
+        "html": out / "report.html",
+        "stability": [str(p) for p in stab],
+        "charts": sorted(charts),
+    }
 
 
 def _stability_table(path: Path, limit: int = 200) -> str:
@@ -896,9 +1145,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", help="multirun folder(s) (or any folder holding run folders)")
     p.add_argument("--out", help="where to write (default: FIRST_FOLDER/report)")
-    p.add_argument("--stability", action="append",
-                   help="a stability CSV (repeatable); 'none': no stability section search "
-                        f"(default: *stability*.csv in the folders, else {', '.join(STABILITY_PLACES)})")
+    p.add_argument(
+        "--stability",
+        action="append",
+        help="a stability CSV (repeatable); 'none': no stability section search "
+        f"(default: *stability*.csv in the folders, else {', '.join(STABILITY_PLACES)})",
+    )
     p.add_argument("--thumb", type=int, default=240, help="thumbnail size (pixels, longer side)")
     p.add_argument("--no-thumbnails", action="store_true", help="leave the job pictures out")
     args = p.parse_args(argv)
@@ -907,10 +1159,11 @@ def main(argv=None) -> int:
         if not f.is_dir():
             p.error(f"{f} is not a folder")
     out = Path(args.out) if args.out else folders[0] / "report"
-    summary = build_report(folders, out, stability=args.stability, thumb=args.thumb,
-                           thumbnails=not args.no_thumbnails)
-    print(f"{summary['jobs']} jobs ({summary['ok']} ok, {summary['failed']} failed, {summary['skipped']} skipped, "
-          f"{summary['no metrics']} without metrics.json); wrote {summary['html']}")
+    summary = build_report(folders, out, stability=args.stability, thumb=args.thumb, thumbnails=not args.no_thumbnails)
+    print(
+        f"{summary['jobs']} jobs ({summary['ok']} ok, {summary['failed']} failed, {summary['skipped']} skipped, "
+        f"{summary['no metrics']} without metrics.json); wrote {summary['html']}"
+    )
     return 0
 
 

@@ -12,11 +12,19 @@ from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from btftorch import app, config, pipeline
+from btftorch import app, config, datasets, hfs, pipeline
+from btftorch.brdf import Brdf
 from btftorch.geometry import config_directions
-from btftorch.io import (SampleSet, merge_samplesets, read_albedo, read_height, read_sampleset, write_height,
-                         write_sampleset)
-from btftorch.render import Brdf, render
+from btftorch.io import (
+    SampleSet,
+    merge_samplesets,
+    read_albedo,
+    read_height,
+    read_sampleset,
+    write_height,
+    write_sampleset,
+)
+from btftorch.render import render
 
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
 
@@ -42,8 +50,11 @@ def test_default_config_is_the_embedded_synthetic_material():
 @pytest.mark.parametrize("group", ["synthetic", "heightmap", "folder"])
 def test_every_dataset_config_composes_with_its_schema(group):
     cfg = _compose([f"dataset={group}"])
-    schema = {"synthetic": config.SyntheticDataset, "heightmap": config.HeightmapDataset,
-              "folder": config.FolderDataset}[group]
+    schema = {
+        "synthetic": config.SyntheticDataset,
+        "heightmap": config.HeightmapDataset,
+        "folder": config.FolderDataset,
+    }[group]
     assert OmegaConf.get_type(cfg.dataset) is schema
 
 
@@ -66,8 +77,7 @@ def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["stages"]["dataset"]["samples"] == metrics["stages"]["dataset"]["samples"] == 5
     assert saved["machine"]["cpu_count"] == os.cpu_count()
-    for name in ("height.exr", "albedo.exr", "residual.exr", "classes.png", "weights.png", "energy.csv",
-                 "energy.png"):
+    for name in ("height.exr", "albedo.exr", "residual.exr", "classes.png", "weights.png", "energy.csv", "energy.png"):
         assert (tmp_path / "hfs" / name).is_file(), name
     accuracy = saved["stages"]["hfs"]["accuracy"]
     assert {"normal_mean_deg", "normal_median_deg", "height_rmse", "relight_psnr_db"} <= set(accuracy)
@@ -76,9 +86,20 @@ def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
 def test_hfs_beats_the_baseline_on_the_default_material_and_needs_the_dataset(tmp_path):
     figures = {}
     for method in ("hfs", "baseline"):
-        cfg = app.to_config(_compose(["stages=[dataset,hfs]", "dataset.size=[64,64]", "dataset.samples.count=8",
-                                      "dataset.samples.max_theta_v=0", "output.ground_truth=false",
-                                      "output.contact_sheet=false", "solver.heldout=0", f"solver={method}"]))
+        cfg = app.to_config(
+            _compose(
+                [
+                    "stages=[dataset,hfs]",
+                    "dataset.size=[64,64]",
+                    "dataset.samples.count=8",
+                    "dataset.samples.max_theta_v=0",
+                    "output.ground_truth=false",
+                    "output.contact_sheet=false",
+                    "solver.heldout=0",
+                    f"solver={method}",
+                ]
+            )
+        )
         figures[method] = pipeline.run(cfg, tmp_path / method)["stages"]["hfs"]["accuracy"]
     assert figures["hfs"]["normal_mean_deg"] < 0.7 * figures["baseline"]["normal_mean_deg"]
     cfg = app.to_config(_compose(["stages=[hfs]"]))
@@ -98,8 +119,16 @@ def test_heightmap_dataset_renders_a_users_surface(tmp_path):
     h = torch.zeros(24, 40)
     h[8:16, 10:20] = 3.0
     write_height(tmp_path / "height.exr", h)
-    cfg = app.to_config(_compose(["dataset=heightmap", f"dataset.height={tmp_path / 'height.exr'}",
-                                  "dataset.samples.count=4", "configs=ubo81:729"]))
+    cfg = app.to_config(
+        _compose(
+            [
+                "dataset=heightmap",
+                f"dataset.height={tmp_path / 'height.exr'}",
+                "dataset.samples.count=4",
+                "configs=ubo81:729",
+            ]
+        )
+    )
     pipeline.run(cfg, tmp_path / "run")
     samples = read_sampleset(tmp_path / "run" / "samples")
     assert samples.images.shape[-2:] == (24, 40)
@@ -108,8 +137,7 @@ def test_heightmap_dataset_renders_a_users_surface(tmp_path):
 
 def test_folder_dataset_reads_captures(tmp_path):
     images = torch.rand(3, 3, 16, 16)
-    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]],
-                                         dtype=torch.float64))
+    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]], dtype=torch.float64))
     write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=configs))
     cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}"]))
     metrics = pipeline.run(cfg, tmp_path / "run")
@@ -120,8 +148,17 @@ def test_folder_dataset_reads_captures(tmp_path):
 def test_a_calibration_error_moves_the_recorded_lights_not_the_images(tmp_path):
     runs = {}
     for angle in (0, 2):
-        cfg = app.to_config(_compose(["stages=[dataset]", "dataset.size=[16,16]", "dataset.samples.count=6",
-                                      "output.ground_truth=false", f"dataset.samples.calibration_deg={angle}"]))
+        cfg = app.to_config(
+            _compose(
+                [
+                    "stages=[dataset]",
+                    "dataset.size=[16,16]",
+                    "dataset.samples.count=6",
+                    "output.ground_truth=false",
+                    f"dataset.samples.calibration_deg={angle}",
+                ]
+            )
+        )
         pipeline.run(cfg, tmp_path / str(angle))
         runs[angle] = read_sampleset(tmp_path / str(angle) / "samples")
     torch.testing.assert_close(runs[2].images, runs[0].images)
@@ -142,17 +179,30 @@ def test_folder_captures_held_out_of_every_stage_score_the_btf(tmp_path):
     images = flat.images.clone()
     images[..., ~mask] = torch.rand(9, 3, 24, 4).flatten(2)
     write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=torch.deg2rad(lights), mask=mask))
-    cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}", "dataset.holdout=3",
-                                  "btfsynth.method=render", "solver.max_iter=10", "solver.stages=1",
-                                  "configs=ubo81:729", "output.contact_sheet=false"]))
+    cfg = app.to_config(
+        _compose(
+            [
+                "dataset=folder",
+                f"dataset.path={tmp_path / 'caps'}",
+                "dataset.holdout=3",
+                "btfsynth.method=render",
+                "solver.max_iter=10",
+                "solver.stages=1",
+                "configs=ubo81:729",
+                "output.contact_sheet=false",
+            ]
+        )
+    )
     stages = pipeline.run(cfg, tmp_path / "run")["stages"]
     assert stages["dataset"]["samples"] == 6 and stages["dataset"]["heldout_captures"] == 3
     assert stages["hfs"]["images"] == 6
     accuracy = stages["btfsynth"]["accuracy"]
     assert accuracy["heldout_captures"] == 3 and accuracy["psnr_db"] > 35 and accuracy["ssim"] > 0.99
     with pytest.raises(pipeline.BtfInputError, match="dataset.holdout"):
-        pipeline.run(app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}",
-                                             "dataset.holdout=7"])), tmp_path / "bad")
+        pipeline.run(
+            app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}", "dataset.holdout=7"])),
+            tmp_path / "bad",
+        )
 
 
 def test_folder_dataset_downsamples_by_block_averages(tmp_path):
@@ -161,19 +211,19 @@ def test_folder_dataset_downsamples_by_block_averages(tmp_path):
     mask[3, 5] = False
     configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0]], dtype=torch.float64))
     write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=configs, mask=mask))
-    data = pipeline.folder_dataset(str(tmp_path / "caps"), downsample=2)
+    data = datasets.folder_dataset(str(tmp_path / "caps"), downsample=2)
     assert data.samples.images.shape == (2, 3, 8, 9)
     torch.testing.assert_close(data.samples.images[:, :, 1, 2], images[:, :, 2:4, 4:6].mean((-2, -1)))
     assert not data.samples.mask[1, 2] and data.samples.mask.sum() == 8 * 9 - 1
     for bad in (0, 1.5, 3 * 3):
         with pytest.raises(pipeline.BtfInputError, match="downsample"):
-            pipeline.folder_dataset(str(tmp_path / "caps"), downsample=bad)
+            datasets.folder_dataset(str(tmp_path / "caps"), downsample=bad)
 
 
 def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
     fitted = []
-    recover = pipeline.recover
-    monkeypatch.setattr(pipeline, "recover", lambda s, sc: fitted.append(s.images.shape[-2:]) or recover(s, sc))
+    recover = hfs.recover
+    monkeypatch.setattr(hfs, "recover", lambda s, sc: fitted.append(s.images.shape[-2:]) or recover(s, sc))
     job = _btf_job("dataset.size=[40,48]", "btfsynth.method=auto", "btfsynth.holdout=3", "btfsynth.select_crop=24")
     chosen = pipeline.run(job, tmp_path)["stages"]["btfsynth"]
     assert fitted == [(40, 48), (24, 24)]  # the hfs stage's whole fit, then auto's refit on the crop
@@ -184,13 +234,13 @@ def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
 
 def _cli(args, cwd):
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
-    return subprocess.run([sys.executable, "-m", "btftorch", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "btftorch", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
-    res = _cli(["dataset=folder", f"dataset.path={tmp_path / 'missing'}", f"hydra.run.dir={tmp_path / 'r'}"],
-               tmp_path)
+    res = _cli(["dataset=folder", f"dataset.path={tmp_path / 'missing'}", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
     assert res.returncode == 2
     out = res.stdout + res.stderr
     assert "Traceback" not in out
@@ -198,10 +248,15 @@ def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
 
 
 # (values outside a choice, e.g. render.method=raytrace, fail at composition: tests/test_checks.py)
-@pytest.mark.parametrize("override, key", [("render.step=0", "render.step"),
-                                           ("render.compile=maybe", "render.compile"),
-                                           ("stages=[hfs]", "stages"),
-                                           ("configs=ubo81:0", "configs")])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("render.step=0", "render.step"),
+        ("render.compile=maybe", "render.compile"),
+        ("stages=[hfs]", "stages"),
+        ("configs=ubo81:0", "configs"),
+    ],
+)
 def test_bad_values_name_their_key(tmp_path, override, key):
     cfg = app.to_config(_compose(TINY + [override]))
     with pytest.raises(pipeline.BtfInputError, match=key.replace(".", r"\.")):
@@ -224,8 +279,16 @@ def test_cli_mistyped_key_fails_without_traceback(tmp_path):
 def test_runs_started_together_get_their_own_folders(tmp_path):
     args = TINY + ["output.ground_truth=false", "output.contact_sheet=false"]
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
-    procs = [subprocess.Popen([sys.executable, "-m", "btftorch", *args], cwd=tmp_path, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "btftorch", *args],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for _ in range(2)
+    ]
     assert all(p.wait(timeout=120) == 0 for p in procs)
     runs = list((tmp_path / "outputs").glob("*/*"))
     assert len(runs) == 2
@@ -235,8 +298,10 @@ def test_runs_started_together_get_their_own_folders(tmp_path):
 def test_user_conf_folder_joins_the_search_path(tmp_path):
     exp = tmp_path / "conf" / "experiment"
     exp.mkdir(parents=True)
-    (exp / "tiny.yaml").write_text("# @package _global_\ndataset:\n  size: [16, 16]\n  samples:\n"
-                                   "    count: 3\noutput:\n  ground_truth: false\n  contact_sheet: false\n")
+    (exp / "tiny.yaml").write_text(
+        "# @package _global_\ndataset:\n  size: [16, 16]\n  samples:\n"
+        "    count: 3\noutput:\n  ground_truth: false\n  contact_sheet: false\n"
+    )
     res = _cli(["+experiment=tiny", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
     assert res.returncode == 0, res.stderr
     assert read_sampleset(tmp_path / "r" / "samples").images.shape == (3, 3, 16, 16)
@@ -256,15 +321,17 @@ def test_heightsynth_stage_grows_a_height_file_to_the_asked_size(tmp_path):
 
     exemplar = tmp_path / "exemplar.exr"
     write_height(exemplar, make_height("stones", (48, 48), seed=1))
-    cfg = app.to_config(_compose(["stages=[heightsynth]", f"heightsynth.exemplar={exemplar}",
-                                  "heightsynth.size=[40,56]"]))
+    cfg = app.to_config(
+        _compose(["stages=[heightsynth]", f"heightsynth.exemplar={exemplar}", "heightsynth.size=[40,56]"])
+    )
     metrics = pipeline.run(cfg, tmp_path / "run")
     out = read_height(tmp_path / "run" / "heightsynth" / "height_synth.exr")
     assert out.shape == (40, 56)
     assert abs(out.mean().item()) < 1e-5  # zero-mean, as CONVENTIONS asks
     copied = out + metrics["stages"]["heightsynth"]["mean_removed"]
-    gap = torch.cdist(copied.reshape(-1, 1), read_height(exemplar).reshape(-1, 1),
-                      compute_mode="donot_use_mm_for_euclid_dist").amin(1)
+    gap = torch.cdist(
+        copied.reshape(-1, 1), read_height(exemplar).reshape(-1, 1), compute_mode="donot_use_mm_for_euclid_dist"
+    ).amin(1)
     assert gap.max() < 1e-5  # every texel is an exemplar value, shifted by the mean
     stats = metrics["stages"]["heightsynth"]["statistics"]
     assert 0 <= stats["largest_copy"] <= 1 and stats["coherence"] >= 0
@@ -293,11 +360,22 @@ def test_heightsynth_config_is_checked_against_its_schema():
 
 def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
     # grazing lights among the wanted configurations, so that some texels are in cast shadow
-    (tmp_path / "configs.csv").write_text("".join(f"{t},{p},{v},0\n" for t in (0, 45, 80)
-                                                  for p, v in ((0, 0), (120, 30), (250, 60))))
-    cfg = app.to_config(_compose(TINY + ["stages=[dataset,hfs,btfsynth]", "solver.max_iter=5", "solver.stages=1",
-                                         "btfsynth.method=nearest", "dataset.family=cracks",
-                                         f"configs={tmp_path / 'configs.csv'}"]))
+    (tmp_path / "configs.csv").write_text(
+        "".join(f"{t},{p},{v},0\n" for t in (0, 45, 80) for p, v in ((0, 0), (120, 30), (250, 60)))
+    )
+    cfg = app.to_config(
+        _compose(
+            TINY
+            + [
+                "stages=[dataset,hfs,btfsynth]",
+                "solver.max_iter=5",
+                "solver.stages=1",
+                "btfsynth.method=nearest",
+                "dataset.family=cracks",
+                f"configs={tmp_path / 'configs.csv'}",
+            ]
+        )
+    )
     metrics = pipeline.run(cfg, tmp_path / "run")  # not beside its input: a run's folder is its own
     btf = read_sampleset(tmp_path / "run" / "btfsynth" / "btf")
     truth = read_sampleset(tmp_path / "run" / "ground_truth" / "btf")
@@ -308,8 +386,13 @@ def test_btfsynth_stage_writes_a_btf_that_reads_back_and_is_scored(tmp_path):
     # the shadow figures, recomputed from the files: the truth's cast shadows rendered again
     gt = tmp_path / "run" / "ground_truth"
     material = json.loads((gt / "material.json").read_text())
-    shadow = render(read_height(gt / "height.exr"), read_albedo(gt / "albedo.exr"), truth.configs.float(),
-                    brdf=Brdf(**material["brdf"]), boundary=material["boundary"]).shadow
+    shadow = render(
+        read_height(gt / "height.exr"),
+        read_albedo(gt / "albedo.exr"),
+        truth.configs.float(),
+        brdf=Brdf(**material["brdf"]),
+        boundary=material["boundary"],
+    ).shadow
     dark = shadow[:, None].expand_as(btf.images)
     mse = (btf.images.clamp(0, 1) - truth.images.clamp(0, 1))[dark].double().square().mean()
     accuracy = figures["accuracy"]
@@ -326,8 +409,19 @@ def test_btfsynth_stage_needs_the_recovered_height(tmp_path):
 
 
 def _btf_job(*extra):
-    return app.to_config(_compose(TINY + ["solver.max_iter=5", "solver.stages=1", "output.contact_sheet=false",
-                                          "btfsynth.method=blockcopy", "btfsynth.block_sizes=[8,4]", *extra]))
+    return app.to_config(
+        _compose(
+            TINY
+            + [
+                "solver.max_iter=5",
+                "solver.stages=1",
+                "output.contact_sheet=false",
+                "btfsynth.method=blockcopy",
+                "btfsynth.block_sizes=[8,4]",
+                *extra,
+            ]
+        )
+    )
 
 
 def test_btfsynth_resumes_and_its_shards_merge_into_the_whole_btf(tmp_path):
@@ -379,9 +473,16 @@ def test_a_finished_run_of_the_same_config_is_not_run_again(tmp_path):
 
 def test_btfsynth_starts_from_an_earlier_run_and_synthesizes_a_new_surface(tmp_path):
     pipeline.run(_btf_job("stages=[dataset,hfs]"), tmp_path / "first")
-    later = pipeline.run(_btf_job("stages=[heightsynth,btfsynth]", f"from_run={tmp_path / 'first'}",
-                                  "btfsynth.mode=synthesize", "btfsynth.method=auto", "heightsynth.size=[48,40]"),
-                         tmp_path / "later")
+    later = pipeline.run(
+        _btf_job(
+            "stages=[heightsynth,btfsynth]",
+            f"from_run={tmp_path / 'first'}",
+            "btfsynth.mode=synthesize",
+            "btfsynth.method=auto",
+            "heightsynth.size=[48,40]",
+        ),
+        tmp_path / "later",
+    )
     assert later["from_run"]["loaded"] == ["dataset", "hfs"]
     assert (later["stages"]["btfsynth"]["method"], later["stages"]["btfsynth"]["shading"]) == ("blockcopy", "reference")
     btf = read_sampleset(tmp_path / "later" / "btfsynth" / "btf")
@@ -416,8 +517,14 @@ def test_merge_command_joins_folders_and_refuses_an_unfinished_one(tmp_path, cap
 
 
 def test_scene_stage_pictures_each_shape_both_ways(tmp_path):
-    cfg = _btf_job("stages=[dataset,hfs,scene]", "dataset.size=[32,32]", "scene.size=[24,24]",
-                   "scene.shapes=[plane,sphere]", "scene.tolerance_deg=20", "scene.texels_per_unit=16")
+    cfg = _btf_job(
+        "stages=[dataset,hfs,scene]",
+        "dataset.size=[32,32]",
+        "scene.size=[24,24]",
+        "scene.shapes=[plane,sphere]",
+        "scene.tolerance_deg=20",
+        "scene.texels_per_unit=16",
+    )
     figures = pipeline.run(cfg, tmp_path)["stages"]["scene"]
     assert set(figures["shapes"]) == {"plane", "sphere"}
     # A distant light and a perspective camera: the plane needs a few configurations, the sphere more.
@@ -441,8 +548,9 @@ def test_a_failing_stage_is_recorded_in_the_metrics(tmp_path, monkeypatch):
 
 
 def test_a_suite_entry_on_absent_data_is_a_recorded_skip(tmp_path):
-    cfg = app.to_config(_compose(["suite=item1", f"dataset.path={tmp_path / 'absent'}",
-                                  f"suite.requires=[{tmp_path / 'absent'}]"]))
+    cfg = app.to_config(
+        _compose(["suite=item1", f"dataset.path={tmp_path / 'absent'}", f"suite.requires=[{tmp_path / 'absent'}]"])
+    )
     metrics = pipeline.run(cfg, tmp_path / "run")
     saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert saved["skipped"]["missing"] == [str(tmp_path / "absent")] and metrics["stages"] == {}

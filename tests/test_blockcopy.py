@@ -184,8 +184,7 @@ def _brute_match(t, g, p, s, radius, periodic, anchor):
     bmin = (-int(uy[0]), -int(ux[0])) if not periodic else (0, 0)
     bmax = (hr - 1 - int(uy[-1]), wr - 1 - int(ux[-1])) if not periodic else (hr - 1, wr - 1)
     amin = [min(anchor // 2, p[0]), min(anchor // 2, p[1])]  # where the clipped block fits
-    amax = [hr - 1 - min(anchor - 1 - anchor // 2, h - 1 - p[0]),
-            wr - 1 - min(anchor - 1 - anchor // 2, w - 1 - p[1])]
+    amax = [hr - 1 - min(anchor - 1 - anchor // 2, h - 1 - p[0]), wr - 1 - min(anchor - 1 - anchor // 2, w - 1 - p[1])]
     c = [min(max(p[i], amin[i]), amax[i]) for i in (0, 1)]
     for by, bx in itertools.product(range(bmin[0], bmax[0] + 1), range(bmin[1], bmax[1] + 1)):
         if radius is not None:
@@ -218,7 +217,7 @@ def test_matcher_agrees_with_brute_force(periodic, radius):
             assert cost[j, i].item() == pytest.approx(want, abs=1e-5)
     # any subset of the sides gives the same matches
     for k in range(3):
-        c1, y1, x1 = matcher.match(py, px, sizes[k:k + 1])
+        c1, y1, x1 = matcher.match(py, px, sizes[k : k + 1])
         torch.testing.assert_close(c1[0], cost[k])
         assert torch.equal(y1[0], by[k]) and torch.equal(x1[0], bx[k])
 
@@ -254,26 +253,28 @@ def test_priority_ties_go_in_raster_order():
 # ----------------------------------------------------------------------------- bad inputs
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    ({"template": torch.zeros(3, 16, 16)}, "template"),
-    ({"reference": torch.zeros(16, 16)}, "reference"),
-    ({"reference": torch.full((3, 16, 16), float("nan"))}, "reference"),
-    ({"block_sizes": (32, 8)}, "block_sizes"),
-    ({"block_sizes": (8, 4), "reference": torch.zeros(3, 7, 30)}, "block_sizes"),
-    ({"block_sizes": ()}, "block_sizes"),
-    ({"block_sizes": (4, 0)}, "block_sizes"),
-    ({"align": "gamma"}, "align"),
-    ({"size_bias": -1}, "size_bias"),
-    ({"search_radius": -2}, "search_radius"),
-    ({"search_radius": 2.5}, "search_radius"),
-    ({"periodic": 1}, "periodic"),
-    ({"hole_fraction": 2}, "hole_fraction"),
-    ({"priority": torch.zeros(8, 8)}, "priority"),
-    ({"chunk": 0}, "chunk"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"template": torch.zeros(3, 16, 16)}, "template"),
+        ({"reference": torch.zeros(16, 16)}, "reference"),
+        ({"reference": torch.full((3, 16, 16), float("nan"))}, "reference"),
+        ({"block_sizes": (32, 8)}, "block_sizes"),
+        ({"block_sizes": (8, 4), "reference": torch.zeros(3, 7, 30)}, "block_sizes"),
+        ({"block_sizes": ()}, "block_sizes"),
+        ({"block_sizes": (4, 0)}, "block_sizes"),
+        ({"align": "gamma"}, "align"),
+        ({"size_bias": -1}, "size_bias"),
+        ({"search_radius": -2}, "search_radius"),
+        ({"search_radius": 2.5}, "search_radius"),
+        ({"periodic": 1}, "periodic"),
+        ({"hole_fraction": 2}, "hole_fraction"),
+        ({"priority": torch.zeros(8, 8)}, "priority"),
+        ({"chunk": 0}, "chunk"),
+    ],
+)
 def test_bad_inputs_raise_naming_the_parameter(kwargs, name):
-    args = {"template": torch.zeros(1, 16, 16), "reference": torch.zeros(3, 16, 16),
-            "block_sizes": (8, 4)}
+    args = {"template": torch.zeros(1, 16, 16), "reference": torch.zeros(3, 16, 16), "block_sizes": (8, 4)}
     args.update(kwargs)
     with pytest.raises(BtfInputError, match=name):
         block_copy(args.pop("template"), args.pop("reference"), **args)
@@ -293,15 +294,16 @@ def test_resolve_takes_the_priority_greedy_blocks_of_their_own_size(periodic):
     h, w, foot = 23, 19, 4
     ranks = blockcopy._ranks(_noise(h, w, seed=22))
     cand = blockcopy._candidates(ranks, torch.zeros(h, w, dtype=torch.bool), foot - 1, periodic)
-    s = torch.tensor([8, 4, 2, 3, 7])[torch.randint(5, (cand.numel(),),
-                                                      generator=torch.Generator().manual_seed(23))]
+    s = torch.tensor([8, 4, 2, 3, 7])[torch.randint(5, (cand.numel(),), generator=torch.Generator().manual_seed(23))]
     rank = ranks.flatten()[cand]
     got = blockcopy._resolve(cand, s, rank, foot, (h, w), periodic)
     taken = []
     for i in rank.argsort(descending=True).tolist():
         y, x = divmod(int(cand[i]), w)
-        if not any(_overlap(y, int(s[i]), yj, sj, h, periodic)
-                   and _overlap(x, int(s[i]), xj, sj, w, periodic) for yj, xj, sj in taken):
+        if not any(
+            _overlap(y, int(s[i]), yj, sj, h, periodic) and _overlap(x, int(s[i]), xj, sj, w, periodic)
+            for yj, xj, sj in taken
+        ):
             taken.append((y, x, int(s[i])))
     want = {(y * w + x) for y, x, _ in taken}
     assert set(cand[got].tolist()) == want

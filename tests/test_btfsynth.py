@@ -1,11 +1,13 @@
 """BTF synthesis: references, warps, blending weights, and the methods on known answers."""
 
+import dataclasses
+import inspect
 import math
 
 import pytest
 import torch
 
-from btftorch import btfsynth
+from btftorch import btfsynth, config, datasets
 from btftorch.errors import BtfInputError
 from btftorch.geometry import mirror_configs, rotate_configs
 from btftorch.metrics import psnr
@@ -48,7 +50,7 @@ def test_a_rotated_periodic_sample_maps_back():
     back = btfsynth.warp_reference(there, -r, torch.tensor([False]))
     # A rotated tile is no longer periodic: the way back is defined inside the inscribed disc.
     yy, xx = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
-    disc = (yy - 23.5) ** 2 + (xx - 23.5) ** 2 < 21.0 ** 2
+    disc = (yy - 23.5) ** 2 + (xx - 23.5) ** 2 < 21.0**2
     err = (back - image)[0, 0][disc].abs()
     assert err.mean() < 0.05 * image.std()  # two bilinear resamplings only
     assert (there - image)[0, 0][disc].abs().mean() > 0.3 * image.std()
@@ -66,10 +68,14 @@ def test_references_find_a_rotated_copy_and_anisotropic_ones_do_not_rotate():
 
 
 def test_blend_weights_change_continuously_as_references_enter_and_leave():
-    samples = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (15, 35, 55, 75) for p in (0, 120, 240)],
-                                         dtype=torch.float64))
-    path = torch.deg2rad(torch.stack([torch.linspace(10, 80, 400), torch.linspace(0, 200, 400),
-                                      torch.zeros(400), torch.zeros(400)], 1).double())
+    samples = torch.deg2rad(
+        torch.tensor([[t, p, 0.0, 0.0] for t in (15, 35, 55, 75) for p in (0, 120, 240)], dtype=torch.float64)
+    )
+    path = torch.deg2rad(
+        torch.stack(
+            [torch.linspace(10, 80, 400), torch.linspace(0, 200, 400), torch.zeros(400), torch.zeros(400)], 1
+        ).double()
+    )
     refs = btfsynth.reference_set(path, samples, k=3, isotropic=False)
     dense = torch.zeros(400, len(samples), dtype=torch.float64).scatter_(1, refs.index, refs.weight)
     torch.testing.assert_close(dense.sum(1), torch.ones(400, dtype=torch.float64))
@@ -98,8 +104,9 @@ def test_bad_requests_are_clear_errors(stones):
 def test_sparse_samples_still_give_output_and_warn(stones):
     configs = deg([20, 0, 0, 0], [25, 90, 0, 0])
     images = render(stones, torch.ones(3, 48, 48), configs.float()).images
-    out, _, warnings = btfsynth.synthesize(deg([80, 0, 0, 0]), images, configs, height=stones, method="nearest",
-                                           max_distance=0.3)
+    out, _, warnings = btfsynth.synthesize(
+        deg([80, 0, 0, 0]), images, configs, height=stones, method="nearest", max_distance=0.3
+    )
     assert out.shape == (1, 3, 48, 48) and torch.isfinite(out).all()
     assert warnings and "too sparse" in warnings[0]
 
@@ -115,14 +122,16 @@ def test_blockcopy_reproduces_a_sample_at_its_own_configuration(stones):
 
 def test_blockcopy_beats_the_nearest_sample_on_a_held_out_light(stones):
     albedo = torch.full((3, 48, 48), 0.5)
-    configs = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (20, 50, 70) for p in (0, 90, 180, 270)],
-                                         dtype=torch.float64))
+    configs = torch.deg2rad(
+        torch.tensor([[t, p, 0.0, 0.0] for t in (20, 50, 70) for p in (0, 90, 180, 270)], dtype=torch.float64)
+    )
     images = render(stones, albedo, configs.float()).images
     target = deg([62, 130, 0, 0])
     truth = render(stones, albedo, target.float()).images
     # Blocks scaled to the 48 x 48 test image (the defaults suit 128 and larger).
-    copied, _, _ = btfsynth.synthesize(target, images, configs, height=stones, k=1, isotropic=False,
-                                       block_sizes=(4, 2, 1))
+    copied, _, _ = btfsynth.synthesize(
+        target, images, configs, height=stones, k=1, isotropic=False, block_sizes=(4, 2, 1)
+    )
     nearest, _, _ = btfsynth.synthesize(target, images, configs, method="nearest", isotropic=False)
     assert psnr(copied, truth) > psnr(nearest, truth) + 3
 
@@ -146,13 +155,19 @@ def _bump(n=32):
 
 def test_isotropic_economy_rotates_one_image_per_class_exactly_on_a_symmetric_surface():
     height, albedo = _bump(), torch.full((3, 32, 32), 0.6)
-    targets = deg(*[[50, 30 + q, 40, q] for q in (0, 90, 180, 270)], *[[50, q - 30, 40, q] for q in (0, 90)],
-                  [35, 0, 0, 0], [35, 90, 0, 0])
+    targets = deg(
+        *[[50, 30 + q, 40, q] for q in (0, 90, 180, 270)],
+        *[[50, q - 30, 40, q] for q in (0, 90)],
+        [35, 0, 0, 0],
+        [35, 90, 0, 0],
+    )
     assert len(btfsynth.canonical_configs(targets)[0]) == 2
-    direct, _, _ = btfsynth.synthesize(targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo,
-                                       method="render", k=1)
-    economy, _, _ = btfsynth.synthesize(targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo,
-                                        method="render", k=1, economy=True)
+    direct, _, _ = btfsynth.synthesize(
+        targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1
+    )
+    economy, _, _ = btfsynth.synthesize(
+        targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1, economy=True
+    )
     torch.testing.assert_close(economy, direct, atol=2e-4, rtol=0)
 
 
@@ -161,11 +176,20 @@ def test_written_batches_equal_the_returned_images(stones):
     albedo = torch.full((3, 48, 48), 0.5)
     images = render(stones, albedo, configs.float()).images
     targets = deg([40, 10, 0, 0], [55, 100, 10, 30], [20, 300, 30, 200])
-    kept, _, _ = btfsynth.synthesize(targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4),
-                                     batch=2)
+    kept, _, _ = btfsynth.synthesize(
+        targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4), batch=2
+    )
     written = torch.zeros_like(kept)
-    out, _, _ = btfsynth.synthesize(targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4),
-                                    batch=2, write=lambda i, x: written.index_copy_(0, i, x))
+    out, _, _ = btfsynth.synthesize(
+        targets,
+        images,
+        configs,
+        height=stones,
+        albedo=albedo,
+        block_sizes=(8, 4),
+        batch=2,
+        write=lambda i, x: written.index_copy_(0, i, x),
+    )
     assert out.numel() == 0
     torch.testing.assert_close(written, kept)
 
@@ -180,23 +204,59 @@ def test_template_shading_gives_the_template_gray_and_keeps_the_copy_colour():
 
 def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_when_it_does_not(stones):
     albedo = torch.full((3, 48, 48), 0.5)
-    configs = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (20, 45, 65) for p in (0, 120, 240)],
-                                         dtype=torch.float64))
+    configs = torch.deg2rad(
+        torch.tensor([[t, p, 0.0, 0.0] for t in (20, 45, 65) for p in (0, 120, 240)], dtype=torch.float64)
+    )
     images = render(stones, albedo, configs.float()).images
-    keep, held = btfsynth.holdout_split(configs, 3)
+    keep, held = datasets.holdout_split(configs, 3)
     options = dict(k=2, isotropic=False, block_sizes=(8, 4))
-    right, scores = btfsynth.select_method(images[keep], configs[keep], images[held], configs[held], height=stones,
-                                           albedo=albedo, **options)
+    right, scores = btfsynth.select_method(
+        images[keep], configs[keep], images[held], configs[held], height=stones, albedo=albedo, **options
+    )
     # Exact height and albedo: the render, and blocks shaded by its template, are exact.
     assert right[1] == "template" and scores["render/template"] > 60 and scores["blend/template"] < 40
     # A flat height map cannot explain shadows and shading: with dense samples, copying them wins.
-    dense = torch.deg2rad(torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)],
-                                       dtype=torch.float64))
+    dense = torch.deg2rad(
+        torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)], dtype=torch.float64)
+    )
     images = render(stones, albedo, dense.float()).images
-    keep, held = btfsynth.holdout_split(dense, 3)
-    wrong, scores = btfsynth.select_method(images[keep], dense[keep], images[held], dense[held],
-                                           height=torch.zeros(48, 48), albedo=albedo, **options)
+    keep, held = datasets.holdout_split(dense, 3)
+    wrong, scores = btfsynth.select_method(
+        images[keep], dense[keep], images[held], dense[held], height=torch.zeros(48, 48), albedo=albedo, **options
+    )
     assert wrong[1] == "reference" or wrong[0] == "blend"
     assert scores["render/template"] < max(scores.values()) - 3
     with pytest.raises(BtfInputError, match="holdout"):
-        btfsynth.holdout_split(dense, 0)
+        datasets.holdout_split(dense, 0)
+
+
+#: The btfsynth settings the stage itself reads (which images, which method, how to choose and
+#: where to write): every other one is a keyword of synthesize, passed by synthesis_options.
+STAGE_SETTINGS = {"configs", "mode", "method", "shading", "holdout", "select_crop", "shard", "num_shards", "previews"}
+
+
+def test_every_btfsynth_setting_reaches_synthesize():
+    bc = config.BtfsynthConfig(
+        k=5, rotate=False, economy=True, block_sizes=[8], search_radius=None, align="none", max_distance=0.25, batch=2
+    )
+    options = btfsynth.synthesis_options(bc)
+    settings = {f.name for f in dataclasses.fields(config.BtfsynthConfig)}
+    assert set(options) == settings - STAGE_SETTINGS  # a new setting is passed on, or named a stage's
+    assert set(options) <= set(inspect.signature(btfsynth.synthesize).parameters)
+    assert options == {
+        "k": 5,
+        "rotate": False,
+        "economy": True,
+        "block_sizes": (8,),
+        "search_radius": None,
+        "align": "none",
+        "max_distance": 0.25,
+        "batch": 2,
+    }
+
+
+def test_targets_are_the_shard_of_the_wanted_configurations():
+    whole, spec = btfsynth.targets(config.BtfsynthConfig(), "ubo81:400")
+    parts = [btfsynth.targets(config.BtfsynthConfig(shard=i, num_shards=3), "ubo81:400")[0] for i in range(3)]
+    assert spec == "ubo81:400" and sum(map(len, parts)) == len(whole)
+    assert torch.equal(parts[1], whole[1::3])

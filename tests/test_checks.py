@@ -14,7 +14,7 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 
-from btftorch import app, checks, config, io, pipeline
+from btftorch import app, checks, config, hfs_options, io, pipeline, runs
 from btftorch.conventions import MANIFEST_FORMAT
 from btftorch.datasets import parse_configs
 from btftorch.errors import BtfInputError
@@ -63,9 +63,13 @@ FIVE_LIGHTS = [[30.0, 0, 0, 0], [45, 90, 0, 0], [50, 200, 0, 0], [20, 300, 0, 0]
 
 
 def test_choices_are_refused_at_composition_naming_the_key():
-    for override, key in (("btfsynth.method=bogus", "btfsynth.method"), ("render.method=raytrace", "render.method"),
-                          ("scene.shapes=[torus]", "scene.shapes"), ("stages=[dataset,paint]", "stages"),
-                          ("dataset.family=marble", "dataset.family")):
+    for override, key in (
+        ("btfsynth.method=bogus", "btfsynth.method"),
+        ("render.method=raytrace", "render.method"),
+        ("scene.shapes=[torus]", "scene.shapes"),
+        ("stages=[dataset,paint]", "stages"),
+        ("dataset.family=marble", "dataset.family"),
+    ):
         with pytest.raises(ConfigCompositionException) as err:
             _compose([override])
         assert key in str(err.value) and "expected one of" in str(err.value.__cause__), override
@@ -77,10 +81,15 @@ def test_choices_reach_the_library_as_their_strings():
     assert f"{cfg.render.method}" == "maxmip" and cfg.solver.specular in ("fit", "off") and cfg.btfsynth.align == "none"
     assert "btfsynth" in cfg.stages and pipeline.STAGES[cfg.stages[0]] is pipeline.run_dataset_stage
     # metrics.json and the resume digest hold the values, as they did for plain strings
-    plain = {f.name: (getattr(cfg.render, f.name).value if isinstance(getattr(cfg.render, f.name), config.Choice)
-                      else getattr(cfg.render, f.name)) for f in dataclasses.fields(cfg.render)}
-    assert pipeline.config_digest(cfg) == pipeline.config_digest(dataclasses.replace(
-        cfg, render=config.RenderConfig(**plain)))
+    plain = {
+        f.name: (
+            getattr(cfg.render, f.name).value
+            if isinstance(getattr(cfg.render, f.name), config.Choice)
+            else getattr(cfg.render, f.name)
+        )
+        for f in dataclasses.fields(cfg.render)
+    }
+    assert runs.config_digest(cfg) == runs.config_digest(dataclasses.replace(cfg, render=config.RenderConfig(**plain)))
     assert json.loads(json.dumps(dataclasses.asdict(cfg), default=str))["render"]["method"] == "maxmip"
     assert checks.check_config(cfg) == []
 
@@ -89,34 +98,40 @@ def test_the_schema_module_loads_without_torch():
     code = "import sys, btftorch.config; assert 'torch' not in sys.modules, 'torch loaded'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
     assert [f.name for f in dataclasses.fields(config.SolverConfig)][:17] == [
-        f.name for f in dataclasses.fields(pipeline.HfsOptions)]
+        f.name for f in dataclasses.fields(hfs_options.HfsOptions)
+    ]
 
 
 # ----------------------------------------------------------------------------- settings
 
 
-@pytest.mark.parametrize("overrides, named", [
-    (["heightsynth.size=[0,0]"], ["heightsynth.size", "[0, 0]"]),
-    (["btfsynth.block_sizes=[]"], ["btfsynth.block_sizes", "[]"]),
-    (["threads=-1"], ["threads", "-1"]),
-    (["dataset.samples.max_theta_l=95"], ["dataset.samples.max_theta_l", "95"]),
-    (["dataset.noise=-1"], ["dataset.noise", "-1"]),
-    (["dataset.size=[2,2]"], ["dataset.size", "[2, 2]"]),
-    (["render.compile=maybe"], ["render.compile", "maybe"]),
-    (["btfsynth.select_crop=8"], ["btfsynth.select_crop", "8"]),
-    (["btfsynth.shard=3", "btfsynth.num_shards=3"], ["btfsynth.shard", "3"]),
-    (["scene.light=[95,0]"], ["scene.light", "95"]),
-    (["dataset.samples.count=2"], ["dataset.samples.count", "2 samples"]),
-    (["dataset.samples.kind=ubo81", "dataset.samples.count=5000"], ["dataset.samples.count=5000"]),
-    (["btfsynth.block_sizes=[64,8]"], ["btfsynth.block_sizes", "block 64", "32 x 32"]),
-    (["btfsynth.block_sizes=[32,8]", "btfsynth.select_crop=16"], ["btfsynth.block_sizes", "select_crop (16)"]),
-    (["stages=[hfs,dataset]"], ["stages", "'hfs' needs the 'dataset'"]),
-    (["btfsynth.mode=synthesize"], ["stages", "'btfsynth' (btfsynth.mode=synthesize) needs the 'heightsynth'"]),
-    (["btfsynth.method=nearest", "btfsynth.mode=synthesize", "stages=[dataset,hfs,heightsynth,btfsynth]"],
-     ["btfsynth.method=nearest", "synthesize"]),
-    (["dataset.isotropic=false", "btfsynth.rotate=true"], ["btfsynth.rotate", "anisotropic"]),
-    (["configs=ubo81:0"], ["configs", "stride"]),
-])
+@pytest.mark.parametrize(
+    "overrides, named",
+    [
+        (["heightsynth.size=[0,0]"], ["heightsynth.size", "[0, 0]"]),
+        (["btfsynth.block_sizes=[]"], ["btfsynth.block_sizes", "[]"]),
+        (["threads=-1"], ["threads", "-1"]),
+        (["dataset.samples.max_theta_l=95"], ["dataset.samples.max_theta_l", "95"]),
+        (["dataset.noise=-1"], ["dataset.noise", "-1"]),
+        (["dataset.size=[2,2]"], ["dataset.size", "[2, 2]"]),
+        (["render.compile=maybe"], ["render.compile", "maybe"]),
+        (["btfsynth.select_crop=8"], ["btfsynth.select_crop", "8"]),
+        (["btfsynth.shard=3", "btfsynth.num_shards=3"], ["btfsynth.shard", "3"]),
+        (["scene.light=[95,0]"], ["scene.light", "95"]),
+        (["dataset.samples.count=2"], ["dataset.samples.count", "2 samples"]),
+        (["dataset.samples.kind=ubo81", "dataset.samples.count=5000"], ["dataset.samples.count=5000"]),
+        (["btfsynth.block_sizes=[64,8]"], ["btfsynth.block_sizes", "block 64", "32 x 32"]),
+        (["btfsynth.block_sizes=[32,8]", "btfsynth.select_crop=16"], ["btfsynth.block_sizes", "select_crop (16)"]),
+        (["stages=[hfs,dataset]"], ["stages", "'hfs' needs the 'dataset'"]),
+        (["btfsynth.mode=synthesize"], ["stages", "'btfsynth' (btfsynth.mode=synthesize) needs the 'heightsynth'"]),
+        (
+            ["btfsynth.method=nearest", "btfsynth.mode=synthesize", "stages=[dataset,hfs,heightsynth,btfsynth]"],
+            ["btfsynth.method=nearest", "synthesize"],
+        ),
+        (["dataset.isotropic=false", "btfsynth.rotate=true"], ["btfsynth.rotate", "anisotropic"]),
+        (["configs=ubo81:0"], ["configs", "stride"]),
+    ],
+)
 def test_bad_settings_are_refused_before_any_stage_naming_the_key(tmp_path, overrides, named):
     message = _refused_at_start(_config(*overrides), tmp_path)
     for part in named:
@@ -142,15 +157,21 @@ def test_keys_added_with_plus_that_nothing_reads_are_refused_with_the_closest_ke
     message = _refused_at_start(app.to_config(_compose([*TINY, "+solver.max_itr=5"])), tmp_path)
     assert "solver.max_itr" in message and "did you mean solver.max_iter?" in message
     assert "dataset.samples.cont" in _refused_at_start(
-        app.to_config(_compose([*TINY, "+dataset.samples.cont=3"])), tmp_path)
+        app.to_config(_compose([*TINY, "+dataset.samples.cont=3"])), tmp_path
+    )
     # a dictionary setting takes any key
     assert checks.check_config(app.to_config(_compose([*TINY, "+dataset.height_params.scale=2"]))) == []
 
 
 def test_the_command_refuses_an_unknown_key_with_one_message_and_exit_2(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "btftorch", *TINY, "+solver.max_itr=5",
-                          f"hydra.run.dir={tmp_path / 'r'}"], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=120, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR=""))
+    res = subprocess.run(
+        [sys.executable, "-m", "btftorch", *TINY, "+solver.max_itr=5", f"hydra.run.dir={tmp_path / 'r'}"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR=""),
+    )
     out = res.stdout + res.stderr
     assert res.returncode == 2 and "solver.max_itr" in out and "Traceback" not in out
 
@@ -193,8 +214,9 @@ def test_negative_black_and_saturated_captures(tmp_path, caplog):
     clipped = images.clone()
     clipped[1, :, :8] = 1.0
     with caplog.at_level(logging.WARNING):
-        warnings = checks.check_captures(io.SampleSet(images=clipped, configs=torch.zeros(5, 4),
-                                                      files=list("abcde")), "caps")
+        warnings = checks.check_captures(
+            io.SampleSet(images=clipped, configs=torch.zeros(5, 4), files=list("abcde")), "caps"
+        )
     assert len(warnings) == 1 and "50.0%" in warnings[0] and "'b'" in warnings[0] and "saturated" in caplog.text
 
 
@@ -207,8 +229,9 @@ def test_a_black_capture_stops_the_dataset_stage_and_warnings_reach_the_metrics(
     images[4] = 0.5
     images[0, :, :8] = 1.0
     _captures(folder, images, FIVE_LIGHTS)
-    figures = pipeline.run(_folder_config(folder, "stages=[dataset]", "output.contact_sheet=false"),
-                           tmp_path / "run2")["stages"]["dataset"]
+    figures = pipeline.run(_folder_config(folder, "stages=[dataset]", "output.contact_sheet=false"), tmp_path / "run2")[
+        "stages"
+    ]["dataset"]
     assert len(figures["warnings"]) == 1 and "saturated" in figures["warnings"][0]
 
 
@@ -228,30 +251,41 @@ def test_files_of_one_configuration_are_refused_naming_both(tmp_path):
     assert "tl000_pl000_tv000_pv000.exr' and 'tl000_pl090_tv000_pv000.exr" in str(err.value)
     (tmp_path / "tl000_pl090_tv000_pv000.exr").unlink()
     io.write_exr(tmp_path / "b.exr", torch.rand(3, 4, 5))
-    samples = [{"file": "tl000_pl000_tv000_pv000.exr", "theta_l": 30, "phi_l": 10, "theta_v": 0, "phi_v": 0},
-               {"file": "b.exr", "theta_l": 30, "phi_l": 370, "theta_v": 0, "phi_v": 0}]
-    (tmp_path / "manifest.json").write_text(json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear",
-                                                        "space": "rectified", "samples": samples}))
+    samples = [
+        {"file": "tl000_pl000_tv000_pv000.exr", "theta_l": 30, "phi_l": 10, "theta_v": 0, "phi_v": 0},
+        {"file": "b.exr", "theta_l": 30, "phi_l": 370, "theta_v": 0, "phi_v": 0},
+    ]
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear", "space": "rectified", "samples": samples})
+    )
     with pytest.raises(BtfInputError, match="tl000_pl000_tv000_pv000.exr' and 'b.exr' are the same configuration"):
         io.read_sampleset(tmp_path)
 
 
 def test_a_manifest_listing_a_file_twice_is_refused(tmp_path):
     io.write_exr(tmp_path / "a.exr", torch.rand(3, 4, 5))
-    samples = [{"file": "a.exr", "theta_l": 10, "phi_l": 0, "theta_v": 0, "phi_v": 0},
-               {"file": "./a.exr", "theta_l": 20, "phi_l": 0, "theta_v": 0, "phi_v": 0}]
-    (tmp_path / "manifest.json").write_text(json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear",
-                                                        "space": "rectified", "samples": samples}))
+    samples = [
+        {"file": "a.exr", "theta_l": 10, "phi_l": 0, "theta_v": 0, "phi_v": 0},
+        {"file": "./a.exr", "theta_l": 20, "phi_l": 0, "theta_v": 0, "phi_v": 0},
+    ]
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear", "space": "rectified", "samples": samples})
+    )
     with pytest.raises(BtfInputError, match=r"manifest\.json: samples\[1\] lists './a.exr' again \(samples\[0\]"):
         io.read_sampleset(tmp_path)
 
 
 def _rti(folder, below_horizon_deg):
-    lights = [(0.5, 0.1, 0.8), (0.0, 0.6, 0.7), (math.cos(math.radians(below_horizon_deg)), 0.0,
-                                                 -math.sin(math.radians(below_horizon_deg)))]
+    lights = [
+        (0.5, 0.1, 0.8),
+        (0.0, 0.6, 0.7),
+        (math.cos(math.radians(below_horizon_deg)), 0.0, -math.sin(math.radians(below_horizon_deg))),
+    ]
     for i in range(3):
         io.write_image(folder / f"image{i}.png", torch.full((3, 8, 8), 0.2 * (i + 1)))
-    (folder / "dirs.lp").write_text("3\n" + "".join(f"image{i}.png {x} {y} {z}\n" for i, (x, y, z) in enumerate(lights)))
+    (folder / "dirs.lp").write_text(
+        "3\n" + "".join(f"image{i}.png {x} {y} {z}\n" for i, (x, y, z) in enumerate(lights))
+    )
 
 
 def test_a_light_just_below_the_horizon_is_clamped_and_further_below_refused(tmp_path, caplog):

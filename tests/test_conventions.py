@@ -41,36 +41,51 @@ def test_direction_angles_round_trip():
 
 def test_direction_formula_and_axes():
     t, p = torch.tensor(0.7, dtype=torch.float64), torch.tensor(2.1, dtype=torch.float64)
-    expected = torch.tensor([math.sin(0.7) * math.cos(2.1), math.sin(0.7) * math.sin(2.1), math.cos(0.7)],
-                            dtype=torch.float64)
+    expected = torch.tensor(
+        [math.sin(0.7) * math.cos(2.1), math.sin(0.7) * math.sin(2.1), math.cos(0.7)], dtype=torch.float64
+    )
     torch.testing.assert_close(direction(t, p), expected)
     # theta = 0 is +z whatever phi.
     for phi in (0.0, 1.0, math.pi, 5.0):
         torch.testing.assert_close(direction(torch.tensor(0.0), torch.tensor(phi)), torch.tensor([0.0, 0.0, 1.0]))
     half = torch.tensor(math.pi / 2, dtype=torch.float64)
     # phi = 0 is +x (image right), phi = 90 is +y (image up), counter-clockwise.
-    torch.testing.assert_close(direction(half, torch.tensor(0.0, dtype=torch.float64)),
-                               torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), atol=1e-15, rtol=0)
-    torch.testing.assert_close(direction(half, half), torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64),
-                               atol=1e-15, rtol=0)
-    torch.testing.assert_close(direction(half, torch.tensor(math.pi, dtype=torch.float64)),
-                               torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64), atol=1e-15, rtol=0)
+    torch.testing.assert_close(
+        direction(half, torch.tensor(0.0, dtype=torch.float64)),
+        torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64),
+        atol=1e-15,
+        rtol=0,
+    )
+    torch.testing.assert_close(
+        direction(half, half), torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), atol=1e-15, rtol=0
+    )
+    torch.testing.assert_close(
+        direction(half, torch.tensor(math.pi, dtype=torch.float64)),
+        torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64),
+        atol=1e-15,
+        rtol=0,
+    )
 
 
 def test_angles_of_axes_and_poles():
-    t, p = angles(torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -2.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0],
-                                [1.0, 0.0, 0.0], [-1.0, 0.0, 1.0]], dtype=torch.float64))
-    torch.testing.assert_close(t, torch.tensor([0, math.pi, math.pi / 2, math.pi / 2, math.pi / 2, math.pi / 4],
-                                               dtype=torch.float64))
-    torch.testing.assert_close(p, torch.tensor([0, 0, math.pi / 2, 3 * math.pi / 2, 0, math.pi],
-                                               dtype=torch.float64))
+    t, p = angles(
+        torch.tensor(
+            [[0.0, 0.0, 1.0], [0.0, 0.0, -2.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 1.0]],
+            dtype=torch.float64,
+        )
+    )
+    torch.testing.assert_close(
+        t, torch.tensor([0, math.pi, math.pi / 2, math.pi / 2, math.pi / 2, math.pi / 4], dtype=torch.float64)
+    )
+    torch.testing.assert_close(p, torch.tensor([0, 0, math.pi / 2, 3 * math.pi / 2, 0, math.pi], dtype=torch.float64))
 
 
 # ----------------------------------------------------------------------------- names
 
 
-@pytest.mark.parametrize("angles_deg", [(45, 90, 0, 0), (0, 0, 75, 345), (7.5, 337.5, 15, 22.5),
-                                        (60, 0, 30, 120), (89, 359, 1, 1)])
+@pytest.mark.parametrize(
+    "angles_deg", [(45, 90, 0, 0), (0, 0, 75, 345), (7.5, 337.5, 15, 22.5), (60, 0, 30, 120), (89, 359, 1, 1)]
+)
 def test_canonical_name_parses_back(angles_deg):
     name = canonical_name(*angles_deg, "exr")
     got = parse_angle_name(name)
@@ -87,18 +102,21 @@ def test_canonical_name_format():
     assert format_angle(120.25) == "120.25"
 
 
-@pytest.mark.parametrize("path", [
-    "tl045_pl090_tv030_pv120.exr",
-    "pv120_tv030_pl090_tl045.exr",
-    "tl045-pl090-tv030-pv120.png",
-    "tl045 pl090 tv030 pv120.jpg",
-    "img_tl045 pl090-tv030_pv120.tiff",
-    "00001 tv030 tl045 pl090 pv120.jpg",
-    "sub/dir/tl045_pl090_tv030_pv120.exr",
-    "tv030_pv120/00008 tl045 pl090 tv030 pv120.jpg",
-    "tv030_pv120/tl045_pl090.jpg",
-    "tv030_pv120\\tl045_pl090.jpg",
-])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "tl045_pl090_tv030_pv120.exr",
+        "pv120_tv030_pl090_tl045.exr",
+        "tl045-pl090-tv030-pv120.png",
+        "tl045 pl090 tv030 pv120.jpg",
+        "img_tl045 pl090-tv030_pv120.tiff",
+        "00001 tv030 tl045 pl090 pv120.jpg",
+        "sub/dir/tl045_pl090_tv030_pv120.exr",
+        "tv030_pv120/00008 tl045 pl090 tv030 pv120.jpg",
+        "tv030_pv120/tl045_pl090.jpg",
+        "tv030_pv120\\tl045_pl090.jpg",
+    ],
+)
 def test_parse_tokens_any_order_and_separators(path):
     assert parse_angle_name(path) == {"theta_l": 45.0, "phi_l": 90.0, "theta_v": 30.0, "phi_v": 120.0}
 
@@ -113,22 +131,35 @@ def test_parse_decimals_kept():
     assert got == {"theta_l": 7.5, "phi_l": 337.5, "theta_v": 12.25, "phi_v": 0.0}
 
 
-@pytest.mark.parametrize("path", ["mask.png", "manifest.json", "notes/readme.txt", "height.exr",
-                                  "tl_file.png", "total045.exr", "photos/IMG_0001.JPG"])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "mask.png",
+        "manifest.json",
+        "notes/readme.txt",
+        "height.exr",
+        "tl_file.png",
+        "total045.exr",
+        "photos/IMG_0001.JPG",
+    ],
+)
 def test_parse_no_tokens_returns_none(path):
     assert parse_angle_name(path) is None
 
 
-@pytest.mark.parametrize("path", [
-    "tv030_pv030/00008 tl000 pl000 tv045 pv030.jpg",   # folder and file disagree
-    "tv030_pv030/tl000_pl000_tv030_pv060.jpg",
-    "tl000_tl010_pl000_tv000_pv000.exr",               # duplicate token
-    "tl000_pl000_tv000_pv000_pv000.exr",               # duplicate even with the same value
-    "tl000_pl000.exr",                                 # view missing
-    "tl000_pl000_tv000.exr",
-])
-def test_parse_bad_names_raise(path):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(
+    "path, message",
+    [
+        ("tv030_pv030/00008 tl000 pl000 tv045 pv030.jpg", "folder and file name disagree on tv"),
+        ("tv030_pv030/tl000_pl000_tv030_pv060.jpg", "folder and file name disagree on pv"),
+        ("tl000_tl010_pl000_tv000_pv000.exr", "names tl twice"),
+        ("tl000_pl000_tv000_pv000_pv000.exr", "names pv twice"),  # even with the same value
+        ("tl000_pl000.exr", "does not name theta_v, phi_v"),
+        ("tl000_pl000_tv000.exr", "does not name phi_v"),
+    ],
+)
+def test_parse_bad_names_raise(path, message):
+    with pytest.raises(ValueError, match=message):
         parse_angle_name(path)
 
 
@@ -144,7 +175,7 @@ def test_ubo81_rings():
     assert counts == [1, 6, 12, 18, 20, 24]
     start = 0
     for t, n in zip(thetas, counts):
-        ring = d[start:start + n]
+        ring = d[start : start + n]
         assert (ring[:, 0] == t).all()  # ring by ring
         assert ring[0, 1] == 0  # first of each ring at phi = 0
         torch.testing.assert_close(ring[:, 1], torch.arange(n, dtype=torch.float64) * 360.0 / n)
@@ -156,7 +187,13 @@ def test_ubo81_rings():
 
 def test_check_config_degrees():
     check_config_degrees(torch.tensor([[0.0, 0, 89.9, 359]]), "x")
-    for bad in ([[90.0, 0, 0, 0]], [[0.0, 0, 90, 0]], [[-1.0, 0, 0, 0]], [[float("inf"), 0, 0, 0]],
-                [[0.0, 0, 0]], [0.0, 0, 0, 0]):
-        with pytest.raises(ValueError):
+    for bad, message in (
+        ([[90.0, 0, 0, 0]], "theta must be in"),
+        ([[0.0, 0, 90, 0]], "theta must be in"),
+        ([[-1.0, 0, 0, 0]], "theta must be in"),
+        ([[float("inf"), 0, 0, 0]], "must be finite"),
+        ([[0.0, 0, 0]], "must be rows of"),
+        ([0.0, 0, 0, 0], "must be rows of"),
+    ):
+        with pytest.raises(ValueError, match=f"where: .*{message}"):
             check_config_degrees(torch.tensor(bad), "where")

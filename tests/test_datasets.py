@@ -27,23 +27,26 @@ def test_ubo81_spec_is_the_full_81_by_81_set():
 def test_json_and_csv_config_files(tmp_path):
     rows = [[30.0, 0.0, 15.0, 90.0], [45.0, 180.0, 0.0, 0.0]]
     (tmp_path / "a.json").write_text(json.dumps(rows))
-    (tmp_path / "b.json").write_text(json.dumps([dict(zip(["theta_l", "phi_l", "theta_v", "phi_v"], r))
-                                                 for r in rows]))
-    (tmp_path / "c.csv").write_text("phi_v,theta_v,phi_l,theta_l\n" + "\n".join(
-        f"{r[3]},{r[2]},{r[1]},{r[0]}" for r in rows))
+    (tmp_path / "b.json").write_text(json.dumps([dict(zip(["theta_l", "phi_l", "theta_v", "phi_v"], r)) for r in rows]))
+    (tmp_path / "c.csv").write_text(
+        "phi_v,theta_v,phi_l,theta_l\n" + "\n".join(f"{r[3]},{r[2]},{r[1]},{r[0]}" for r in rows)
+    )
     (tmp_path / "d.csv").write_text("\n".join(",".join(map(str, r)) for r in rows))
     for name in ("a.json", "b.json", "c.csv", "d.csv"):
         assert parse_configs(str(tmp_path / name)).tolist() == rows, name
 
 
-@pytest.mark.parametrize("spec, content, match", [
-    ("ubo81:0", None, "stride"),
-    ("sphere42", None, "neither a direction set"),
-    ("missing.json", None, "does not exist"),
-    ("bad.json", "{not json", "cannot read"),
-    ("steep.csv", "95,0,0,0", "theta"),
-    ("short.csv", "10,0,0", "rows of theta_l"),
-])
+@pytest.mark.parametrize(
+    "spec, content, match",
+    [
+        ("ubo81:0", None, "stride"),
+        ("sphere42", None, "neither a direction set"),
+        ("missing.json", None, "does not exist"),
+        ("bad.json", "{not json", "cannot read"),
+        ("steep.csv", "95,0,0,0", "theta"),
+        ("short.csv", "10,0,0", "rows of theta_l"),
+    ],
+)
 def test_bad_config_specs_name_the_key_and_the_problem(tmp_path, spec, content, match):
     if content is not None:
         (tmp_path / spec).write_text(content)

@@ -76,9 +76,14 @@ def test_without_intensities_the_images_are_kept_and_bad_tables_are_refused(tmp_
 def test_least_squares_on_all_96_lights_reproduces_the_benchmark_figure_on_pot2():
     samples = io.read_sampleset(DILIGENT / "pot2")
     truth = io.read_normal_map(DILIGENT / "pot2" / io.DILIGENT_NORMALS)
-    lights = torch.stack((torch.sin(samples.configs[:, 0]) * torch.cos(samples.configs[:, 1]),
-                          torch.sin(samples.configs[:, 0]) * torch.sin(samples.configs[:, 1]),
-                          torch.cos(samples.configs[:, 0])), 1).float()
+    lights = torch.stack(
+        (
+            torch.sin(samples.configs[:, 0]) * torch.cos(samples.configs[:, 1]),
+            torch.sin(samples.configs[:, 0]) * torch.sin(samples.configs[:, 1]),
+            torch.cos(samples.configs[:, 0]),
+        ),
+        1,
+    ).float()
     normals, _ = photometric_stereo(samples.images, lights)
     error = float(angular_error(normals, truth, samples.mask).mean())
     # Published 14.65 deg on the 16-bit originals, about a degree more on these 8-bit crops; a

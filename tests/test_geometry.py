@@ -80,14 +80,20 @@ def test_config_distance_basic():
 def test_config_distance_hand_computed():
     h = math.pi / 2
     c1 = torch.tensor([[0.0, 0.0, 0.0, 0.0]], dtype=F64)
-    c2 = torch.tensor([[h, 0.0, 0.0, 0.0],        # light +z -> +x: chord sqrt 2
-                       [h, 0.0, h, h],            # and view +z -> +y: sqrt(2 + 2)
-                       [0.0, 1.0, 0.0, 2.0]], dtype=F64)  # azimuth at the pole: nothing
+    c2 = torch.tensor(
+        [
+            [h, 0.0, 0.0, 0.0],  # light +z -> +x: chord sqrt 2
+            [h, 0.0, h, h],  # and view +z -> +y: sqrt(2 + 2)
+            [0.0, 1.0, 0.0, 2.0],
+        ],
+        dtype=F64,
+    )  # azimuth at the pole: nothing
     d = config_distance(c1, c2)
     torch.testing.assert_close(d, torch.tensor([[math.sqrt(2), 2.0, 0.0]], dtype=F64), atol=1e-7, rtol=0)
     d = config_distance(c1, c2, weight_light=0.25, weight_view=3.0)
-    torch.testing.assert_close(d, torch.tensor([[math.sqrt(0.5), math.sqrt(0.5 + 6), 0.0]], dtype=F64),
-                               atol=1e-7, rtol=0)
+    torch.testing.assert_close(
+        d, torch.tensor([[math.sqrt(0.5), math.sqrt(0.5 + 6), 0.0]], dtype=F64), atol=1e-7, rtol=0
+    )
     # Azimuth is absolute: light (45, 0) vs (45, 180) differ by the chord 2 sin 45.
     a = torch.tensor([[math.pi / 4, 0.0, 0.3, 1.0]], dtype=F64)
     b = torch.tensor([[math.pi / 4, math.pi, 0.3, 1.0]], dtype=F64)
@@ -160,9 +166,13 @@ def test_dist_iso_matches_brute_force(seed, wl, wv):
     l2, v2 = config_directions(rotate_configs(c2[None].expand(9, -1, -1).reshape(-1, 4), rot.reshape(-1)))
     moved = configs_from_directions(l2, v2)
     moved = torch.where(mir.reshape(-1, 1), mirror_configs(moved), moved)
-    realised = torch.stack([config_distance(c1[i:i + 1], moved[i * 11 + j:i * 11 + j + 1],
-                                            weight_light=wl, weight_view=wv)[0, 0]
-                            for i in range(9) for j in range(11)]).reshape(9, 11)
+    realised = torch.stack(
+        [
+            config_distance(c1[i : i + 1], moved[i * 11 + j : i * 11 + j + 1], weight_light=wl, weight_view=wv)[0, 0]
+            for i in range(9)
+            for j in range(11)
+        ]
+    ).reshape(9, 11)
     torch.testing.assert_close(realised, d, atol=1e-6, rtol=0)
     # Never larger than the plain (anisotropic) distance.
     assert (d <= config_distance(c1, c2, weight_light=wl, weight_view=wv) + 1e-9).all()

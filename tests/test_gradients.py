@@ -20,8 +20,12 @@ def _problem(seed: int, views_deg: float):
     smooth there (the clamp max(0, n . l) has no kink to trip the finite differences)."""
     g = torch.Generator().manual_seed(seed)
     z = 0.3 * torch.rand(6, 6, generator=g, dtype=torch.float64)
-    configs = torch.deg2rad(torch.tensor([[30.0, 10, views_deg, 0], [40, 100, views_deg, 90],
-                                          [35, 200, views_deg, 180], [25, 290, views_deg, 270]], dtype=torch.float64))
+    configs = torch.deg2rad(
+        torch.tensor(
+            [[30.0, 10, views_deg, 0], [40, 100, views_deg, 90], [35, 200, views_deg, 180], [25, 290, views_deg, 270]],
+            dtype=torch.float64,
+        )
+    )
     lights, views = config_directions(configs)
     images = 0.2 + 0.6 * torch.rand(4, 3, 6, 6, generator=g, dtype=torch.float64)
     weights = 0.5 + torch.rand(4, 6, 6, generator=g, dtype=torch.float64)
@@ -44,8 +48,7 @@ def test_the_energy_gradient_matches_finite_differences(views_deg, glossy):
     lobe = hfs.Lobe(0.3, 0.25, views) if glossy else None
 
     def energy(height):
-        data, smooth, _ = hfs.energy_terms(height, images, e, lights, weights, prior, 1e-3, smooth_w, 0.01,
-                                           hits, lobe)
+        data, smooth, _ = hfs.energy_terms(height, images, e, lights, weights, prior, 1e-3, smooth_w, 0.01, hits, lobe)
         return data + smooth
 
     assert torch.autograd.gradcheck(energy, (z.clone().requires_grad_(True),), eps=1e-6, atol=1e-6, rtol=1e-4)
@@ -60,9 +63,17 @@ def test_the_smoothness_term_alone_has_its_analytic_gradient():
     weights = torch.zeros(1, 8, 8, dtype=torch.float64)  # no data term
     images = torch.zeros(1, 1, 8, 8, dtype=torch.float64)
     lights = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
-    data, smooth, _ = hfs.energy_terms(z, images, torch.ones(1, 1, dtype=torch.float64), lights, weights,
-                                       torch.zeros(1, 8, 8, dtype=torch.float64), 1.0,
-                                       torch.ones(8, 8, dtype=torch.float64), 0.1)
+    data, smooth, _ = hfs.energy_terms(
+        z,
+        images,
+        torch.ones(1, 1, dtype=torch.float64),
+        lights,
+        weights,
+        torch.zeros(1, 8, 8, dtype=torch.float64),
+        1.0,
+        torch.ones(8, 8, dtype=torch.float64),
+        0.1,
+    )
     assert float(data.detach()) == 0.0
     assert float(smooth.detach()) == pytest.approx(20 * 0.1 * 0.25)
     smooth.backward()

@@ -57,8 +57,7 @@ def test_seed_determines_the_output(stones, fast):
 
 def test_no_verbatim_copy(stones, fast):
     # the synthesis' own copies (offsets of its source map, modulo the periodic exemplar)
-    fig = copy_regions(copy_offsets(fast.source, period=tuple(stones.shape)),
-                       exemplar_area=stones.numel(), large=0.1)
+    fig = copy_regions(copy_offsets(fast.source, period=tuple(stones.shape)), exemplar_area=stones.numel(), large=0.1)
     assert fig["largest_copy"] < 0.2 and fig["large_copy_share"] < 0.5
 
 
@@ -75,7 +74,7 @@ def test_fast_is_as_coherent_as_exhaustive(stones, fast):
 def test_epsilon_rule(search):
     # squared distances 1, 1.05, 1.2, 3 from the query: with epsilon 0.1 only the first two
     # qualify, and the draw is uniform between them
-    ex = torch.tensor([[1.0, 0.0], [0.0, 1.05 ** 0.5], [1.2 ** 0.5, 0.0], [0.0, 3.0 ** 0.5]])
+    ex = torch.tensor([[1.0, 0.0], [0.0, 1.05**0.5], [1.2**0.5, 0.0], [0.0, 3.0**0.5]])
     a = torch.zeros(4000, 2)
     gen = torch.Generator().manual_seed(0)
     if search == "all":
@@ -116,8 +115,7 @@ def test_periodic_output_tiles(stones, fast):
     assert torch.equal(loose.height, stones[loose.source[0], loose.source[1]])
 
 
-@pytest.mark.parametrize("size, periodic", [((37, 53), True), ((37, 53), False), ((1, 7), True),
-                                            ((5, 1), False)])
+@pytest.mark.parametrize("size, periodic", [((37, 53), True), ((37, 53), False), ((1, 7), True), ((5, 1), False)])
 def test_any_size(stones, size, periodic):
     res = HS.synthesize(stones, size, periodic=periodic, seed=2)
     assert tuple(res.height.shape) == size and tuple(res.source.shape) == (2, *size)
@@ -173,7 +171,7 @@ def test_check_synthesis_flags_broken_structure():
     tiled = ex.repeat(2, 2)
     gen = torch.Generator().manual_seed(0)
     shifts = torch.randint(16, (16,), generator=gen).tolist()
-    broken = torch.cat([torch.roll(tiled[8 * i:8 * i + 8], s, dims=1) for i, s in enumerate(shifts)])
+    broken = torch.cat([torch.roll(tiled[8 * i : 8 * i + 8], s, dims=1) for i, s in enumerate(shifts)])
     assert HS.check_synthesis(tiled, ex) is None
     msg = HS.check_synthesis(broken, ex)
     assert msg is not None and "autocorrelation distance" in msg
@@ -182,29 +180,42 @@ def test_check_synthesis_flags_broken_structure():
 # ----------------------------------------------------------------------------- bad input
 
 
-@pytest.mark.parametrize("kwargs, key", [
-    (dict(exemplar=torch.randn(4, 30), size=16), "patch"),
-    (dict(exemplar=torch.full((32, 32), 2.5), size=16), "constant"),
-    (dict(exemplar=torch.randn(32, 32).index_put_((torch.tensor(3), torch.tensor(4)),
-                                                  torch.tensor(float("nan"))), size=16), "NaN"),
-    (dict(exemplar=torch.randn(32, 32).index_put_((torch.tensor(0), torch.tensor(0)),
-                                                  torch.tensor(float("inf"))), size=16), "Inf"),
-    (dict(exemplar=torch.randn(3, 32, 32), size=16), "exemplar"),
-    (dict(size=0), "size"),
-    (dict(size=(16,)), "size"),
-    (dict(size=(16, 2.5)), "size"),
-    (dict(patch=4), "patch"),
-    (dict(patch=1), "patch"),
-    (dict(epsilon=-0.1), "epsilon"),
-    (dict(levels=0), "levels"),
-    (dict(passes=0), "passes"),
-    (dict(candidates=0), "candidates"),
-    (dict(jitter=float("nan")), "jitter"),
-    (dict(method="fastest"), "method"),
-    (dict(extra=torch.rand(3, 16, 16)), "extra"),
-    (dict(extra=torch.rand(16, 16)), "extra"),
-    (dict(seed=1.5), "seed"),
-])
+@pytest.mark.parametrize(
+    "kwargs, key",
+    [
+        (dict(exemplar=torch.randn(4, 30), size=16), "patch"),
+        (dict(exemplar=torch.full((32, 32), 2.5), size=16), "constant"),
+        (
+            dict(
+                exemplar=torch.randn(32, 32).index_put_((torch.tensor(3), torch.tensor(4)), torch.tensor(float("nan"))),
+                size=16,
+            ),
+            "NaN",
+        ),
+        (
+            dict(
+                exemplar=torch.randn(32, 32).index_put_((torch.tensor(0), torch.tensor(0)), torch.tensor(float("inf"))),
+                size=16,
+            ),
+            "Inf",
+        ),
+        (dict(exemplar=torch.randn(3, 32, 32), size=16), "exemplar"),
+        (dict(size=0), "size"),
+        (dict(size=(16,)), "size"),
+        (dict(size=(16, 2.5)), "size"),
+        (dict(patch=4), "patch"),
+        (dict(patch=1), "patch"),
+        (dict(epsilon=-0.1), "epsilon"),
+        (dict(levels=0), "levels"),
+        (dict(passes=0), "passes"),
+        (dict(candidates=0), "candidates"),
+        (dict(jitter=float("nan")), "jitter"),
+        (dict(method="fastest"), "method"),
+        (dict(extra=torch.rand(3, 16, 16)), "extra"),
+        (dict(extra=torch.rand(16, 16)), "extra"),
+        (dict(seed=1.5), "seed"),
+    ],
+)
 def test_bad_input(kwargs, key):
     args = dict(exemplar=torch.randn(32, 32, generator=torch.Generator().manual_seed(0)), size=16)
     args.update(kwargs)

@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from btftorch import hfs
+from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height
-from btftorch.render import Brdf, render
+from btftorch.render import render
 
 
 def configs(*lights):
@@ -72,8 +73,7 @@ def test_classification_marks_the_cast_shadow_of_a_box():
     grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
     images = render(height, albedo, grazing).images
     lights = hfs.light_matrix(grazing)
-    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(),
-                                    grazing)
+    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
     cast = render(height, albedo, grazing).shadow
     assert cast[0].sum() > 20
     assert (classes[cast] == hfs.SHADOW).all()

@@ -10,15 +10,16 @@ from btftorch.integration import integrate_normals_masked
 
 
 def _grid(size: int):
-    rows, cols = torch.meshgrid(torch.arange(size, dtype=torch.float64), torch.arange(size, dtype=torch.float64),
-                                indexing="ij")
+    rows, cols = torch.meshgrid(
+        torch.arange(size, dtype=torch.float64), torch.arange(size, dtype=torch.float64), indexing="ij"
+    )
     return rows, cols
 
 
 def _disc(size: int, radius: float) -> torch.Tensor:
     rows, cols = _grid(size)
     c = (size - 1) / 2
-    return (rows - c) ** 2 + (cols - c) ** 2 <= radius ** 2
+    return (rows - c) ** 2 + (cols - c) ** 2 <= radius**2
 
 
 def _rms(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
@@ -45,7 +46,7 @@ def test_a_hemisphere_in_its_silhouette_is_recovered_within_a_small_error():
     c = (size - 1) / 2
     x, y = cols - c, -(rows - c)
     mask = _disc(size, 20.0)  # inside the silhouette: slopes stay finite
-    height = torch.sqrt((radius ** 2 - x ** 2 - y ** 2).clamp_min(0))
+    height = torch.sqrt((radius**2 - x**2 - y**2).clamp_min(0))
     normals = torch.stack((x, y, height)) / radius
     normals = torch.where(mask, normals, torch.zeros_like(normals))  # no data outside, as in a capture
     z = integrate_normals_masked(normals, mask)

@@ -15,6 +15,8 @@ import math
 import pytest
 import torch
 
+from btftorch import heightfield as H
+from btftorch import march as M
 from btftorch import render as R
 from btftorch import surfaces as S
 from btftorch.errors import BtfInputError
@@ -93,7 +95,7 @@ def test_every_ray_ends_and_agrees_with_the_fixed_step_reference(name, boundary)
     assert close.mean() >= 0.995, close.mean((1, 2)).tolist()
     # The max-mipmap hit is never behind the reference's: view rays descend, so it is higher
     # (up to the reference's bisection, 10 halvings of a step, times the slope).
-    tolerance = 1e-4 + _steepest(height) * step / 2 ** 9
+    tolerance = 1e-4 + _steepest(height) * step / 2**9
     assert (a.hit[:, 2] >= b.hit[:, 2] - tolerance).float().mean() >= 0.999
     # Whatever the reference sees in shadow, the max-mipmap marcher does too.
     assert ((~a.shadow) & b.shadow).float().mean() <= 1e-3
@@ -108,8 +110,11 @@ def test_grazing_rays_end_on_their_view_ray(name):
     height = height / max(1.0, float(height.max() - height.min()))
     configs = cfg(*GRAZING)
     result = R.render(height, torch.ones(1, *height.shape), configs)  # the old marcher hung on "steep"
-    rows, cols = torch.meshgrid(torch.arange(height.shape[0], dtype=torch.float32),
-                                torch.arange(height.shape[1], dtype=torch.float32), indexing="ij")
+    rows, cols = torch.meshgrid(
+        torch.arange(height.shape[0], dtype=torch.float32),
+        torch.arange(height.shape[1], dtype=torch.float32),
+        indexing="ij",
+    )
     hu, hv, hz = result.hit.unbind(1)
     for i in range(len(GRAZING)):
         # Rectified pixel (r, c) sees along the line through (c, r, 0) toward the camera:
@@ -153,4 +158,59 @@ def test_the_surface_caster_ends_within_its_bound_at_grazing_light(shape, method
     result = S.render_geometric(quadric, lod, camera, light, size=(12, 12), method=method, step=0.1)
     assert result.mask.any()
     length = 4 * sum(table.shape) / lod.scale  # the longest ray: an open shell's cap
-    assert S.march_iterations_bound(length, 0.1 / lod.scale, 20) < 10 ** 5
+    assert S.march_iterations_bound(length, 0.1 / lod.scale, 20) < 10**5
+
+
+# ----------------------------------------------------------------------------- the shared core
+
+
+def test_the_samplers_agree_and_pass_through_the_texel_centres():
+    g = torch.Generator().manual_seed(3)
+    table = torch.rand(6, 10, generator=g)
+    col = torch.cat((torch.rand(200, generator=g) * 60 - 30, torch.tensor([0.0, 10.0, -1e-9, 9.9999999])))
+    row = torch.cat((torch.rand(200, generator=g) * 36 - 18, torch.tensor([0.0, 6.0, 5.9999999, -1e-9])))
+    fast = H.bilinear_corners(H.neighbourhoods(table, 2), tuple(table.shape), col, row)
+    torch.testing.assert_close(fast, H.bilinear(table[..., None], col, row)[:, 0], atol=1e-6, rtol=0)
+    # A bilinear value lies between its four corners, and a wrapped copy of a point reads alike.
+    assert (fast >= 0).all() and (fast <= 1).all()
+    torch.testing.assert_close(
+        H.bilinear(table[..., None], col + 10, row - 12), H.bilinear(table[..., None], col, row), atol=1e-5, rtol=0
+    )
+    # Both interpolants are exact at texel centres; the bicubic one between them is the
+    # refinement's fine texel.
+    cc, rr = torch.meshgrid(torch.arange(10.0), torch.arange(6.0), indexing="xy")
+    for sampler in (H.bilinear, H.bicubic):
+        torch.testing.assert_close(sampler(table[..., None], cc.reshape(-1), rr.reshape(-1))[:, 0], table.reshape(-1))
+    fine = H.refine_bicubic(table, 4)
+    torch.testing.assert_close(
+        H.bicubic(table[..., None], torch.tensor([2.25, 9.75]), torch.tensor([1.5, 5.0]))[:, 0],
+        torch.stack((fine[6, 9], fine[20, 39])),
+        atol=1e-6,
+        rtol=0,
+    )
+    # Layers: a stack of fields, each point reading its own.
+    stack = torch.stack((table, 2 * table))[..., None]
+    layer = torch.arange(col.numel()) % 2
+    torch.testing.assert_close(H.bilinear(stack, col, row, layer=layer)[:, 0], fast * (1 + layer), atol=1e-6, rtol=0)
+
+
+def test_the_driver_returns_every_final_state_and_refuses_to_run_past_its_bound():
+    # Rays (1, R) of lengths 0..9 advancing one unit a step; state (2, R): t and the steps taken.
+    lengths = torch.arange(10.0)[None]
+    step = lambda rays, s: torch.where(s[0] < rays[0], s + 1, s)  # noqa: E731
+    finished = lambda rays, s: s[0] >= rays[0]  # noqa: E731
+    final, iterations, work = M.drive(step, lengths, torch.zeros(2, 10), finished=finished, max_iterations=9)
+    assert torch.equal(final[1], lengths[0]) and iterations == 9
+    assert work == int(lengths.sum()) + 1  # one ray finished at the start is counted once
+    with pytest.raises(RuntimeError, match="past the marcher's bound 8"):
+        M.drive(step, lengths, torch.zeros(2, 10), finished=finished, max_iterations=8)
+    # Bisection of t^2 >= 2 on [0, 2]: sqrt(2) within 2 / 2^20.
+    root = M.bisect(
+        lambda t: t * t >= 2, torch.zeros(1, dtype=torch.float64), torch.full((1,), 2.0, dtype=torch.float64), 20
+    )
+    assert 0 <= root.item() - math.sqrt(2) <= 2 / 2**20
+
+
+def test_one_shadow_bias_rule_for_both_marchers():
+    assert M.shadow_bias() == M.SHADOW_BIAS_TEXELS  # an exact hit (the max-mipmap marcher)
+    assert M.shadow_bias(0.05 / 2**8) == M.SHADOW_BIAS_TEXELS + 0.05 / 2**8  # a bisected one

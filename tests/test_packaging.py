@@ -9,8 +9,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_wheel_holds_the_package_and_its_configs(tmp_path):
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     wheel = next(tmp_path.glob("btftorch-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     packaged = {p.relative_to(ROOT).as_posix() for p in (ROOT / "btftorch" / "conf").rglob("*.yaml")}

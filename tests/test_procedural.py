@@ -22,9 +22,7 @@ def _seam_ratios(h: torch.Tensor) -> tuple[float, float]:
     the max of ~250 draws); its 90th percentile does not, nor does its max go far beyond
     the interior max. A broken seam fails both by far.
     """
-    interior = torch.cat(
-        [(h[:, 1:] - h[:, :-1]).abs().flatten(), (h[1:, :] - h[:-1, :]).abs().flatten()]
-    ).double()
+    interior = torch.cat([(h[:, 1:] - h[:, :-1]).abs().flatten(), (h[1:, :] - h[:-1, :]).abs().flatten()]).double()
     seam = torch.cat([(h[:, 0] - h[:, -1]).abs(), (h[0, :] - h[-1, :]).abs()]).double()
     return (
         float(torch.quantile(seam, 0.9) / torch.quantile(interior, 0.995)),

@@ -49,16 +49,34 @@ def _compose_all(override_sets):
 
 
 def _current(**changes):
-    figures = {"status": "ok", "time_total_s": 10.0, "hfs.time_s": 4.0, "hfs.accuracy.normal_mean_deg": 3.0,
-               "btfsynth.accuracy.psnr_db": 20.0, "btfsynth.accuracy.ssim": 0.6, "btfsynth.configs": 9,
-               "btfsynth.method": "blockcopy", "dataset.image_size": [32, 32], "hfs.warnings": ["x"]}
+    figures = {
+        "status": "ok",
+        "time_total_s": 10.0,
+        "hfs.time_s": 4.0,
+        "hfs.accuracy.normal_mean_deg": 3.0,
+        "btfsynth.accuracy.psnr_db": 20.0,
+        "btfsynth.accuracy.ssim": 0.6,
+        "btfsynth.configs": 9,
+        "btfsynth.method": "blockcopy",
+        "dataset.image_size": [32, 32],
+        "hfs.warnings": ["x"],
+    }
     figures.update(changes.pop("figures", {}))
     settings = {"dataset.size": [32, 32], "solver.max_iter": 5}
     settings.update(changes.pop("settings", {}))
     machine = {"cpu": "cpu A", "cpu_count": 2, "torch_threads": 2}
     machine.update(changes.pop("machine", {}))
-    return {"machine": machine, "jobs": {"job": {"overrides": ["suite=stones_glossy"], "settings": settings,
-                                                 "figures": figures, "calibration_s": changes.pop("calibration", 0.2)}}}
+    return {
+        "machine": machine,
+        "jobs": {
+            "job": {
+                "overrides": ["suite=stones_glossy"],
+                "settings": settings,
+                "figures": figures,
+                "calibration_s": changes.pop("calibration", 0.2),
+            }
+        },
+    }
 
 
 def _verdicts(reference, current, **kw):
@@ -69,8 +87,10 @@ def test_identical_figures_pass_and_each_figure_carries_its_rule():
     ref = regress.make_reference(_current(), None, reason="test")
     stored = ref["jobs"]["job"]["figures"]
     assert "hfs.warnings" not in stored  # ignored
-    assert stored["btfsynth.accuracy.psnr_db"]["direction"] == "higher" and "0.5 dB" in stored[
-        "btfsynth.accuracy.psnr_db"]["rule"]
+    assert (
+        stored["btfsynth.accuracy.psnr_db"]["direction"] == "higher"
+        and "0.5 dB" in stored["btfsynth.accuracy.psnr_db"]["rule"]
+    )
     assert stored["time_total_s"]["direction"] == "time" and stored["time_total_s"]["rel"] == 0.5
     assert stored["hfs.accuracy.normal_mean_deg"]["direction"] == "lower"
     assert stored["btfsynth.configs"]["direction"] == "same"
@@ -123,17 +143,23 @@ def test_times_from_another_machine_are_not_held_against_it():
     assert _verdicts(ref, _current(figures={"time_total_s": 35.0}, calibration=0.4))["time_total_s"] == "slower"
     # slower is reported, and fails only when asked (--fail-on-times)
     rows = regress.compare(ref, _current(figures={"time_total_s": 35.0}))
-    assert not regress.failed(rows) and [r["figure"] for r in regress.failed(rows, times_fail=True)] == [
-        "time_total_s"]
+    assert not regress.failed(rows) and [r["figure"] for r in regress.failed(rows, times_fail=True)] == ["time_total_s"]
 
 
 def _as_current(reference: dict) -> dict:
     """A run that reproduces every figure of a stored reference exactly (the `current` shape)."""
-    return {"machine": reference["machine"],
-            "jobs": {name: {"overrides": job["overrides"], "settings": job["settings"],
-                            "calibration_s": job["calibration_s"],
-                            "figures": {k: v["value"] for k, v in job["figures"].items()}}
-                     for name, job in reference["jobs"].items()}}
+    return {
+        "machine": reference["machine"],
+        "jobs": {
+            name: {
+                "overrides": job["overrides"],
+                "settings": job["settings"],
+                "calibration_s": job["calibration_s"],
+                "figures": {k: v["value"] for k, v in job["figures"].items()},
+            }
+            for name, job in reference["jobs"].items()
+        },
+    }
 
 
 def test_the_gate_fails_on_an_accuracy_figure_and_only_reports_times(tmp_path, capsys):
@@ -231,36 +257,77 @@ def _job(folder, overrides, config_extra, metrics, pictures=()):
 
 
 def _metrics(total, psnr, **stages):
-    figures = {"dataset": {"time_s": 0.2 * total}, "hfs": {"time_s": 0.5 * total, "accuracy": {
-        "normal_mean_deg": 2.0, "normal_median_deg": 1.0, "height_rmse": 0.1, "relight_psnr_db": 30.0}},
-               "btfsynth": {"time_s": 0.3 * total, "method": "render", "shading": "template",
-                            "accuracy": {"psnr_db": psnr, "ssim": 0.8}}}
+    figures = {
+        "dataset": {"time_s": 0.2 * total},
+        "hfs": {
+            "time_s": 0.5 * total,
+            "accuracy": {"normal_mean_deg": 2.0, "normal_median_deg": 1.0, "height_rmse": 0.1, "relight_psnr_db": 30.0},
+        },
+        "btfsynth": {
+            "time_s": 0.3 * total,
+            "method": "render",
+            "shading": "template",
+            "accuracy": {"psnr_db": psnr, "ssim": 0.8},
+        },
+    }
     figures.update(stages)
-    return {"machine": {"cpu": "cpu A", "cpu_count": 2, "torch_threads": 2, "torch": "2"}, "stages": figures,
-            "time_total_s": total}
+    return {
+        "machine": {"cpu": "cpu A", "cpu_count": 2, "torch_threads": 2, "torch": "2"},
+        "stages": figures,
+        "time_total_s": total,
+    }
 
 
 def _fake_multirun(tmp_path):
     mr = tmp_path / "multirun"
-    suite = lambda entry, family, **kw: {"suite": {"entry": entry, "family": family, "variant": "glossy",  # noqa: E731
-                                                   "note": f"{entry} note", "requires": [], **kw},
-                                         "dataset": {"kind": "synthetic", "family": family}}
+    suite = lambda entry, family, **kw: {  # noqa: E731
+        "suite": {
+            "entry": entry,
+            "family": family,
+            "variant": "glossy",
+            "note": f"{entry} note",
+            "requires": [],
+            **kw,
+        },
+        "dataset": {"kind": "synthetic", "family": family},
+    }
     pics = ["contact_sheet.png", "hfs/classes.png", "btfsynth/contact_sheet.png"]
-    _job(mr / "0", ["suite=stones_glossy", "preset=fast"], suite("stones_glossy", "stones", preset="fast"),
-         _metrics(10.0, 20.0), pics)
+    _job(
+        mr / "0",
+        ["suite=stones_glossy", "preset=fast"],
+        suite("stones_glossy", "stones", preset="fast"),
+        _metrics(10.0, 20.0),
+        pics,
+    )
     write_height(mr / "0" / "hfs" / "height.exr", torch.linspace(0, 1, 64).reshape(8, 8))
-    _job(mr / "1", ["suite=stones_glossy", "preset=best"], suite("stones_glossy", "stones", preset="best"),
-         _metrics(40.0, 25.0), pics)
-    _job(mr / "2", ["suite=stones_glossy", "preset=balanced", "btfsynth.k=5"],
-         suite("stones_glossy", "stones", preset="balanced"), _metrics(50.0, 22.0), pics)  # dominated by job 1
+    _job(
+        mr / "1",
+        ["suite=stones_glossy", "preset=best"],
+        suite("stones_glossy", "stones", preset="best"),
+        _metrics(40.0, 25.0),
+        pics,
+    )
+    _job(
+        mr / "2",
+        ["suite=stones_glossy", "preset=balanced", "btfsynth.k=5"],
+        suite("stones_glossy", "stones", preset="balanced"),
+        _metrics(50.0, 22.0),
+        pics,
+    )  # dominated by job 1
     failed = _metrics(5.0, 0.0)
     del failed["stages"]["btfsynth"]
-    failed["failure"] = {"stage": "btfsynth", "type": "RuntimeError",
-                         "message": "boom: see https://example.invalid/x"}
+    failed["failure"] = {"stage": "btfsynth", "type": "RuntimeError", "message": "boom: see https://example.invalid/x"}
     _job(mr / "3", ["suite=grooves_diffuse", "btfsynth.k=0"], suite("grooves_diffuse", "grooves"), failed)
-    absent = {"machine": {"cpu": "cpu A"}, "stages": {}, "time_total_s": 0.0,
-              "failure": {"stage": "dataset", "type": "BtfInputError",
-                          "message": "sample-set folder '/nonexistent/rti/item6' does not exist or is not a folder"}}
+    absent = {
+        "machine": {"cpu": "cpu A"},
+        "stages": {},
+        "time_total_s": 0.0,
+        "failure": {
+            "stage": "dataset",
+            "type": "BtfInputError",
+            "message": "sample-set folder '/nonexistent/rti/item6' does not exist or is not a folder",
+        },
+    }
     _job(mr / "4", ["suite=item6"], suite("item6", "item6", requires=["/nonexistent/rti/item6"]), absent)
     _job(mr / "5", ["suite=weave_glossy"], suite("weave_glossy", "weave"), None)  # killed: no metrics.json
     return mr
@@ -270,7 +337,8 @@ def test_report_is_one_self_contained_page_with_figures_failures_and_skips(tmp_p
     mr = _fake_multirun(tmp_path)
     (mr / "bench").mkdir()
     (mr / "bench" / "bench_hfs_stability.csv").write_text(
-        "factor,value,method,normal_mean_deg,psnr_heldout_db,time_s,finite,error\nnoise,0,hfs,0.1,50,1.5,True,\n")
+        "factor,value,method,normal_mean_deg,psnr_heldout_db,time_s,finite,error\nnoise,0,hfs,0.1,50,1.5,True,\n"
+    )
     _png(mr / "bench" / "bench_hfs_stability.png", (0, 0, 0))
     out = tmp_path / "rep"
     assert report.main([str(mr), "--out", str(out)]) == 0
@@ -294,19 +362,31 @@ def test_report_is_one_self_contained_page_with_figures_failures_and_skips(tmp_p
 
 def test_report_places_each_preset_and_charts_the_stability_sweeps(tmp_path):
     mr = tmp_path / "multirun"
-    suite = lambda entry, preset: {"suite": {"entry": entry, "family": entry, "preset": preset},  # noqa: E731
-                                   "dataset": {"kind": "synthetic", "family": entry}}
+    suite = lambda entry, preset: {  # noqa: E731
+        "suite": {"entry": entry, "family": entry, "preset": preset},
+        "dataset": {"kind": "synthetic", "family": entry},
+    }
     # (entry, preset) -> (total s, PSNR dB); entry c lacks 'best', so it is left out of the comparison
-    runs = {("a", "fast"): (10, 20), ("a", "balanced"): (40, 26), ("a", "best"): (90, 27),
-            ("b", "fast"): (12, 24), ("b", "balanced"): (60, 30), ("b", "best"): (70, 29),
-            ("c", "fast"): (11, 40), ("c", "balanced"): (50, 41)}
+    runs = {
+        ("a", "fast"): (10, 20),
+        ("a", "balanced"): (40, 26),
+        ("a", "best"): (90, 27),
+        ("b", "fast"): (12, 24),
+        ("b", "balanced"): (60, 30),
+        ("b", "best"): (70, 29),
+        ("c", "fast"): (11, 40),
+        ("c", "balanced"): (50, 41),
+    }
     for i, ((entry, preset), (total, db)) in enumerate(runs.items()):
-        _job(mr / str(i), [f"suite={entry}", f"preset={preset}", "threads=1"], suite(entry, preset), _metrics(total, db))
+        _job(
+            mr / str(i), [f"suite={entry}", f"preset={preset}", "threads=1"], suite(entry, preset), _metrics(total, db)
+        )
     for i, noise in enumerate((0.0, 0.02, 0.05)):
         metrics = _metrics(20.0, 30.0 - 100 * noise)
         metrics["stages"]["btfsynth"]["accuracy"]["psnr_shadow_db"] = 25.0 - 100 * noise
-        _job(mr / f"s{i}", ["suite=a", "preset=fast", f"dataset.noise={noise}", "threads=1"], suite("a", "fast"),
-             metrics)
+        _job(
+            mr / f"s{i}", ["suite=a", "preset=fast", f"dataset.noise={noise}", "threads=1"], suite("a", "fast"), metrics
+        )
     out = tmp_path / "rep"
     assert report.main([str(mr), "--out", str(out), "--stability", "none", "--no-thumbnails"]) == 0
     rows = {r["preset"]: r for r in __import__("csv").DictReader(open(out / "presets.csv"))}
@@ -322,7 +402,10 @@ def test_report_places_each_preset_and_charts_the_stability_sweeps(tmp_path):
     assert rows["fast"]["fastest"] == "2"
     swept = list(__import__("csv").DictReader(open(out / "stability_sweeps.csv")))
     assert [(r["factor"], float(r["value"]), float(r["btf_psnr_shadow_db"])) for r in swept] == [
-        ("dataset.noise", 0.0, 25.0), ("dataset.noise", 0.02, 23.0), ("dataset.noise", 0.05, 20.0)]
+        ("dataset.noise", 0.0, 25.0),
+        ("dataset.noise", 0.02, 23.0),
+        ("dataset.noise", 0.05, 20.0),
+    ]
     for name in ("presets.png", "stability_sweeps.png"):
         assert (out / name).stat().st_size > 100
     page = (out / "report.html").read_text()
@@ -355,13 +438,21 @@ def _preset_claims(name):
 
 
 def test_each_preset_composes_and_sets_the_keys_it_claims():
-    cfgs = _compose_all([[f"preset={p}"] for p in PRESETS] + [["preset=fast", "dataset=heightmap", "dataset.height=x"],
-                                                             ["preset=fast", "dataset.size=[40,40]"], []])
+    cfgs = _compose_all(
+        [[f"preset={p}"] for p in PRESETS]
+        + [["preset=fast", "dataset=heightmap", "dataset.height=x"], ["preset=fast", "dataset.size=[40,40]"], []]
+    )
     sizes = []
     for name, cfg in zip(PRESETS, cfgs):
         claims, size = _preset_claims(name)
-        assert {"solver.levels", "solver.stages", "solver.max_iter", "btfsynth.block_sizes", "btfsynth.k",
-                "btfsynth.method"} <= set(claims)
+        assert {
+            "solver.levels",
+            "solver.stages",
+            "solver.max_iter",
+            "btfsynth.block_sizes",
+            "btfsynth.k",
+            "btfsynth.method",
+        } <= set(claims)
         for key, value in claims.items():
             assert OmegaConf.select(cfg, key) == value, (name, key)
         assert list(cfg.dataset.size) == size
@@ -372,8 +463,9 @@ def test_each_preset_composes_and_sets_the_keys_it_claims():
     heightmap, wins, default = cfgs[3:]
     folders = _compose_all([[f"preset={p}", "dataset=folder", "dataset.path=x"] for p in PRESETS])
     factors = [app.to_config(c).dataset.downsample for c in folders]
-    assert factors == [yaml.safe_load((CONF / "preset_dataset" / f"{p}_folder.yaml").read_text())["downsample"]
-                       for p in PRESETS]
+    assert factors == [
+        yaml.safe_load((CONF / "preset_dataset" / f"{p}_folder.yaml").read_text())["downsample"] for p in PRESETS
+    ]
     assert factors == sorted(factors, reverse=True) and factors[0] > factors[1]  # captures: coarser is faster
     assert isinstance(app.to_config(heightmap).dataset, config.HeightmapDataset)  # no size: none set
     assert list(wins.dataset.size) == [40, 40]  # the command line wins over the preset
@@ -383,8 +475,7 @@ def test_each_preset_composes_and_sets_the_keys_it_claims():
 def test_every_suite_entry_composes_with_the_schema():
     assert len(SUITE) >= 20
     cfgs = _compose_all([[f"suite={s}"] for s in SUITE] + [[f"suite={s}", "preset=best"] for s in SUITE])
-    kinds = {"synthetic": config.SyntheticDataset, "heightmap": config.HeightmapDataset,
-             "folder": config.FolderDataset}
+    kinds = {"synthetic": config.SyntheticDataset, "heightmap": config.HeightmapDataset, "folder": config.FolderDataset}
     for name, cfg in zip(SUITE + SUITE, cfgs):
         plain = app.to_config(cfg)
         assert plain.suite.entry == name and plain.suite.family and plain.suite.note
@@ -412,11 +503,11 @@ def test_each_stability_sweep_varies_one_charted_factor_that_composes():
     for path in sweeps:
         params = dict(yaml.safe_load(path.read_text())["hydra"]["sweeper"]["params"])
         assert params.pop("suite") in SUITE and params.pop("preset") in PRESETS
-        (key, values), = params.items()
+        ((key, values),) = params.items()
         assert key in report.STABILITY_KEYS, path.name
         factors.add(key)
         values = str(values).split(",")
         assert len(values) >= 4
-        cfg, = _compose_all([[f"{key}={values[-1]}"]])
+        (cfg,) = _compose_all([[f"{key}={values[-1]}"]])
         assert float(OmegaConf.select(cfg, key)) == float(values[-1])
     assert factors == set(report.STABILITY_KEYS)  # every factor the report charts has its sweep

@@ -22,8 +22,9 @@ def test_a_ptm_is_recovered_from_its_own_images_and_relights_new_lights_exactly(
     fitted = relight.fit_ptm(relight.relight_ptm(coefficients, _lights(12, 1)), _lights(12, 1))
     torch.testing.assert_close(fitted, coefficients, atol=1e-4, rtol=1e-4)
     new = _lights(5, 2)
-    torch.testing.assert_close(relight.relight_ptm(fitted, new), relight.relight_ptm(coefficients, new),
-                               atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(
+        relight.relight_ptm(fitted, new), relight.relight_ptm(coefficients, new), atol=1e-4, rtol=1e-4
+    )
     with pytest.raises(BtfInputError, match="at least 6 images"):
         relight.fit_ptm(torch.rand(5, 3, 2, 2), _lights(5, 3))
 
@@ -37,5 +38,6 @@ def test_lambertian_relighting_is_exact_on_a_lambertian_capture():
     fit = relight.fit_lambert(relight.relight_lambert(truth, lights), lights)
     torch.testing.assert_close(fit.normals, normals, atol=1e-4, rtol=0)
     new = F.normalize(torch.tensor([[0.2, 0.0, 1.0], [-0.1, 0.5, 1.0]]), dim=1)
-    torch.testing.assert_close(relight.relight_lambert(fit, new), relight.relight_lambert(truth, new),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        relight.relight_lambert(fit, new), relight.relight_lambert(truth, new), atol=1e-4, rtol=0
+    )

@@ -12,8 +12,11 @@ import math
 import pytest
 import torch
 
+from btftorch.brdf import Brdf
+from btftorch.errors import BtfInputError
+from btftorch.heightfield import refine_bicubic
 from btftorch.procedural import bumps
-from btftorch.render import Brdf, build_max_mipmap, refine_bicubic, render, render_template
+from btftorch.render import build_max_mipmap, render
 
 
 def cfg(*rows):
@@ -24,7 +27,7 @@ def cfg(*rows):
 def box_map(shape, rows, cols, h):
     """Flat ground (0) with a box of height h on texels rows[0]..rows[1], cols[0]..cols[1]."""
     height = torch.zeros(shape)
-    height[rows[0]:rows[1] + 1, cols[0]:cols[1] + 1] = h
+    height[rows[0] : rows[1] + 1, cols[0] : cols[1] + 1] = h
     return height
 
 
@@ -36,8 +39,14 @@ def gen(seed):
 
 
 FLAT_NORMAL_VIEW = ([0, 0, 0, 0], [30, 45, 0, 0], [60, 200, 0, 0], [80, 10, 0, 0], [89, 300, 0, 0])
-FLAT_OBLIQUE_VIEW = ([45, 90, 75, 0], [80, 270, 75, 123], [20, 300, 40, 181], [0, 0, 75, 250],
-                     [80, 135, 60, 90], [60, 0, 30, 45])
+FLAT_OBLIQUE_VIEW = (
+    [45, 90, 75, 0],
+    [80, 270, 75, 123],
+    [20, 300, 40, 181],
+    [0, 0, 75, 250],
+    [80, 135, 60, 90],
+    [60, 0, 30, 45],
+)
 
 
 def _flat_case(rows):
@@ -52,8 +61,7 @@ def _flat_case(rows):
     assert res.shadow.shape == (n, H, W)
     cos_l = torch.cos(configs[:, 0].double()).float()
     expected = albedo[None] * cos_l[:, None, None, None]
-    rr, cc = torch.meshgrid(torch.arange(H, dtype=torch.float32),
-                            torch.arange(W, dtype=torch.float32), indexing="ij")
+    rr, cc = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
     return res, expected, rr.expand(n, H, W), cc.expand(n, H, W)
 
 
@@ -88,8 +96,9 @@ def test_raised_flat_plane_is_seen_shifted_toward_the_camera():
     for i, (dr, dc) in enumerate(shifts):
         expected = torch.roll(albedo, (-dr, -dc), (1, 2)) * cos_l[i]
         torch.testing.assert_close(res.images[i], expected, atol=2e-4, rtol=0)
-        rr, cc = torch.meshgrid(torch.arange(H, dtype=torch.float32),
-                                torch.arange(W, dtype=torch.float32), indexing="ij")
+        rr, cc = torch.meshgrid(
+            torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij"
+        )
         torch.testing.assert_close(res.hit[i, 0], cc + dc, atol=2e-4, rtol=0)
         torch.testing.assert_close(res.hit[i, 1], rr + dr, atol=2e-4, rtol=0)
         torch.testing.assert_close(res.hit[i, 2], torch.full((H, W), z0), atol=1e-5, rtol=0)
@@ -130,10 +139,11 @@ def test_box_shadow_from_plus_x_falls_left(theta_l, boundary):
     # Ground texels not next to the box (those have a central-difference slope) and lit.
     near_box = torch.nn.functional.max_pool2d(height[None, None], 3, 1, 1)[0, 0] > 0
     ground = ~near_box & ~shadow
-    torch.testing.assert_close(img[ground], torch.full_like(img[ground], 0.5 * math.cos(math.radians(theta_l))),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        img[ground], torch.full_like(img[ground], 0.5 * math.cos(math.radians(theta_l))), atol=1e-5, rtol=0
+    )
     # No shadow on the lit (+x) side of the box.
-    assert not shadow[:, c1 + 1:].any()
+    assert not shadow[:, c1 + 1 :].any()
 
 
 def test_box_shadow_from_image_top_falls_toward_higher_rows():
@@ -189,8 +199,8 @@ def test_sinusoid_shading_matches_analytic_normal(axis):
     k = 2 * math.pi / P
     idx = torch.arange(W, dtype=torch.float64)
     wave = A * torch.sin(k * idx)
-    slope_true = A * k * torch.cos(k * idx)           # d/dcolumn (or d/drow) of the sine
-    slope_cd = A * math.sin(k) * torch.cos(k * idx)   # central difference = true * sinc(k)
+    slope_true = A * k * torch.cos(k * idx)  # d/dcolumn (or d/drow) of the sine
+    slope_cd = A * math.sin(k) * torch.cos(k * idx)  # central difference = true * sinc(k)
     if axis == "x":
         height = wave[None, :].expand(H, W)
         zeros = torch.zeros(H, W, dtype=torch.float64)
@@ -221,9 +231,14 @@ def test_sinusoid_shading_matches_analytic_normal(axis):
     # (|d n / d slope| = 1 / (1 + s^2) <= 1; albedo <= 1; max(0, .) is 1-Lipschitz).
     tol = A * k * (1 - math.sin(k) / k) + 1e-5
     for i, (t, p) in enumerate(all_lights):
-        light = torch.tensor([math.sin(math.radians(t)) * math.cos(math.radians(p)),
-                              math.sin(math.radians(t)) * math.sin(math.radians(p)),
-                              math.cos(math.radians(t))], dtype=torch.float64)
+        light = torch.tensor(
+            [
+                math.sin(math.radians(t)) * math.cos(math.radians(p)),
+                math.sin(math.radians(t)) * math.sin(math.radians(p)),
+                math.cos(math.radians(t)),
+            ],
+            dtype=torch.float64,
+        )
         exp_true = albedo.double() * _lambert(n_true, light)
         exp_cd = albedo.double() * _lambert(n_cd, light)
         assert (images[i] - exp_true).abs().max() <= tol, (t, p)
@@ -231,18 +246,31 @@ def test_sinusoid_shading_matches_analytic_normal(axis):
         assert (images[i] - exp_cd).abs().max() <= 1e-5, (t, p)
     assert (images[-1] == 0).any() and (images[-1] > 0).any()
     # The wrong sign of the slope would be visibly off: a sanity check that the test bites.
-    wrong = albedo.double() * _lambert(n_true * torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)[:, None, None],
-                                       torch.tensor([math.sin(math.radians(45)) * math.cos(math.radians(lights[0][1])),
-                                                     math.sin(math.radians(45)) * math.sin(math.radians(lights[0][1])),
-                                                     math.cos(math.radians(45))], dtype=torch.float64))
+    wrong = albedo.double() * _lambert(
+        n_true * torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)[:, None, None],
+        torch.tensor(
+            [
+                math.sin(math.radians(45)) * math.cos(math.radians(lights[0][1])),
+                math.sin(math.radians(45)) * math.sin(math.radians(lights[0][1])),
+                math.cos(math.radians(45)),
+            ],
+            dtype=torch.float64,
+        ),
+    )
     assert (images[0] - wrong).abs().max() > 10 * tol
 
 
 # ----------------------------------------------------------------------------- 5./7. maxmip vs fixed
 
 
-AGREE_CONFIGS = ([45, 0, 0, 0], [75, 30, 75, 200], [60, 90, 45, 10], [30, 10, 75, 0],
-                 [75, 135, 60, 300], [70, 250, 30, 45])
+AGREE_CONFIGS = (
+    [45, 0, 0, 0],
+    [75, 30, 75, 200],
+    [60, 90, 45, 10],
+    [30, 10, 75, 0],
+    [75, 135, 60, 300],
+    [70, 250, 30, 45],
+)
 
 
 def _agreement(height, configs):
@@ -269,8 +297,9 @@ def test_maxmip_agrees_with_fixed_step(seed):
     surf = _bilinear_periodic(height, hu, hv)
     assert (surf - hz).abs().max() < 1e-4
     # View rays of rectified pixels pass through (c, r, 0): the hit is on that line.
-    rr, cc = torch.meshgrid(torch.arange(rows_h, dtype=torch.float32),
-                            torch.arange(cols_w, dtype=torch.float32), indexing="ij")
+    rr, cc = torch.meshgrid(
+        torch.arange(rows_h, dtype=torch.float32), torch.arange(cols_w, dtype=torch.float32), indexing="ij"
+    )
     for i, (_, _, tv, pv) in enumerate(AGREE_CONFIGS):
         tv, pv = math.radians(tv), math.radians(pv)
         # point = (c, r, 0) - s * (omega_v in grid axes), going back up toward the camera:
@@ -304,7 +333,7 @@ def test_non_power_of_two_map():
     assert pyr.flat[pyr.offsets[-1]] == pytest.approx(float(height.max()))
     assert int(pyr.widths[-1]) == 1 and int(pyr.rows[-1]) == 1
     # Level 0 is the max of each bilinear cell's four corners (periodic).
-    lvl0 = pyr.flat[:48 * 80].reshape(48, 80)
+    lvl0 = pyr.flat[: 48 * 80].reshape(48, 80)
     exp = torch.stack((height, height.roll(-1, 1), height.roll(-1, 0), height.roll((-1, -1), (0, 1)))).amax(0)
     assert torch.equal(lvl0, exp)
     # Every level k bounds the cells it covers (ceil pooling).
@@ -350,10 +379,10 @@ def test_grazing_view_box_occludes_ground_behind_it(boundary):
         if r0 < r < r1:  # (edge rows of the box have a slope across the row)
             torch.testing.assert_close(res.images[0, 0, r, top], torch.full_like(res.images[0, 0, r, top], 0.9))
         # Pixels on the box itself see the box too (its top or its camera-side face).
-        assert (hz[r, c0:c1 + 1] > 1e-3).all()
+        assert (hz[r, c0 : c1 + 1] > 1e-3).all()
     # Rows away from the box see themselves.
     away = torch.ones(H, dtype=torch.bool)
-    away[r0 - 1:r1 + 2] = False
+    away[r0 - 1 : r1 + 2] = False
     torch.testing.assert_close(hz[away], torch.zeros_like(hz[away]), atol=1e-4, rtol=0)
 
 
@@ -392,7 +421,7 @@ def test_clamp_boundary_view_does_not_wrap():
     per = render(height, torch.ones(1, H, W), configs, boundary="periodic")
     clamp = render(height, torch.ones(1, H, W), configs, boundary="clamp")
     right = slice(W - 10, W)
-    assert (per.hit[0, 2, 10:18, right] > 1e-3).all()   # sees the box across the border
+    assert (per.hit[0, 2, 10:18, right] > 1e-3).all()  # sees the box across the border
     assert (per.hit[0, 0, 10:18, right] >= W - 1).all()  # unwrapped column
     torch.testing.assert_close(clamp.hit[0, 2, 10:18, right], torch.zeros(8, 10), atol=1e-4, rtol=0)
 
@@ -400,18 +429,29 @@ def test_clamp_boundary_view_does_not_wrap():
 # ----------------------------------------------------------------------------- 9. template
 
 
-def test_template_is_render_with_uniform_albedo():
+def test_albedo_scales_the_diffuse_term_and_the_lobe_stays_white():
+    # A texel's radiance is albedo x cos_i + specular x lobe: per channel, the white template
+    # (albedo 1) minus the bare lobe (albedo 0) is the diffuse shading, and any albedo map
+    # multiplies exactly that, texel by texel at the view ray's hit.
     height = bumps((32, 48), seed=4, amplitude=4.0, feature_size=8.0)
     configs = cfg([30, 20, 0, 0], [60, 100, 45, 270], [75, 200, 60, 10])
-    t = render_template(height, configs)
-    r = render(height, torch.ones(1, *height.shape), configs)
-    assert t.images.shape == (3, 1, 32, 48)
-    assert torch.equal(t.images, r.images)
-    assert torch.equal(t.shadow, r.shadow)
     b = Brdf(specular=0.3, roughness=0.25)
-    t = render_template(height, configs, brdf=b, boundary="clamp")
-    r = render(height, torch.ones(1, *height.shape), configs, brdf=b, boundary="clamp")
-    assert torch.equal(t.images, r.images)
+    white = render(height, torch.ones(1, *height.shape), configs, brdf=b, boundary="clamp")
+    lobe = render(height, torch.zeros(1, *height.shape), configs, brdf=b, boundary="clamp")
+    assert white.images.shape == (3, 1, 32, 48) and (lobe.images > 0.05).any()
+    diffuse = white.images - lobe.images
+    assert (diffuse > 0.1).any()
+    # An albedo constant along the rays' paths (columns of 0.2 and 0.7 on a map seen from
+    # the normal direction) scales the diffuse part pixel for pixel.
+    above = cfg([30, 20, 0, 0], [60, 100, 0, 0])
+    stripes = torch.where(torch.arange(48) % 2 == 0, 0.2, 0.7).expand(2, 32, 48).clone()
+    stripes[1] = 1 - stripes[1]
+    painted = render(height, stripes, above, brdf=b, boundary="clamp")
+    white = render(height, torch.ones(1, *height.shape), above, brdf=b, boundary="clamp")
+    lobe = render(height, torch.zeros(1, *height.shape), above, brdf=b, boundary="clamp")
+    torch.testing.assert_close(
+        painted.images, lobe.images + stripes * (white.images - lobe.images), atol=1e-5, rtol=1e-5
+    )
 
 
 # ----------------------------------------------------------------------------- 10. glossy
@@ -422,15 +462,20 @@ def test_glossy_lobe_peaks_at_mirror_configuration():
     height = torch.zeros(H, W)
     albedo = torch.full((3, H, W), 0.5)
     brdf = Brdf(specular=0.5, roughness=0.2)
-    configs = cfg([30, 0, 30, 180], [50, 120, 50, 300],   # mirror
-                  [60, 0, 60, 0], [60, 90, 70, 80], [45, 0, 45, 0])  # far from it
+    configs = cfg(
+        [30, 0, 30, 180],
+        [50, 120, 50, 300],  # mirror
+        [60, 0, 60, 0],
+        [60, 90, 70, 80],
+        [45, 0, 45, 0],
+    )  # far from it
     lam = render(height, albedo, configs).images
     gl = render(height, albedo, configs, brdf=brdf).images
     diff = gl - lam
     assert torch.isfinite(gl).all()
     assert (diff >= -1e-6).all()
-    assert (diff[:2] > 1.0).all()          # strong highlight at the mirror configuration
-    assert (diff[2:] < 0.05).all()         # small far from it
+    assert (diff[:2] > 1.0).all()  # strong highlight at the mirror configuration
+    assert (diff[2:] < 0.05).all()  # small far from it
     # Same on all texels and channels of a flat plane.
     assert (diff[:2].amax((1, 2, 3)) - diff[:2].amin((1, 2, 3))).abs().max() < 1e-5
 
@@ -474,34 +519,36 @@ def test_light_intensity_scales_channels():
 # ----------------------------------------------------------------------------- 12. bad arguments
 
 
-@pytest.mark.parametrize("kwargs, configs, albedo_shape", [
-    ({}, [[math.pi / 2, 0, 0, 0]], (1, 16, 16)),
-    ({}, [[0, 0, math.pi / 2, 0]], (1, 16, 16)),
-    ({}, [[0, 0, 1.6, 0]], (1, 16, 16)),
-    ({}, [[-0.1, 0, 0, 0]], (1, 16, 16)),
-    ({}, [[0, 0, 0, 0]], (1, 16, 15)),
-    ({}, [[0, 0, 0, 0]], (1, 15, 16)),
-    ({}, [[0, 0, 0]], (1, 16, 16)),
-    ({}, [0, 0, 0, 0], (1, 16, 16)),
-    ({}, [[[0, 0, 0, 0]]], (1, 16, 16)),
-    ({}, [[float("nan"), 0, 0, 0]], (1, 16, 16)),
-    ({"boundary": "wrap"}, [[0, 0, 0, 0]], (1, 16, 16)),
-    ({"method": "dda"}, [[0, 0, 0, 0]], (1, 16, 16)),
-    ({"light_intensity": torch.ones(2, 1)}, [[0, 0, 0, 0]], (1, 16, 16)),
-    ({"light_intensity": torch.ones(1, 3)}, [[0, 0, 0, 0]], (1, 16, 16)),
-])
-def test_bad_arguments_raise_value_error(kwargs, configs, albedo_shape):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(
+    "kwargs, configs, albedo_shape, message",
+    [
+        ({}, [[math.pi / 2, 0, 0, 0]], (1, 16, 16), "theta_l and theta_v"),
+        ({}, [[0, 0, math.pi / 2, 0]], (1, 16, 16), "theta_l and theta_v"),
+        ({}, [[0, 0, 1.6, 0]], (1, 16, 16), "theta_l and theta_v"),
+        ({}, [[-0.1, 0, 0, 0]], (1, 16, 16), "theta_l and theta_v"),
+        ({}, [[0, 0, 0, 0]], (1, 16, 15), "albedo must be"),
+        ({}, [[0, 0, 0, 0]], (1, 15, 16), "albedo must be"),
+        ({}, [[0, 0, 0]], (1, 16, 16), "configs must be"),
+        ({}, [0, 0, 0, 0], (1, 16, 16), "configs must be"),
+        ({}, [[[0, 0, 0, 0]]], (1, 16, 16), "configs must be"),
+        ({}, [[float("nan"), 0, 0, 0]], (1, 16, 16), "must be finite"),
+        ({"boundary": "wrap"}, [[0, 0, 0, 0]], (1, 16, 16), "boundary must be"),
+        ({"method": "dda"}, [[0, 0, 0, 0]], (1, 16, 16), "method must be"),
+        ({"interpolation": "cubic"}, [[0, 0, 0, 0]], (1, 16, 16), "interpolation must be"),
+        ({"light_intensity": torch.ones(2, 1)}, [[0, 0, 0, 0]], (1, 16, 16), "light_intensity must be"),
+        ({"light_intensity": torch.ones(1, 3)}, [[0, 0, 0, 0]], (1, 16, 16), "light_intensity must be"),
+    ],
+)
+def test_bad_arguments_raise_input_errors_naming_them(kwargs, configs, albedo_shape, message):
+    with pytest.raises(BtfInputError, match=message):
         render(torch.zeros(16, 16), torch.ones(albedo_shape), torch.tensor(configs, dtype=torch.float64), **kwargs)
 
 
 def test_bad_albedo_rank_and_height_rank():
-    with pytest.raises(ValueError):
+    with pytest.raises(BtfInputError, match="albedo must be"):
         render(torch.zeros(16, 16), torch.ones(16, 16), cfg([0, 0, 0, 0]))
-    with pytest.raises(ValueError):
+    with pytest.raises(BtfInputError, match="height must be"):
         render(torch.zeros(1, 16, 16), torch.ones(1, 16, 16), cfg([0, 0, 0, 0]))
-    with pytest.raises(ValueError):
-        render_template(torch.zeros(16, 16), cfg([90, 0, 0, 0]))
 
 
 # ----------------------------------------------------------------------------- 13. compiled
@@ -523,7 +570,7 @@ def test_chunking_does_not_change_the_result():
     albedo = torch.rand(2, 32, 32, generator=gen(10))
     configs = cfg([45, 30, 0, 0], [70, 200, 60, 10], [30, 100, 75, 250], [60, 0, 45, 180])
     a = render(height, albedo, configs)
-    b = render(height, albedo, configs, chunk=1)          # one configuration at a time
+    b = render(height, albedo, configs, chunk=1)  # one configuration at a time
     c = render(height, albedo, configs, chunk=2 * 32 * 32)  # two at a time
     for other in (b, c):
         torch.testing.assert_close(other.images, a.images, atol=1e-6, rtol=0)
@@ -552,10 +599,15 @@ def test_bicubic_shades_a_sinusoid_closer_to_its_analytic_normal_than_bilinear()
     x = torch.arange(W, dtype=torch.float32)
     h = (A * torch.sin(2 * math.pi * x / P))[None].expand(16, W).contiguous()
     slope = A * 2 * math.pi / P * torch.cos(2 * math.pi * x / P)
-    exact = ((-slope * math.sin(theta) + math.cos(theta)) / torch.sqrt(1 + slope ** 2)).clamp_min(0)
+    exact = ((-slope * math.sin(theta) + math.cos(theta)) / torch.sqrt(1 + slope**2)).clamp_min(0)
     configs = torch.tensor([[theta, 0.0, 0.0, 0.0]])
-    err = {interp: (render(h, torch.ones(1, 16, W), configs, shadows=False, interpolation=interp)
-                    .images[0, 0, 5] - exact).abs().max().item() for interp in ("bilinear", "bicubic")}
+    err = {
+        interp: (render(h, torch.ones(1, 16, W), configs, shadows=False, interpolation=interp).images[0, 0, 5] - exact)
+        .abs()
+        .max()
+        .item()
+        for interp in ("bilinear", "bicubic")
+    }
     assert err["bicubic"] < 0.5 * err["bilinear"]
     assert err["bicubic"] < 0.006
 

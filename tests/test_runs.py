@@ -17,7 +17,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from btftorch import app, io, pipeline
+from btftorch import app, io, pipeline, runs
 from btftorch.conventions import MANIFEST_NAME
 from btftorch.errors import BtfInputError, BtfOutputError
 from btftorch.io import SampleSet, read_sampleset, write_sampleset
@@ -53,8 +53,11 @@ def _start(log: Path, ready, *args) -> subprocess.Popen:
 
 def _images(folder: Path) -> set[str]:
     """The sample images a glob of a sample-set folder finds."""
-    return {p.relative_to(folder).as_posix() for p in folder.rglob("*")
-            if p.suffix in io.IMAGE_EXTS and p.name not in io.RESERVED_NAMES}
+    return {
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if p.suffix in io.IMAGE_EXTS and p.name not in io.RESERVED_NAMES
+    }
 
 
 def _listed(folder: Path) -> set[str]:
@@ -76,7 +79,7 @@ def test_a_folder_holding_another_run_is_refused_unless_overwrite(tmp_path):
     with pytest.raises(BtfInputError) as refused:
         pipeline.run(other, tmp_path, keep=keep)
     message = str(refused.value)
-    stones, bumps = pipeline.config_digest(_config(*FAST, "configs=ubo81:729")), pipeline.config_digest(other)
+    stones, bumps = runs.config_digest(_config(*FAST, "configs=ubo81:729")), runs.config_digest(other)
     assert str(tmp_path) in message and stones[:12] in message and bumps[:12] in message
     assert "dataset.family: 'stones' -> 'bumps'" in message and "overwrite=true" in message
     assert len(_images(tmp_path / "btfsynth" / "btf")) == 9  # refused before touching anything
@@ -100,7 +103,7 @@ def test_a_folder_of_other_files_is_refused_a_skipped_run_is_not(tmp_path):
     assert "skipped" in pipeline.run(skipped, tmp_path / "run")
     assert "dataset" in pipeline.run(_config(*FAST, "stages=[dataset]"), tmp_path / "run")["stages"]
     # Nor does a temporary alone: the marker's own, of a run killed while writing it.
-    orphan = tmp_path / "killed" / f".{pipeline.RUN_MARKER}.tmp-1-0123abcd"
+    orphan = tmp_path / "killed" / f".{runs.RUN_MARKER}.tmp-1-0123abcd"
     orphan.parent.mkdir()
     orphan.write_text("{")
     pipeline.run(_config(*FAST, "stages=[dataset]"), tmp_path / "killed")
@@ -111,11 +114,13 @@ def test_a_folder_of_other_files_is_refused_a_skipped_run_is_not(tmp_path):
 
 
 def test_a_run_on_changed_input_data_is_another_run(tmp_path):
-    configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0], [40, 300, 0, 0]],
-                                         dtype=torch.float64))
+    configs = torch.deg2rad(
+        torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0], [40, 300, 0, 0]], dtype=torch.float64)
+    )
     caps = tmp_path / "caps"
-    write_sampleset(caps, SampleSet(images=torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(0)),
-                                    configs=configs))
+    write_sampleset(
+        caps, SampleSet(images=torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(0)), configs=configs)
+    )
     job = [*QUICK, "dataset=folder", f"dataset.path={caps}", "configs=ubo81:729"]
     first = pipeline.run(_config(*job), tmp_path / "run")
     assert len(first["inputs_sha256"]) == 64
@@ -126,8 +131,9 @@ def test_a_run_on_changed_input_data_is_another_run(tmp_path):
         os.utime(path, (1, 1))
     assert pipeline.run(_config(*job), tmp_path / "run") == first
     # New pixels under the same names: the folder's run is of other inputs.
-    write_sampleset(caps, SampleSet(images=torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(1)),
-                                    configs=configs))
+    write_sampleset(
+        caps, SampleSet(images=torch.rand(4, 3, 16, 16, generator=torch.Generator().manual_seed(1)), configs=configs)
+    )
     with pytest.raises(BtfInputError, match=r"other inputs .*dataset\.path"):
         pipeline.run(_config(*job), tmp_path / "run")
     again = pipeline.run(_config(*job, "overwrite=true"), tmp_path / "run")
@@ -163,10 +169,13 @@ def test_a_run_killed_at_any_instant_leaves_complete_files_and_resumes_to_the_sa
     rng = random.Random(15)
     # First in btfsynth, once it has written an image (the issue's case), then twice at random
     # within the pipeline's time (a resumed run makes the samples and the height again).
-    kills = [(lambda: any((run / "btfsynth" / "btf").glob("*.exr")),
-              rng.uniform(0, reference["stages"]["btfsynth"]["time_s"] / 2))]
-    kills += [(lambda: "stage dataset" in log.read_text(), rng.uniform(0, reference["time_total_s"]))
-              for _ in range(2)]
+    kills = [
+        (
+            lambda: any((run / "btfsynth" / "btf").glob("*.exr")),
+            rng.uniform(0, reference["stages"]["btfsynth"]["time_s"] / 2),
+        )
+    ]
+    kills += [(lambda: "stage dataset" in log.read_text(), rng.uniform(0, reference["time_total_s"])) for _ in range(2)]
     for ready, delay in kills:
         proc = _start(log, ready, *job, f"hydra.run.dir={run}")
         try:
@@ -189,23 +198,31 @@ def test_a_run_killed_at_any_instant_leaves_complete_files_and_resumes_to_the_sa
 
 def test_config_errors_exit_2_with_one_message(tmp_path):
     cases = {"dataset=folder": "dataset.path", "dataset=heightmap": "dataset.height", "dataset.famly=x": "famly"}
-    procs = {args: _cli(args, f"hydra.run.dir={tmp_path / str(i)}", stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-             for i, args in enumerate(cases)}
+    procs = {
+        args: _cli(args, f"hydra.run.dir={tmp_path / str(i)}", stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        for i, args in enumerate(cases)
+    }
     for args, proc in procs.items():
         out = proc.communicate(timeout=120)[0]
         assert proc.returncode == 2 and cases[args] in out and "Traceback" not in out, (args, out)
 
 
 def test_developers_still_get_the_traceback_with_hydra_full_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "btftorch", "dataset=folder", f"hydra.run.dir={tmp_path}"],
-                          env=dict(ENV, HYDRA_FULL_ERROR="1"), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "btftorch", "dataset=folder", f"hydra.run.dir={tmp_path}"],
+        env=dict(ENV, HYDRA_FULL_ERROR="1"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1 and "Traceback" in proc.stderr and "dataset.path" in proc.stderr
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
     log = tmp_path / "out.txt"
-    proc = _start(log, lambda: "stage dataset" in log.read_text(), *FAST, "configs=ubo81:27",
-                  f"hydra.run.dir={tmp_path / 'run'}")
+    proc = _start(
+        log, lambda: "stage dataset" in log.read_text(), *FAST, "configs=ubo81:27", f"hydra.run.dir={tmp_path / 'run'}"
+    )
     time.sleep(0.3)  # into the stage (its renders take a second)
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=120)
@@ -218,8 +235,13 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
 
 def test_an_output_that_cannot_be_written_is_one_message(tmp_path):
     (tmp_path / "file").write_text("")
-    proc = subprocess.run([sys.executable, "-m", "btftorch", f"hydra.run.dir={tmp_path / 'file' / 'run'}"],
-                          env=ENV, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "btftorch", f"hydra.run.dir={tmp_path / 'file' / 'run'}"],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "cannot write" in proc.stderr and str(tmp_path / "file" / "run") in proc.stderr
 
@@ -265,14 +287,28 @@ def test_a_bug_keeps_its_traceback_and_says_so(capsys):
 
 def test_a_multirun_runs_every_job_and_reports_the_failed_ones(tmp_path):
     caps = tmp_path / "caps"
-    write_sampleset(caps, SampleSet(images=torch.rand(3, 3, 8, 8), configs=torch.deg2rad(torch.tensor(
-        [[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]], dtype=torch.float64))))
+    write_sampleset(
+        caps,
+        SampleSet(
+            images=torch.rand(3, 3, 8, 8),
+            configs=torch.deg2rad(
+                torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]], dtype=torch.float64)
+            ),
+        ),
+    )
     missing = tmp_path / "missing"
-    proc = _cli("--multirun", "stages=[dataset]", "dataset=folder", f"dataset.path={missing},{caps}",
-                f"hydra.sweep.dir={tmp_path / 'sweep'}", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = _cli(
+        "--multirun",
+        "stages=[dataset]",
+        "dataset=folder",
+        f"dataset.path={missing},{caps}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 2, err
-    summary = err[err.index("1 job(s) of the sweep failed"):].splitlines()
+    summary = err[err.index("1 job(s) of the sweep failed") :].splitlines()
     assert len(summary) == 2 and summary[1].startswith("  job 0") and str(missing) in summary[1]
     assert "does not exist" in summary[1]
     assert "dataset" in json.loads((tmp_path / "sweep" / "1" / "metrics.json").read_text())["stages"]

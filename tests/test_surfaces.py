@@ -15,6 +15,7 @@ import torch
 from btftorch import render as heightfield
 from btftorch import surfaces as S
 from btftorch.conventions import direction
+from btftorch.errors import BtfInputError
 from btftorch.metrics import psnr
 from btftorch.procedural import make_height
 
@@ -61,9 +62,10 @@ def test_sphere_intersections_and_normals_match_closed_form():
     torch.testing.assert_close(S.normal(S.sphere(1.5), p), p / 1.5)
     # From the centre every ray leaves through the surface at t = r.
     centre = torch.zeros(4, 3, dtype=torch.float64)
-    torch.testing.assert_close(S.intersect(S.sphere(1.5), centre, unit(torch.randn(4, 3, generator=gen(1),
-                                                                                    dtype=torch.float64))),
-                               torch.full((4,), 1.5, dtype=torch.float64))
+    torch.testing.assert_close(
+        S.intersect(S.sphere(1.5), centre, unit(torch.randn(4, 3, generator=gen(1), dtype=torch.float64))),
+        torch.full((4,), 1.5, dtype=torch.float64),
+    )
 
 
 def test_cylinder_intersections_and_normals_match_closed_form():
@@ -95,14 +97,15 @@ def test_plane_intersections_and_normals():
     torch.testing.assert_close(t[:2], torch.tensor([3.0, 2.0 * math.sqrt(2.0)], dtype=torch.float64))
     assert torch.isinf(t[2])  # parallel
     torch.testing.assert_close(t[3], torch.tensor(math.sqrt(2.0), dtype=torch.float64))  # from below
-    torch.testing.assert_close(S.normal(S.plane(), torch.randn(5, 3, generator=gen(3))),
-                               torch.tensor([[0.0, 0.0, 1.0]] * 5))
+    torch.testing.assert_close(
+        S.normal(S.plane(), torch.randn(5, 3, generator=gen(3))), torch.tensor([[0.0, 0.0, 1.0]] * 5)
+    )
     assert torch.isinf(S.intersect(S.plane(), torch.tensor([[0.0, 0.0, 1.0]]), torch.tensor([[0.0, 0.0, 1.0]])))
 
 
-def test_ellipsoid_is_a_scaled_sphere():
+def test_a_general_quadric_ellipsoid_is_a_scaled_sphere():
     axes = torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
-    q = S.ellipsoid(2.0, 1.0, 0.5)
+    q = S.Quadric(((0.25, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 4.0)), (0.0, 0.0, 0.0), -1.0)
     o, d = _rays_at(torch.zeros(3, dtype=torch.float64), 400, 4, spread=1.0)
     t = S.intersect(q, o, d)
     # (o + t d) / axes on the unit sphere: the same t for the scaled ray (not unit length).
@@ -116,18 +119,21 @@ def test_ellipsoid_is_a_scaled_sphere():
     assert 50 < int(hit.sum()) < 350
     torch.testing.assert_close(t[hit], expected[hit], rtol=0, atol=1e-10)
     p = o[hit] + t[hit, None] * d[hit]
-    torch.testing.assert_close(S.normal(q, p), unit(p / axes ** 2))
+    torch.testing.assert_close(S.normal(q, p), unit(p / axes**2))
 
 
-def test_paraboloid_dome():
-    q = S.paraboloid(0.5)
+def test_a_general_quadric_paraboloid_dome():
+    q = S.Quadric(((0.25, 0.0, 0.0), (0.0, 0.25, 0.0), (0.0, 0.0, 0.0)), (0.0, 0.0, 1.0), 0.0)
     o = torch.tensor([[0.0, 0.0, 5.0], [2.0, 0.0, 5.0]], dtype=torch.float64)
     t = S.intersect(q, o, torch.tensor([[0.0, 0.0, -1.0]] * 2, dtype=torch.float64))
     # z = -0.5 (x^2 + y^2) / 2: apex at 0, -1 at x = 2.
     torch.testing.assert_close(t, torch.tensor([5.0, 6.0], dtype=torch.float64))
     n = S.normal(q, torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, -1.0]], dtype=torch.float64))
-    torch.testing.assert_close(n, torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], dtype=torch.float64) /
-                               torch.tensor([[1.0], [math.sqrt(2.0)]], dtype=torch.float64))
+    torch.testing.assert_close(
+        n,
+        torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], dtype=torch.float64)
+        / torch.tensor([[1.0], [math.sqrt(2.0)]], dtype=torch.float64),
+    )
 
 
 @pytest.mark.parametrize("kind", ["sphere", "cylinder", "plane"])
@@ -197,8 +203,9 @@ def test_lod_bound_never_below_the_true_max(shape, interpolation):
     g = gen(8)
     n = 300
     # Rectangles from a fraction of a texel to more than a period, anywhere (negative too).
-    size = torch.exp(torch.empty(n, 2, dtype=torch.float64).uniform_(math.log(0.05), math.log(30.0),
-                                                                      generator=g)) / scale
+    size = (
+        torch.exp(torch.empty(n, 2, dtype=torch.float64).uniform_(math.log(0.05), math.log(30.0), generator=g)) / scale
+    )
     lo = (torch.rand(n, 2, generator=g, dtype=torch.float64) * 60 - 30) / scale
     hi = lo + size
     bound = S.lod_bound(lod, lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1], interpolation=interpolation)
@@ -206,8 +213,9 @@ def test_lod_bound_never_below_the_true_max(shape, interpolation):
     f = torch.linspace(0, 1, m, dtype=torch.float64)
     us = lo[:, 0, None] + f * size[:, 0, None]
     vs = lo[:, 1, None] + f * size[:, 1, None]
-    dense = S.sample(lod, us[:, :, None].expand(n, m, m).float(), vs[:, None, :].expand(n, m, m).float(),
-                     interpolation=interpolation).amax((1, 2))
+    dense = S.sample(
+        lod, us[:, :, None].expand(n, m, m).float(), vs[:, None, :].expand(n, m, m).float(), interpolation=interpolation
+    ).amax((1, 2))
     assert (bound >= dense - 1e-5).all()
     assert (bound <= float(lod.levels[0]) * (1 + 9 / 32) + 1e-6).all()
     if interpolation == "bilinear":
@@ -229,8 +237,10 @@ def test_sample_interpolates_between_texel_centres():
     got = S.sample(lod, torch.tensor([0.5, 0.25, 0.5, 2.0]), torch.tensor([0.0, 0.0, -0.25, 0.0]))
     torch.testing.assert_close(got, torch.tensor([1.0, 0.5, 3.0, 0.0]))
     # Catmull-Rom goes through the texel centres.
-    torch.testing.assert_close(S.sample(lod, torch.tensor([0.5, 1.0]), torch.tensor([-0.5, 0.0]),
-                                        interpolation="bicubic"), torch.tensor([5.0, 2.0]))
+    torch.testing.assert_close(
+        S.sample(lod, torch.tensor([0.5, 1.0]), torch.tensor([-0.5, 0.0]), interpolation="bicubic"),
+        torch.tensor([5.0, 2.0]),
+    )
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -241,8 +251,9 @@ def _scene(kind):
         return S.sphere(40.0), S.Camera(position=(0.0, 10.0, 130.0), look_at=(0.0, 0.0, 0.0), fov=math.radians(40))
     if kind == "cylinder":
         return S.cylinder(30.0), S.Camera(position=(0.0, 25.0, 110.0), look_at=(0.0, 0.0, 0.0), fov=math.radians(45))
-    return S.plane(), S.Camera(position=(0.0, -50.0, 40.0), look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0),
-                               fov=math.radians(60))
+    return S.plane(), S.Camera(
+        position=(0.0, -50.0, 40.0), look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=math.radians(60)
+    )
 
 
 @pytest.mark.parametrize("kind", ["sphere", "cylinder", "plane"])
@@ -308,8 +319,9 @@ def test_plane_matches_the_heightfield_renderer():
 def test_trace_base_plane_orthographic_is_one_configuration():
     theta_v, phi_v = math.radians(40), math.radians(120)
     view = direction(torch.tensor(theta_v), torch.tensor(phi_v)).tolist()
-    cam = S.Camera(position=tuple(10 * x for x in view), look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0),
-                   orthographic=True, width=6.0)
+    cam = S.Camera(
+        position=tuple(10 * x for x in view), look_at=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), orthographic=True, width=6.0
+    )
     theta_l, phi_l = math.radians(60), math.radians(300)
     light = direction(torch.tensor(theta_l), torch.tensor(phi_l))
     tr = S.trace_base(S.plane(), cam, light, size=(9, 11))
@@ -343,10 +355,10 @@ def test_bad_input_gets_clear_value_errors():
         (lambda: S.Quadric(((1.0, 2.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))), "symmetric"),
         (lambda: S.Quadric(kind="sphere", radius=1.0), "preset"),
         (lambda: S.sphere(-1.0), "sphere radius must be a positive"),
-        (lambda: S.ellipsoid(1.0, 0.0, 1.0), "semi-axis b"),
+        (lambda: S.cylinder(0.0), "cylinder radius must be a positive"),
         (lambda: S.intersect(S.sphere(1.0), torch.zeros(3, 2), torch.ones(3, 2)), r"origin must be \(\.\.\., 3\)"),
         (lambda: S.intersect(S.sphere(1.0), torch.zeros(1, 3), torch.zeros(1, 3)), "direction must be nonzero"),
-        (lambda: S.parameterize(S.ellipsoid(1.0, 2.0, 3.0), torch.zeros(1, 3)), "plane, sphere, cylinder"),
+        (lambda: S.parameterize(S.Quadric(kind="general"), torch.zeros(1, 3)), "plane, sphere, cylinder"),
         (lambda: S.build_lod(torch.zeros(4), scale=1.0, amplitude=1.0), r"\(H, W\)"),
         (lambda: S.build_lod(torch.full((2, 2), math.nan), scale=1.0, amplitude=1.0), "NaN"),
         (lambda: S.build_lod(torch.zeros(2, 2), scale=0.0, amplitude=1.0), "scale must be a positive"),
@@ -358,14 +370,14 @@ def test_bad_input_gets_clear_value_errors():
         (lambda: S.Camera(up=(0.0, 0.0, 1.0)), "parallel"),
         (lambda: S.Camera(fov=0.0), "fov"),
         (lambda: S.Camera(orthographic=True, width=0.0), "width"),
-        (lambda: S.render_geometric(S.ellipsoid(1.0, 1.0, 1.0), lod, cam, (0, 0, 1)), "plane, sphere, cylinder"),
+        (lambda: S.render_geometric(S.Quadric(kind="general"), lod, cam, (0, 0, 1)), "plane, sphere, cylinder"),
         (lambda: S.render_geometric(S.plane(), lod, cam, (0, 0, 1), method="exact"), "method"),
         (lambda: S.render_geometric(S.plane(), lod, cam, (0, 0, 1), step=0.0), "step"),
         (lambda: S.render_geometric(S.plane(), lod, cam, (0, 0, 1), size=(0, 4)), "size"),
         (lambda: S.render_geometric(S.plane(), lod, cam, (0, 0, 0)), "light_dir"),
         (lambda: S.render_geometric(S.plane(), lod, cam, (0, 0, 1), albedo=torch.ones(3, 4)), "albedo"),
-        (lambda: S.trace_base(S.paraboloid(), cam, (0, 0, 1), size=(2, 2)), "plane, sphere, cylinder"),
+        (lambda: S.trace_base(S.Quadric(kind="general"), cam, (0, 0, 1), size=(2, 2)), "plane, sphere, cylinder"),
     ]
     for call, message in cases:
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(BtfInputError, match=message):
             call()

@@ -176,14 +176,17 @@ def test_copy_offsets_wrap_with_period():
 # ----------------------------------------------------------------------------- bad input
 
 
-@pytest.mark.parametrize("call, key", [
-    (lambda x: M.histogram_wasserstein(x, torch.zeros(2, 4, 4)), "channels"),
-    (lambda x: M.spectrum_distance(x, x.clone().fill_(float("nan"))), "NaN"),
-    (lambda x: M.nearest_patches(x[:4, :4], x, patch=5), "patch"),
-    (lambda x: M.texture_metrics(x, x.flatten()), "exemplar"),
-    (lambda x: M.copy_regions(torch.zeros(2, 3, 3, dtype=torch.long), exemplar_area=0), "exemplar_area"),
-    (lambda x: M.radial_log_spectrum(x, bins=0), "bins"),
-])
+@pytest.mark.parametrize(
+    "call, key",
+    [
+        (lambda x: M.histogram_wasserstein(x, torch.zeros(2, 4, 4)), "channels"),
+        (lambda x: M.spectrum_distance(x, x.clone().fill_(float("nan"))), "NaN"),
+        (lambda x: M.nearest_patches(x[:4, :4], x, patch=5), "patch"),
+        (lambda x: M.texture_metrics(x, x.flatten()), "exemplar"),
+        (lambda x: M.copy_regions(torch.zeros(2, 3, 3, dtype=torch.long), exemplar_area=0), "exemplar_area"),
+        (lambda x: M.radial_log_spectrum(x, bins=0), "bins"),
+    ],
+)
 def test_bad_input(stones, call, key):
     with pytest.raises(BtfInputError, match=key):
         call(stones)

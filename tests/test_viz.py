@@ -47,7 +47,7 @@ def test_scene_panels_difference_of_identical_pictures_is_black(tmp_path):
     viz.scene_panels(tmp_path / "scenes.png", [("plane", picture, picture)], title="same")
     shown = read_image(tmp_path / "scenes.png", srgb=False)[:3]
     third = shown.shape[-1] // 3
-    difference = shown[:, shown.shape[-2] // 4: -shown.shape[-2] // 4, 2 * third + third // 4: 3 * third - third // 4]
+    difference = shown[:, shown.shape[-2] // 4 : -shown.shape[-2] // 4, 2 * third + third // 4 : 3 * third - third // 4]
     assert (difference.mean(0) < 0.02).float().mean() > 0.5  # the black difference image, not the white page
 
 
