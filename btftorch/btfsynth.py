@@ -238,7 +238,7 @@ def shade_by_template(
     return chroma * (template - specular) + specular
 
 
-def synthesize(
+def synthesize_btf(
     targets: torch.Tensor,
     images: torch.Tensor,
     configs: torch.Tensor,
@@ -463,7 +463,7 @@ def select_method(
     truth_configs (H, 4) radians from the kept ones, images (N, C, H', W') at configs (N, 4):
     the highest PSNR (dB, peak 1) wins.
 
-    options: those of :func:`synthesize` (height, albedo, brdf, k, ...). For a fair choice
+    options: those of :func:`synthesize_btf` (height, albedo, brdf, k, ...). For a fair choice
     the height and albedo must be recovered WITHOUT the held-out samples (see
     :func:`holdout_split`): fitted to them, the render and the template look better than
     they are. In synthesize mode the candidates that cannot make a new surface are skipped.
@@ -473,7 +473,7 @@ def select_method(
     options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False}
     scores: dict[str, float] = {}
     for method, shading in pool:
-        predicted = synthesize(truth_configs, images, configs, method=method, shading=shading, **options)[0]
+        predicted = synthesize_btf(truth_configs, images, configs, method=method, shading=shading, **options)[0]
         mse = (predicted.clamp(0, 1) - truth.clamp(0, 1)).square().mean().clamp_min(1e-12)
         scores[f"{method}/{shading}"] = float(10 * torch.log10(1 / mse))
     best = max(pool, key=lambda c: scores[f"{c[0]}/{c[1]}"])
@@ -495,7 +495,7 @@ def targets(bc: BtfsynthConfig, configs: str) -> tuple[torch.Tensor, str]:
 
 
 def synthesis_options(bc: BtfsynthConfig) -> dict:
-    """The keywords of :func:`synthesize` that the btfsynth config sets (not the surface, the
+    """The keywords of :func:`synthesize_btf` that the btfsynth config sets (not the surface, the
     method or the shading): every stage that synthesizes takes them from here."""
     return {
         "k": bc.k,
@@ -516,7 +516,7 @@ def choose_method(
     others with the same solver, and take the candidate that predicts the held-out ones best
     (reconstruct mode; a new surface has no held-out truth and follows a fixed rule). All of
     it on the central btfsynth.select_crop texels, where the sample is larger. options: the
-    keywords of :func:`synthesize` for the whole surface."""
+    keywords of :func:`synthesize_btf` for the whole surface."""
     # The solver needs 3 samples of its own.
     keep, held = holdout_split(samples.configs, min(bc.holdout, len(samples) - 3))
     images, mask, periodic = samples.images, samples.mask, options["periodic"]
@@ -555,7 +555,7 @@ class BtfsynthInputs:
 @dataclass
 class BtfsynthOutputs:
     """What the btfsynth stage made: the images' names in its folder, at targets (M, 4)
-    radians; the method and shading used; options: the :func:`synthesize` keywords it ran
+    radians; the method and shading used; options: the :func:`synthesize_btf` keywords it ran
     with (surface included); size (C, H, W) of an image; what metrics.json records."""
 
     names: list[str]
@@ -628,7 +628,7 @@ def run(
             for i, image in zip(positions[index].tolist(), batch):
                 _write_btf_image(folder, names[i], image, previews=bc.previews)
 
-        _, refs, warnings = synthesize(
+        _, refs, warnings = synthesize_btf(
             wanted[todo],
             samples.images,
             samples.configs,
@@ -735,7 +735,7 @@ def score_heldout(outputs: BtfsynthOutputs, samples: SampleSet, held: SampleSet)
     the way the BTF was made: real data has no truth BTF. None in synthesize mode."""
     if outputs.mode != "reconstruct":
         return None
-    predicted = synthesize(
+    predicted = synthesize_btf(
         held.configs, samples.images, samples.configs, method=outputs.method, shading=outputs.shading, **outputs.options
     )[0].clamp(0, 1)
     captured, mask = held.images.clamp(0, 1), held.mask

@@ -224,7 +224,7 @@ class SolverConfig(HfsOptions):
 
 @dataclass
 class HeightsynthConfig:
-    """Height-map synthesis (btftorch.heightsynth.synthesize; see its parameters).
+    """Height-map synthesis (btftorch.heightsynth.synthesize_height; see its parameters).
 
     exemplar: a height file (EXR, texels); None takes the height the hfs stage recovered
     (and synthesises its albedo jointly when `albedo` is true). size: output [H, W].
@@ -247,7 +247,7 @@ class HeightsynthConfig:
 
 @dataclass
 class BtfsynthConfig:
-    """BTF synthesis (btftorch.btfsynth.synthesize; see its parameters).
+    """BTF synthesis (btftorch.btfsynth.synthesize_btf; see its parameters).
 
     configs: the wanted configurations (as the top-level `configs`; None: those). mode:
     reconstruct (the captured surface, from the hfs stage's height) | synthesize (the new

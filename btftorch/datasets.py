@@ -61,7 +61,6 @@ class Dataset:
     samples: SampleSet
     truth: GroundTruth | None = None
     isotropic: bool = True
-    meta: dict = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- configurations
@@ -339,7 +338,7 @@ def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True
                     "of the mask is valid throughout"
                 )
         samples.meta = {**samples.meta, "downsample": k}
-    return Dataset(samples=samples, truth=None, isotropic=isotropic, meta={"source": str(path)})
+    return Dataset(samples=samples, truth=None, isotropic=isotropic)
 
 
 def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:

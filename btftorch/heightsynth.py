@@ -55,7 +55,7 @@ __all__ = [
     "Synthesis",
     "METHODS",
     "default_levels",
-    "synthesize",
+    "synthesize_height",
     "check_synthesis",
     "Surface",
     "HeightsynthOutputs",
@@ -89,7 +89,7 @@ _SUBPASSES = ((0, 0), (1, 1), (0, 1), (1, 0))
 
 @dataclass(frozen=True)
 class Synthesis:
-    """The result of :func:`synthesize`.
+    """The result of :func:`synthesize_height`.
 
     height: (H, W) float32 texels, each value copied from the exemplar.
     source: (2, H, W) int64, the exemplar (row, col) each output texel copies:
@@ -414,7 +414,7 @@ def _upsample(src: torch.Tensor, fine: tuple[int, int], size: tuple[int, int], s
 # ----------------------------------------------------------------------------- synthesis
 
 
-def synthesize(
+def synthesize_height(
     exemplar: torch.Tensor,
     size,
     *,
@@ -472,7 +472,7 @@ def synthesize(
     --------
     >>> from btftorch.procedural import make_height
     >>> ex = make_height("bumps", 32, seed=0)
-    >>> out = synthesize(ex, (24, 40), levels=2, seed=1)
+    >>> out = synthesize_height(ex, (24, 40), levels=2, seed=1)
     >>> tuple(out.height.shape), bool((out.height == ex[out.source[0], out.source[1]]).all())
     ((24, 40), True)
     """
@@ -680,7 +680,7 @@ def run(hc: HeightsynthConfig, recovered: HfsResult | None = None) -> Heightsynt
     else:
         raise BtfInputError("stages: 'heightsynth' needs heightsynth.exemplar=PATH or the 'hfs' stage before it")
     t0 = time.perf_counter()
-    result = synthesize(
+    result = synthesize_height(
         exemplar,
         tuple(hc.size),
         patch=hc.patch,

@@ -11,7 +11,7 @@ table) can be pictured two ways:
 
 Driven by the scene: the configurations the picture needs are gathered from its pixels and
 quantised to a tolerance (:func:`quantize_configs`), and only those BTF images are made
-(:func:`btftorch.btfsynth.synthesize`); the tolerance trades their number against the error.
+(:func:`btftorch.btfsynth.synthesize_btf`); the tolerance trades their number against the error.
 
 Geometry. A rectified BTF image shows at texel (c, r) what the view ray through that point of
 the reference plane (the relief's mean height, CONVENTIONS.md) hits. The base surface of
@@ -177,7 +177,7 @@ def render_btf(
 
     samples (N, C, Ht, Wt) at sample_configs (N, 4) radians: the material's captured images,
     the table being its height (same texels). synthesis: keywords of
-    :func:`btftorch.btfsynth.synthesize` (height, albedo, brdf, method, k, ...); only the
+    :func:`btftorch.btfsynth.synthesize_btf` (height, albedo, brdf, method, k, ...); only the
     configurations the picture needs (at `tolerance` radians) are synthesized.
     """
     pictures, _ = render_btf_scenes(
@@ -220,7 +220,7 @@ def render_btf_scenes(
     t1 = time.perf_counter()
     if len(every):
         union, inverse = quantize_configs(every, tolerance)
-        btf, _, warnings = btfsynth.synthesize(union, samples, sample_configs, **synthesis)
+        btf, _, warnings = btfsynth.synthesize_btf(union, samples, sample_configs, **synthesis)
     else:
         union, inverse = every, torch.zeros(0, dtype=torch.long)
         btf = torch.zeros(0, samples.shape[1], *samples.shape[-2:])

@@ -80,7 +80,7 @@ FIELDS = [
     "threads",
     "torch_version",
 ]
-#: (label, synthesize keywords); "auto" is chosen by btfsynth.select_method first.
+#: (label, synthesize_btf keywords); "auto" is chosen by btfsynth.select_method first.
 VARIANTS = {
     "blockcopy/template": dict(method="blockcopy", shading="template"),
     "blockcopy/reference": dict(method="blockcopy", shading="reference"),
@@ -143,7 +143,7 @@ def predict(
         chosen = f"{method}/{shading}"
     else:
         method, shading, chosen = VARIANTS[label]["method"], VARIANTS[label].get("shading", "template"), label
-    out, _, warnings = btfsynth.synthesize(targets, samples, configs, method=method, shading=shading, **options)
+    out, _, warnings = btfsynth.synthesize_btf(targets, samples, configs, method=method, shading=shading, **options)
     return out, (time.perf_counter() - t0) / len(targets), warnings, chosen
 
 
@@ -318,7 +318,7 @@ def part_speed(args) -> list[dict]:
         wanted = set(check.tolist())
         reset_peak_rss()
         t0 = time.perf_counter()
-        btfsynth.synthesize(
+        btfsynth.synthesize_btf(
             full,
             samples,
             cfg_in,
@@ -396,7 +396,9 @@ def part_synth(args) -> list[dict]:
     rows = []
     spec, _, cfg_in, samples, rec, _, _, _ = family_case("stones", args.size, args.inputs, 1, args.seed)
     t0 = time.perf_counter()
-    grown = heightsynth.synthesize(rec.height, (args.synth_size, args.synth_size), extra=rec.albedo, seed=args.seed)
+    grown = heightsynth.synthesize_height(
+        rec.height, (args.synth_size, args.synth_size), extra=rec.albedo, seed=args.seed
+    )
     grow_time = time.perf_counter() - t0
     rec = dataclasses.replace(rec, height=grown.height - grown.height.mean(), albedo=grown.extra)
     targets = torch.deg2rad(

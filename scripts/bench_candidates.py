@@ -47,11 +47,11 @@ def profile() -> None:
     )
     targets = torch.deg2rad(datasets.random_configs(57, seed=3)).double()
     options = dict(height=truth.height, albedo=truth.albedo, method="blockcopy", k=3, block_sizes=(8, 4))
-    btfsynth.synthesize(targets[:4], samples.images, samples.configs, **options)  # warm-up
+    btfsynth.synthesize_btf(targets[:4], samples.images, samples.configs, **options)  # warm-up
     profiler = cProfile.Profile()
     t0 = time.perf_counter()
     profiler.enable()
-    btfsynth.synthesize(targets, samples.images, samples.configs, **options)
+    btfsynth.synthesize_btf(targets, samples.images, samples.configs, **options)
     profiler.disable()
     total = time.perf_counter() - t0
     stats = pstats.Stats(profiler).stats

@@ -61,7 +61,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import ints, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch.heightsynth import check_synthesis, default_levels, synthesize  # noqa: E402
+from btftorch.heightsynth import check_synthesis, default_levels, synthesize_height  # noqa: E402
 from btftorch.metrics import (  # noqa: E402
     autocorrelation_distance,
     copy_offsets,
@@ -125,8 +125,8 @@ def load() -> str:
 
 
 def defaults() -> dict:
-    """synthesize's defaults of the swept parameters."""
-    params = inspect.signature(synthesize).parameters
+    """synthesize_height's defaults of the swept parameters."""
+    params = inspect.signature(synthesize_height).parameters
     return {k: params[k].default for k in ("patch", "levels", "candidates")}
 
 
@@ -146,14 +146,14 @@ def worker(spec: dict) -> None:
     """One configuration in a fresh process: warm-up, timed runs, results to spec['out']."""
     ex = exemplar_of(spec["family"], spec["exemplar"])
     kwargs = spec["kwargs"]
-    synthesize(ex, 32, **kwargs)  # warm-up: first-call costs (allocator, thread pool)
+    synthesize_height(ex, 32, **kwargs)  # warm-up: first-call costs (allocator, thread pool)
     ru_warm = _max_rss_kib()
     reset = reset_peak_rss()
     before = status_kib("VmRSS")
     times, results = [], []
     for run in range(spec["runs"]):
         t0 = time.perf_counter()
-        res = synthesize(ex, spec["size"], seed=run, **kwargs)
+        res = synthesize_height(ex, spec["size"], seed=run, **kwargs)
         times.append(time.perf_counter() - t0)
         results.append((res.height.clone(), res.source.clone()))
         del res
@@ -308,13 +308,13 @@ def sweep_rows(args) -> list[dict]:
     )
     for fam in args.sweep_families:
         ex = exemplar_of(fam, args.exemplar)
-        synthesize(ex, 32)  # warm-up
+        synthesize_height(ex, 32)  # warm-up
         for swept, change in grid:
             kw = dict(base, **change)
             times, figs = [], []
             for run in range(args.sweep_repeats):
                 t0 = time.perf_counter()
-                res = synthesize(ex, args.size, seed=run, **kw)
+                res = synthesize_height(ex, args.size, seed=run, **kw)
                 times.append(time.perf_counter() - t0)
                 f = texture_metrics(res.height, ex, large=args.large)
                 f.update(source_copy(res.source, ex, args.large))

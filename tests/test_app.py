@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from btftorch import app, config, datasets, hfs, pipeline
+from btftorch import app, btfsynth, config, datasets, hfs, pipeline
 from btftorch.brdf import Brdf
 from btftorch.geometry import config_directions
 from btftorch.io import (
@@ -264,9 +264,20 @@ def test_bad_values_name_their_key(tmp_path, override, key):
 
 
 def test_bicubic_interpolation_reaches_the_renderer(tmp_path):
-    cfg = app.to_config(_compose(TINY + ["render.interpolation=bicubic", "output.contact_sheet=false"]))
+    cfg = app.to_config(
+        _compose(TINY + ["render.interpolation=bicubic", "output.contact_sheet=false", "stages=[dataset]"])
+    )
     pipeline.run(cfg, tmp_path)
-    assert len(read_sampleset(tmp_path / "samples")) == 5
+    samples = read_sampleset(tmp_path / "samples")
+    height, albedo = (
+        read_height(tmp_path / "ground_truth" / "height.exr"),
+        read_albedo(tmp_path / "ground_truth" / "albedo.exr"),
+    )
+    brdf = Brdf(**json.loads((tmp_path / "ground_truth" / "material.json").read_text())["brdf"])
+    # The samples are the bicubic surface's renders, not the bilinear one's.
+    for interpolation, same in (("bicubic", True), ("bilinear", False)):
+        images = render(height, albedo, samples.configs.float(), brdf=brdf, interpolation=interpolation).images
+        assert torch.allclose(samples.images, images, atol=1e-5) is same
 
 
 def test_cli_mistyped_key_fails_without_traceback(tmp_path):
@@ -496,7 +507,12 @@ def test_btfsynth_starts_from_an_earlier_run_and_synthesizes_a_new_surface(tmp_p
 def test_btfsynth_auto_picks_a_method_and_rotation_of_anisotropic_data_is_an_error(tmp_path):
     figures = pipeline.run(_btf_job("btfsynth.method=auto", "btfsynth.holdout=3"), tmp_path / "auto")
     chosen = figures["stages"]["btfsynth"]
-    assert f"{chosen['method']}/{chosen['shading']}" == max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get)
+    assert set(chosen["auto_scores_db"]) == {f"{m}/{s}" for m, s in btfsynth.AUTO_CANDIDATES}
+    # The BTF auto wrote is the chosen method's, image for image.
+    fixed = _btf_job(f"btfsynth.method={chosen['method']}", f"btfsynth.shading={chosen['shading']}")
+    pipeline.run(fixed, tmp_path / "fixed")
+    made, direct = (read_sampleset(tmp_path / run / "btfsynth" / "btf") for run in ("auto", "fixed"))
+    assert torch.equal(made.configs, direct.configs) and torch.equal(made.images, direct.images)
     cfg = _btf_job("dataset.family=grooves", "dataset.isotropic=false", "btfsynth.rotate=true")
     with pytest.raises(pipeline.BtfInputError, match="anisotropic"):
         pipeline.run(cfg, tmp_path / "aniso")

@@ -94,17 +94,17 @@ def test_bad_requests_are_clear_errors(stones):
     images = torch.zeros(2, 3, 48, 48)
     configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
     with pytest.raises(BtfInputError, match="btfsynth.configs"):
-        btfsynth.synthesize(torch.zeros(0, 4), images, configs, height=stones)
+        btfsynth.synthesize_btf(torch.zeros(0, 4), images, configs, height=stones)
     with pytest.raises(BtfInputError, match="same size"):
-        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones[:40])
+        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones[:40])
     with pytest.raises(BtfInputError, match="btfsynth.method"):
-        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, method="magic")
+        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, method="magic")
 
 
 def test_sparse_samples_still_give_output_and_warn(stones):
     configs = deg([20, 0, 0, 0], [25, 90, 0, 0])
     images = render(stones, torch.ones(3, 48, 48), configs.float()).images
-    out, _, warnings = btfsynth.synthesize(
+    out, _, warnings = btfsynth.synthesize_btf(
         deg([80, 0, 0, 0]), images, configs, height=stones, method="nearest", max_distance=0.3
     )
     assert out.shape == (1, 3, 48, 48) and torch.isfinite(out).all()
@@ -115,7 +115,7 @@ def test_blockcopy_reproduces_a_sample_at_its_own_configuration(stones):
     configs = deg([30, 0, 0, 0], [60, 45, 0, 0], [45, 200, 0, 0])
     albedo = torch.full((3, 48, 48), 0.5)
     images = render(stones, albedo, configs.float()).images
-    out, refs, _ = btfsynth.synthesize(configs[1:2], images, configs, height=stones, k=2)
+    out, refs, _ = btfsynth.synthesize_btf(configs[1:2], images, configs, height=stones, k=2)
     assert refs.weight[0, 0] == 1
     torch.testing.assert_close(out[0], images[1])
 
@@ -129,10 +129,10 @@ def test_blockcopy_beats_the_nearest_sample_on_a_held_out_light(stones):
     target = deg([62, 130, 0, 0])
     truth = render(stones, albedo, target.float()).images
     # Blocks scaled to the 48 x 48 test image (the defaults suit 128 and larger).
-    copied, _, _ = btfsynth.synthesize(
+    copied, _, _ = btfsynth.synthesize_btf(
         target, images, configs, height=stones, k=1, isotropic=False, block_sizes=(4, 2, 1)
     )
-    nearest, _, _ = btfsynth.synthesize(target, images, configs, method="nearest", isotropic=False)
+    nearest, _, _ = btfsynth.synthesize_btf(target, images, configs, method="nearest", isotropic=False)
     assert psnr(copied, truth) > psnr(nearest, truth) + 3
 
 
@@ -140,11 +140,11 @@ def test_bad_modes_and_rotation_of_anisotropic_samples_are_clear_errors(stones):
     images = torch.zeros(2, 3, 48, 48)
     configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
     with pytest.raises(BtfInputError, match="anisotropic"):
-        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, rotate=True)
+        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, rotate=True)
     with pytest.raises(BtfInputError, match="anisotropic"):
-        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, economy=True)
+        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, economy=True)
     with pytest.raises(BtfInputError, match="new one"):
-        btfsynth.synthesize(deg([40, 0, 0, 0]), images, configs, method="blend", mode="synthesize")
+        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, method="blend", mode="synthesize")
 
 
 def _bump(n=32):
@@ -162,10 +162,10 @@ def test_isotropic_economy_rotates_one_image_per_class_exactly_on_a_symmetric_su
         [35, 90, 0, 0],
     )
     assert len(btfsynth.canonical_configs(targets)[0]) == 2
-    direct, _, _ = btfsynth.synthesize(
+    direct, _, _ = btfsynth.synthesize_btf(
         targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1
     )
-    economy, _, _ = btfsynth.synthesize(
+    economy, _, _ = btfsynth.synthesize_btf(
         targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1, economy=True
     )
     torch.testing.assert_close(economy, direct, atol=2e-4, rtol=0)
@@ -176,11 +176,11 @@ def test_written_batches_equal_the_returned_images(stones):
     albedo = torch.full((3, 48, 48), 0.5)
     images = render(stones, albedo, configs.float()).images
     targets = deg([40, 10, 0, 0], [55, 100, 10, 30], [20, 300, 30, 200])
-    kept, _, _ = btfsynth.synthesize(
+    kept, _, _ = btfsynth.synthesize_btf(
         targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4), batch=2
     )
     written = torch.zeros_like(kept)
-    out, _, _ = btfsynth.synthesize(
+    out, _, _ = btfsynth.synthesize_btf(
         targets,
         images,
         configs,
@@ -231,7 +231,7 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
 
 
 #: The btfsynth settings the stage itself reads (which images, which method, how to choose and
-#: where to write): every other one is a keyword of synthesize, passed by synthesis_options.
+#: where to write): every other one is a keyword of synthesize_btf, passed by synthesis_options.
 STAGE_SETTINGS = {"configs", "mode", "method", "shading", "holdout", "select_crop", "shard", "num_shards", "previews"}
 
 
@@ -242,7 +242,7 @@ def test_every_btfsynth_setting_reaches_synthesize():
     options = btfsynth.synthesis_options(bc)
     settings = {f.name for f in dataclasses.fields(config.BtfsynthConfig)}
     assert set(options) == settings - STAGE_SETTINGS  # a new setting is passed on, or named a stage's
-    assert set(options) <= set(inspect.signature(btfsynth.synthesize).parameters)
+    assert set(options) <= set(inspect.signature(btfsynth.synthesize_btf).parameters)
     assert options == {
         "k": 5,
         "rotate": False,
