@@ -212,7 +212,7 @@ def merge_main(argv: list[str] | None = None) -> int:
     """``btftorch-merge OUT FOLDER...``: join BTF folders (the shards of a multirun) into one."""
     import argparse  # noqa: PLC0415
 
-    from .io import merge_samplesets  # noqa: PLC0415
+    from .samplesets import merge_samplesets  # noqa: PLC0415
 
     parser = argparse.ArgumentParser(prog="btftorch-merge", description=merge_main.__doc__.split(": ", 1)[1])
     parser.add_argument("out", help="the folder to write (created)")

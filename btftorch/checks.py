@@ -25,7 +25,8 @@ from . import config as schemas
 from .config import COMPILE_CHOICES, Config
 from .datasets import parse_configs, sample_configs
 from .errors import BtfInputError
-from .io import SampleSet, image_size, sampleset_shape
+from .io import image_size
+from .samplesets import SampleSet, sampleset_shape
 
 log = logging.getLogger(__name__)
 

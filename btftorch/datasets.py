@@ -24,17 +24,9 @@ from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig,
 from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degrees
 from .errors import BtfInputError
 from .geometry import all_pairs, config_directions
-from .io import (
-    SampleSet,
-    atomic_write,
-    read_albedo,
-    read_height,
-    read_sampleset,
-    write_albedo,
-    write_height,
-    write_sampleset,
-)
+from .io import atomic_write, read_albedo, read_height, write_albedo, write_height
 from .render import render
+from .samplesets import SampleSet, read_sampleset, write_sampleset
 from .viz import contact_sheet
 
 #: Rendering more pixels than this in one job pays for compiling the marchers (about 30 s).

@@ -42,9 +42,12 @@ from .datasets import GroundTruth, random_configs, render_options
 from .errors import BtfInputError
 from .geometry import config_directions
 from .hfs_options import HfsOptions
-from .io import SampleSet, atomic_write, read_albedo, read_height, write_albedo, write_exr, write_height
+from .integration import integrate_normals
+from .io import atomic_write, read_albedo, read_height, write_albedo, write_exr, write_height
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
+from .photometric import baseline, check_lights, light_matrix, photometric_stereo
 from .render import render
+from .samplesets import SampleSet
 from .viz import contact_sheet, energy_plot
 
 log = logging.getLogger(__name__)
@@ -66,6 +69,13 @@ GLOSSY_RESIDUAL = 0.15
 #: albedo: fitted to Lambertian images they take large, meaningless values.
 ROUGHNESS_GRID = tuple(round(0.04 * 12.5 ** (i / 9), 4) for i in range(10))
 
+#: The robust start leaves out this share of each pixel's darkest and of its brightest samples.
+ROBUST_TRIM = 0.25
+#: A warning when more than this share of the samples are outliers ...
+WARN_OUTLIER_SHARE = 0.5
+#: ... or the model leaves more than this relative RMS residual on the normal samples.
+WARN_RESIDUAL = 0.25
+
 
 @dataclass
 class HfsResult:
@@ -83,106 +93,6 @@ class HfsResult:
     energy: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     brdf: Brdf = Brdf()
-
-
-# ----------------------------------------------------------------------------- checks
-
-
-def light_matrix(configs: torch.Tensor) -> torch.Tensor:
-    """Unit light directions (K, 3) of configurations (K, 4) in radians."""
-    return config_directions(configs.to(torch.float64))[0].to(torch.float32)
-
-
-def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
-    """Refuse fewer than 3 lights; coplanar lights are an error unless a regulariser helps.
-
-    Returns warnings (strings). The conditioning figure is the ratio of the smallest to the
-    largest singular value of the (K, 3) light matrix (0: coplanar, 1: ideal).
-    """
-    k = lights.shape[0]
-    if k < 3:
-        raise BtfInputError(f"height from shading needs at least 3 lights, got {k}")
-    sv = torch.linalg.svdvals(lights.double())
-    ratio = (sv[-1] / sv[0]).item()
-    if ratio < 0.02:
-        msg = (
-            f"the {k} lights are nearly coplanar (singular-value ratio {ratio:.3g} < 0.02): "
-            "their directions do not determine the normals"
-        )
-        if not regularised:
-            raise BtfInputError(msg)
-        return [msg + "; the smoothness term decides what the images cannot"]
-    return []
-
-
-# ----------------------------------------------------------------------------- baseline
-
-
-def photometric_stereo(
-    images: torch.Tensor,
-    lights: torch.Tensor,
-    intensity: torch.Tensor | None = None,
-    *,
-    drop_dark: float = 0.0,
-    drop_bright: float = 0.0,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham).
-
-    images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
-    the channel mean, the albedo per channel. With the defaults every sample counts (the
-    baseline, no outlier handling); drop_dark / drop_bright leave out that share of each
-    pixel's darkest / brightest samples (shadows, highlights), keeping at least 3.
-    """
-    check_lights(lights, regularised=False)
-    k, c, h, w = images.shape
-    e = torch.ones(k, c) if intensity is None else intensity
-    gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
-    n_dark = min(int(drop_dark * k), k - 3)
-    n_bright = min(int(drop_bright * k), k - 3 - n_dark)
-    rank = gray.argsort(0).argsort(0)
-    keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
-    lk = lights.double()
-    # Per-pixel normal equations: each pixel may keep a different subset of lights.
-    ata = torch.einsum("kp,ki,kj->pij", keep, lk, lk)
-    atb = torch.einsum("kp,ki,kp->pi", keep, lk, gray.double())
-    g = torch.linalg.solve(ata, atb).T.float()  # (3, HW)
-    n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
-    n = torch.where(n[2:3] > 1e-3, n, torch.tensor([[0.0], [0.0], [1.0]]))
-    n = n / n.norm(dim=0, keepdim=True)
-    shading = (lights @ n).clamp_min(0) * keep.float()
-    flat = images.reshape(k, c, -1)
-    albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(
-        0
-    ).clamp_min(1e-8)
-    return n.reshape(3, h, w), albedo.reshape(c, h, w)
-
-
-def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
-    """Frankot-Chellappa: the periodic zero-mean height (H, W) whose gradient best fits normals (3, H, W).
-
-    The fit uses the central-difference operator of the renderer, so that
-    normals_from_height(integrate_normals(n)) reproduces integrable normals.
-    """
-    nz = normals[2].clamp_min(1e-3)
-    p = -normals[0] / nz  # dh/dx
-    q = normals[1] / nz  # dh/drow = -dh/dy
-    h, w = p.shape
-    ku = torch.fft.fftfreq(w, dtype=torch.float64)[None, :] * 2 * math.pi
-    kv = torch.fft.fftfreq(h, dtype=torch.float64)[:, None] * 2 * math.pi
-    du = 1j * torch.sin(ku)  # central difference along columns, in Fourier space
-    dv = 1j * torch.sin(kv)
-    den = du.abs() ** 2 + dv.abs() ** 2
-    num = du.conj() * torch.fft.fft2(p.double()) + dv.conj() * torch.fft.fft2(q.double())
-    z = torch.where(den > 1e-12, num / torch.where(den > 1e-12, den, torch.ones_like(den)), 0)
-    return torch.fft.ifft2(z).real.float()
-
-
-def baseline(
-    images: torch.Tensor, configs: torch.Tensor, intensity: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The baseline a user would pick: LS photometric stereo + Frankot-Chellappa. (height, albedo)."""
-    n, albedo = photometric_stereo(images, light_matrix(configs), intensity)
-    return integrate_normals(n), albedo
 
 
 # ----------------------------------------------------------------------------- energy
@@ -392,7 +302,7 @@ def _start(name: str, images, lights, e):
     """Initial height (H, W) and albedo prior (C, H, W) of a named start."""
     if name == "flat":
         return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
-    trim = 0.25 if name == "robust" else 0.0
+    trim = ROBUST_TRIM if name == "robust" else 0.0
     n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
     z0 = integrate_normals(n0)
     _check_finite(z0, f"the {name} start (least-squares normals, integrated)")
@@ -460,13 +370,13 @@ def solve(
         if theirs < mine:
             (z, albedo, lobe, classes, weights, energy), residual = other, other_residual
     outliers = (classes != NORMAL).float().mean().item()
-    if outliers > 0.5:
+    if outliers > WARN_OUTLIER_SHARE:
         warnings.append(
             f"{100 * outliers:.0f}% of the samples are shadow or highlight outliers: "
             "the dominant-diffuse assumption may not hold"
         )
     rel = (residual[classes == NORMAL].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
-    if rel > 0.25:
+    if rel > WARN_RESIDUAL:
         model = "diffuse + lobe" if lobe is not None and lobe.specular > 0 else "diffuse"
         warnings.append(f"the {model} model leaves a relative RMS residual of {rel:.2f} on normal samples")
     for msg in warnings:

@@ -15,11 +15,14 @@ solve on the whole rectangle with a Neumann border (an FFT of the image's mirror
 extension), which leaves only the mask's shape to the iterations: a few tens of them. The
 valid pixels have zero mean height (the constant is unknown; separate parts of the mask get
 offsets the normals cannot tell); pixels outside are 0.
-Frankot-Chellappa (:func:`btftorch.hfs.integrate_normals`) instead assumes a periodic,
-whole image: on a masked object its wrap-around and the zeros outside bend the surface.
+Frankot-Chellappa (:func:`integrate_normals`) instead assumes a periodic, whole image: right
+for a rectified tile, but on a masked object its wrap-around and the zeros outside bend the
+surface.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -113,3 +116,23 @@ def _neumann_solve(r: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
     mirrored = torch.cat((r, r.flip(0)), 0)
     mirrored = torch.cat((mirrored, mirrored.flip(1)), 1)
     return torch.fft.ifft2(torch.fft.fft2(mirrored) * inverse).real[:h, :w]
+
+
+def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
+    """Frankot-Chellappa: the periodic zero-mean height (H, W) whose gradient best fits normals (3, H, W).
+
+    The fit uses the central-difference operator of the renderer, so that
+    normals_from_height(integrate_normals(n)) reproduces integrable normals.
+    """
+    nz = normals[2].clamp_min(MIN_NZ)
+    p = -normals[0] / nz  # dh/dx
+    q = normals[1] / nz  # dh/drow = -dh/dy
+    h, w = p.shape
+    ku = torch.fft.fftfreq(w, dtype=torch.float64)[None, :] * 2 * math.pi
+    kv = torch.fft.fftfreq(h, dtype=torch.float64)[:, None] * 2 * math.pi
+    du = 1j * torch.sin(ku)  # central difference along columns, in Fourier space
+    dv = 1j * torch.sin(kv)
+    den = du.abs() ** 2 + dv.abs() ** 2
+    num = du.conj() * torch.fft.fft2(p.double()) + dv.conj() * torch.fft.fft2(q.double())
+    z = torch.where(den > 1e-12, num / torch.where(den > 1e-12, den, torch.ones_like(den)), 0)
+    return torch.fft.ifft2(z).real.float()

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 
 from .errors import BtfInputError
-from .hfs import photometric_stereo
+from .photometric import photometric_stereo
 
 #: A PTM has six coefficients per pixel and channel: at least that many images.
 PTM_TERMS = 6

@@ -24,7 +24,8 @@ import torch
 from . import __version__
 from .config import Config
 from .errors import BtfInputError, BtfOutputError
-from .io import atomic_write, is_temporary, sampleset_files
+from .io import atomic_write, is_temporary
+from .samplesets import sampleset_files
 
 log = logging.getLogger(__name__)
 

@@ -35,8 +35,8 @@ from . import btfsynth
 from .config import BtfsynthConfig, SceneConfig
 from .errors import BtfInputError
 from .heightfield import bilinear
-from .io import SampleSet
 from .metrics import psnr, ssim
+from .samplesets import SampleSet
 from .surfaces import Camera, LodHeight, build_lod, cylinder, plane, render_geometric, sphere, trace_base
 from .viz import scene_panels
 

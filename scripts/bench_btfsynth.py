@@ -43,15 +43,15 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from _bench import names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch import btfsynth, heightsynth, hfs  # noqa: E402
+from btftorch import btfsynth, heightsynth, hfs, photometric, references  # noqa: E402
 from btftorch.blockcopy import to_gray  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth, ubo81_configs  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
-from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr, ssim, texture_metrics  # noqa: E402
 from btftorch.render import render  # noqa: E402
 from btftorch.runs import cpu_name  # noqa: E402
+from btftorch.samplesets import read_sampleset  # noqa: E402
 
 FAMILIES = {
     "stones": dict(brdf=Brdf(specular=0.15, roughness=0.3), isotropic=True),
@@ -227,7 +227,7 @@ def part_real(args) -> list[dict]:
             print(f"{item} skipped: {err}")
             continue
         images, configs = F.avg_pool2d(s.images, 2), s.configs.double()
-        pick = spread_lights(hfs.light_matrix(configs.float()), args.real_inputs, args.seed)
+        pick = spread_lights(photometric.light_matrix(configs.float()), args.real_inputs, args.seed)
         rest = torch.tensor([i for i in range(len(configs)) if i not in set(pick.tolist())])
         t0 = time.perf_counter()
         rec = hfs.solve(images[pick], configs[pick].float(), opts=photo_options())
@@ -407,9 +407,9 @@ def part_synth(args) -> list[dict]:
     print(f"[synthesize mode] {args.synth_size}^2 height grown in {grow_time:.1f} s", flush=True)
     for label in ("blockcopy/template", "blockcopy/reference", "render"):
         out, per_image, _, _ = predict(label, targets, samples, cfg_in, rec=rec, isotropic=True, mode="synthesize")
-        refs = btfsynth.reference_set(targets, cfg_in, k=1)
+        refs = references.reference_set(targets, cfg_in, k=1)
         for m in range(len(targets)):
-            nearest = btfsynth.warp_reference(samples[refs.index[m]], refs.rotation[m], refs.mirrored[m])[0]
+            nearest = references.warp_reference(samples[refs.index[m]], refs.rotation[m], refs.mirrored[m])[0]
             stats = texture_metrics(to_gray(out[m].clamp(0, 1))[0], to_gray(nearest.clamp(0, 1))[0])
             rows.append(
                 dict(

@@ -5,7 +5,7 @@ The issue's figures, on synthetic ground truth (procedural height, per-feature R
 fixed view theta_v = 0, lights uniform on a cap of the hemisphere, deterministic seeds):
 
 * accuracy (--part accuracy): for every family x case, the baseline (least-squares
-  photometric stereo + Frankot-Chellappa, hfs.baseline) and hfs.solve with the default
+  photometric stereo + Frankot-Chellappa, photometric.baseline) and hfs.solve with the default
   HfsOptions, each timed, at --size from --images input images. Figures: mean and median
   angular error of the normals (degrees; normals of both heights by the renderer's central
   differences, every pixel), height RMSE (texels, each map's mean removed), and the
@@ -30,7 +30,7 @@ fixed view theta_v = 0, lights uniform on a cap of the hemisphere, deterministic
   Target: --size 256 from 8 images in under 10 s.
 
 Times are wall-clock seconds of one call (median of --repeats) in this process, after an
-untimed warm-up solve on a small map; the baseline time is hfs.baseline alone (hfs.solve
+untimed warm-up solve on a small map; the baseline time is photometric.baseline alone (hfs.solve
 runs its own baseline as a start, inside its time).
 
 * stability (--part stability): on --stability-family at --stability-size, one factor varied
@@ -75,7 +75,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import ints, names, save_png, write_csv  # noqa: E402
 
-from btftorch import hfs  # noqa: E402
+from btftorch import hfs, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import perturb_lights, random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
@@ -224,7 +224,7 @@ def warm_up() -> None:
     """An untimed small solve: lazy initialisation of torch ops is not billed to the first row."""
     s = Scene("bumps", 32, 0, "uniform")
     images, cfg = s.inputs("gentle", 4)
-    hfs.baseline(images, cfg)
+    photometric.baseline(images, cfg)
     hfs.solve(images, cfg, opts=hfs.HfsOptions(max_iter=3, stages=1))
 
 
@@ -270,7 +270,7 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
                 roughness=c["roughness"],
                 noise=c["noise"],
             )
-            (zb, rhob), tb, _ = timed(lambda: hfs.baseline(images, cfg), args.repeats)
+            (zb, rhob), tb, _ = timed(lambda: photometric.baseline(images, cfg), args.repeats)
             res, ts, _ = timed(lambda: hfs.solve(images, cfg, opts=args.opts), args.repeats)
             base = dict(
                 meta,
@@ -498,7 +498,7 @@ def run_speed(args, common: dict) -> tuple[list[dict], list[str]]:
             iterations="",
         )
         try:
-            (z, _), t, ts = timed(lambda: hfs.baseline(images, cfg), args.repeats)
+            (z, _), t, ts = timed(lambda: photometric.baseline(images, cfg), args.repeats)
             row.update(time_s=t, time_all_s=" ".join(f"{x:.4f}" for x in ts), **shape_metrics(scene, z))
         except BtfInputError as err:
             row.update(
@@ -731,7 +731,7 @@ def run_stability(args, common: dict) -> tuple[list[dict], list[str]]:
                 t0 = time.perf_counter()
                 try:
                     if method == "baseline":
-                        (z, rho), fitted = hfs.baseline(images, given), Brdf()
+                        (z, rho), fitted = photometric.baseline(images, given), Brdf()
                     else:
                         res = hfs.solve(images, given, opts=args.opts)
                         z, rho, fitted = res.height, res.albedo, res.brdf

@@ -25,12 +25,12 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from _bench import write_csv  # noqa: E402
 
-from btftorch import hfs  # noqa: E402
+from btftorch import hfs, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
-from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
 from btftorch.render import render  # noqa: E402
+from btftorch.samplesets import read_sampleset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -87,7 +87,7 @@ def main() -> None:
         if args.downsample > 1:
             images = F.avg_pool2d(images, args.downsample)
         configs = samples.configs.to(torch.float32)
-        lights = hfs.light_matrix(configs)
+        lights = photometric.light_matrix(configs)
         pick = spread_lights(lights, args.inputs, args.seed)
         rest = torch.tensor([i for i in range(len(lights)) if i not in set(pick.tolist())])
         row = {
@@ -97,7 +97,7 @@ def main() -> None:
             "heldout": len(rest),
         }
         t0 = time.perf_counter()
-        z_b, rho_b = hfs.baseline(images[pick], configs[pick])
+        z_b, rho_b = photometric.baseline(images[pick], configs[pick])
         row["baseline_time_s"] = time.perf_counter() - t0
         row["baseline_psnr_db"] = relight_psnr(z_b, rho_b, configs[rest], images[rest])
         line = (

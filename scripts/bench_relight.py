@@ -32,8 +32,8 @@ from _bench import names, write_csv  # noqa: E402
 
 from btftorch import relight  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
-from btftorch.io import read_sampleset  # noqa: E402
 from btftorch.metrics import psnr, ssim  # noqa: E402
+from btftorch.samplesets import read_sampleset  # noqa: E402
 
 
 def gained(predicted: torch.Tensor, captured: torch.Tensor) -> torch.Tensor:

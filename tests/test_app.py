@@ -15,16 +15,9 @@ from omegaconf import OmegaConf
 from btftorch import app, btfsynth, config, datasets, hfs, pipeline
 from btftorch.brdf import Brdf
 from btftorch.geometry import config_directions
-from btftorch.io import (
-    SampleSet,
-    merge_samplesets,
-    read_albedo,
-    read_height,
-    read_sampleset,
-    write_height,
-    write_sampleset,
-)
+from btftorch.io import read_albedo, read_height, write_height
 from btftorch.render import render
+from btftorch.samplesets import SampleSet, merge_samplesets, read_sampleset, write_sampleset
 
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
 

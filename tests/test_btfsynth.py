@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from btftorch import btfsynth, config, datasets
+from btftorch import btfsynth, config, datasets, references
 from btftorch.errors import BtfInputError
 from btftorch.geometry import mirror_configs, rotate_configs
 from btftorch.metrics import psnr
@@ -29,7 +29,7 @@ def test_warp_matches_the_render_of_the_rotated_configuration(stones, quarter):
     config = deg([60, 20, 0, 0])
     sample = render(stones, torch.ones(1, 48, 48), config.float()).images
     r = torch.tensor([quarter * math.pi / 2])
-    warped = btfsynth.warp_reference(sample, r, torch.tensor([False]))
+    warped = references.warp_reference(sample, r, torch.tensor([False]))
     truth = render(torch.rot90(stones, quarter), torch.ones(1, 48, 48), rotate_configs(config, r).float()).images
     torch.testing.assert_close(warped, truth, atol=1e-5, rtol=0)
 
@@ -37,7 +37,7 @@ def test_warp_matches_the_render_of_the_rotated_configuration(stones, quarter):
 def test_warp_mirror_matches_the_render_of_the_mirrored_configuration(stones):
     config = deg([50, 70, 0, 0])
     sample = render(stones, torch.ones(1, 48, 48), config.float()).images
-    warped = btfsynth.warp_reference(sample, torch.zeros(1), torch.tensor([True]))
+    warped = references.warp_reference(sample, torch.zeros(1), torch.tensor([True]))
     truth = render(stones.flip(0), torch.ones(1, 48, 48), mirror_configs(config).float()).images
     torch.testing.assert_close(warped, truth, atol=1e-5, rtol=0)
 
@@ -46,8 +46,8 @@ def test_a_rotated_periodic_sample_maps_back():
     bumps = make_height("bumps", (48, 48), seed=0)
     image = bumps[None, None] - bumps.min()
     r = torch.tensor([0.7])
-    there = btfsynth.warp_reference(image, r, torch.tensor([False]))
-    back = btfsynth.warp_reference(there, -r, torch.tensor([False]))
+    there = references.warp_reference(image, r, torch.tensor([False]))
+    back = references.warp_reference(there, -r, torch.tensor([False]))
     # A rotated tile is no longer periodic: the way back is defined inside the inscribed disc.
     yy, xx = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
     disc = (yy - 23.5) ** 2 + (xx - 23.5) ** 2 < 21.0**2
@@ -59,10 +59,10 @@ def test_a_rotated_periodic_sample_maps_back():
 def test_references_find_a_rotated_copy_and_anisotropic_ones_do_not_rotate():
     samples = deg([30, 0, 0, 0], [60, 0, 0, 0], [60, 90, 20, 90])
     target = deg([60, 45, 0, 0])
-    iso = btfsynth.reference_set(target, samples, k=1)
+    iso = references.reference_set(target, samples, k=1)
     assert iso.index.item() == 1 and iso.distance.item() < 1e-9
     assert math.isclose(iso.rotation.item(), math.radians(45), abs_tol=1e-9)
-    aniso = btfsynth.reference_set(target, samples, k=2, isotropic=False)
+    aniso = references.reference_set(target, samples, k=2, isotropic=False)
     assert aniso.rotation.abs().max() == 0 and not aniso.mirrored.any()
     assert aniso.distance[0, 0] > 0.1
 
@@ -76,7 +76,7 @@ def test_blend_weights_change_continuously_as_references_enter_and_leave():
             [torch.linspace(10, 80, 400), torch.linspace(0, 200, 400), torch.zeros(400), torch.zeros(400)], 1
         ).double()
     )
-    refs = btfsynth.reference_set(path, samples, k=3, isotropic=False)
+    refs = references.reference_set(path, samples, k=3, isotropic=False)
     dense = torch.zeros(400, len(samples), dtype=torch.float64).scatter_(1, refs.index, refs.weight)
     torch.testing.assert_close(dense.sum(1), torch.ones(400, dtype=torch.float64))
     assert len(torch.unique(refs.index[:, 0])) > 3  # the nearest sample did change along the path
@@ -85,7 +85,7 @@ def test_blend_weights_change_continuously_as_references_enter_and_leave():
     i = int((dense[1:] - dense[:-1]).abs().amax(1).argmax())
     t = torch.linspace(0, 1, 1001, dtype=torch.float64)[:, None]
     fine = path[i] + t * (path[i + 1] - path[i])
-    refs = btfsynth.reference_set(fine, samples, k=3, isotropic=False)
+    refs = references.reference_set(fine, samples, k=3, isotropic=False)
     dense = torch.zeros(1001, len(samples), dtype=torch.float64).scatter_(1, refs.index, refs.weight)
     assert (dense[1:] - dense[:-1]).abs().max() < 0.01
 
@@ -161,7 +161,7 @@ def test_isotropic_economy_rotates_one_image_per_class_exactly_on_a_symmetric_su
         [35, 0, 0, 0],
         [35, 90, 0, 0],
     )
-    assert len(btfsynth.canonical_configs(targets)[0]) == 2
+    assert len(references.canonical_configs(targets)[0]) == 2
     direct, _, _ = btfsynth.synthesize_btf(
         targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1
     )

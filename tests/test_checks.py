@@ -14,7 +14,7 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 
-from btftorch import app, checks, config, hfs_options, io, pipeline, runs
+from btftorch import app, checks, config, hfs_options, io, pipeline, runs, samplesets
 from btftorch.conventions import MANIFEST_FORMAT
 from btftorch.datasets import parse_configs
 from btftorch.errors import BtfInputError
@@ -52,7 +52,7 @@ def _refused_at_start(cfg, tmp_path) -> str:
 
 def _captures(folder, images, configs_deg, mask=None):
     configs = torch.deg2rad(torch.tensor(configs_deg, dtype=torch.float64))
-    io.write_sampleset(folder, io.SampleSet(images=images, configs=configs, mask=mask))
+    samplesets.write_sampleset(folder, samplesets.SampleSet(images=images, configs=configs, mask=mask))
     return folder
 
 
@@ -201,21 +201,23 @@ def test_negative_black_and_saturated_captures(tmp_path, caplog):
     negative = images.clone()
     negative[2, :, :4] = -0.3
     with pytest.raises(BtfInputError) as err:
-        checks.check_captures(io.SampleSet(images=negative, configs=torch.zeros(5, 4), files=list("abcde")), "caps")
+        checks.check_captures(
+            samplesets.SampleSet(images=negative, configs=torch.zeros(5, 4), files=list("abcde")), "caps"
+        )
     assert "caps" in str(err.value) and "192 pixel values (5.00%)" in str(err.value) and "-0.3" in str(err.value)
     assert "'c'" in str(err.value)
     slightly = images.clone()
     slightly[0, 0, 0, 0] = -0.001  # noise about black
-    assert checks.check_captures(io.SampleSet(images=slightly, configs=torch.zeros(5, 4)), "caps") == []
+    assert checks.check_captures(samplesets.SampleSet(images=slightly, configs=torch.zeros(5, 4)), "caps") == []
     dark = images.clone()
     dark[3] = 0
     with pytest.raises(BtfInputError, match=r"caps: 1 of 5 images are black .*'d'"):
-        checks.check_captures(io.SampleSet(images=dark, configs=torch.zeros(5, 4), files=list("abcde")), "caps")
+        checks.check_captures(samplesets.SampleSet(images=dark, configs=torch.zeros(5, 4), files=list("abcde")), "caps")
     clipped = images.clone()
     clipped[1, :, :8] = 1.0
     with caplog.at_level(logging.WARNING):
         warnings = checks.check_captures(
-            io.SampleSet(images=clipped, configs=torch.zeros(5, 4), files=list("abcde")), "caps"
+            samplesets.SampleSet(images=clipped, configs=torch.zeros(5, 4), files=list("abcde")), "caps"
         )
     assert len(warnings) == 1 and "50.0%" in warnings[0] and "'b'" in warnings[0] and "saturated" in caplog.text
 
@@ -239,7 +241,7 @@ def test_an_all_zero_mask_is_refused(tmp_path):
     folder = _captures(tmp_path / "caps", torch.rand(2, 3, 8, 8), FIVE_LIGHTS[:2])
     io.write_image(folder / "mask.png", torch.zeros(1, 8, 8), srgb=False)
     with pytest.raises(BtfInputError, match=r"mask\.png.*no pixel valid"):
-        io.read_sampleset(folder)
+        samplesets.read_sampleset(folder)
 
 
 def test_files_of_one_configuration_are_refused_naming_both(tmp_path):
@@ -247,7 +249,7 @@ def test_files_of_one_configuration_are_refused_naming_both(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.rand(3, 4, 5))
     io.write_exr(tmp_path / "tl000_pl090_tv000_pv000.exr", torch.rand(3, 4, 5))
     with pytest.raises(BtfInputError) as err:
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
     assert "tl000_pl000_tv000_pv000.exr' and 'tl000_pl090_tv000_pv000.exr" in str(err.value)
     (tmp_path / "tl000_pl090_tv000_pv000.exr").unlink()
     io.write_exr(tmp_path / "b.exr", torch.rand(3, 4, 5))
@@ -259,7 +261,7 @@ def test_files_of_one_configuration_are_refused_naming_both(tmp_path):
         json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear", "space": "rectified", "samples": samples})
     )
     with pytest.raises(BtfInputError, match="tl000_pl000_tv000_pv000.exr' and 'b.exr' are the same configuration"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_a_manifest_listing_a_file_twice_is_refused(tmp_path):
@@ -272,7 +274,7 @@ def test_a_manifest_listing_a_file_twice_is_refused(tmp_path):
         json.dumps({"format": MANIFEST_FORMAT, "color_space": "linear", "space": "rectified", "samples": samples})
     )
     with pytest.raises(BtfInputError, match=r"manifest\.json: samples\[1\] lists './a.exr' again \(samples\[0\]"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def _rti(folder, below_horizon_deg):
@@ -291,13 +293,13 @@ def _rti(folder, below_horizon_deg):
 def test_a_light_just_below_the_horizon_is_clamped_and_further_below_refused(tmp_path, caplog):
     _rti(tmp_path, 0.07)  # as in one light of the development capture item7
     with caplog.at_level(logging.WARNING):
-        samples = io.read_sampleset(tmp_path)
-    assert samples.configs_degrees()[2, 0].item() == pytest.approx(io.HORIZON_THETA_DEG)
+        samples = samplesets.read_sampleset(tmp_path)
+    assert samples.configs_degrees()[2, 0].item() == pytest.approx(samplesets.HORIZON_THETA_DEG)
     assert "image2.png" in caplog.text and "0.07 deg below the horizon" in caplog.text
     assert "clamped" in samples.meta["read_warnings"][0]
     _rti(tmp_path, 0.8)
     with pytest.raises(BtfInputError, match=r"image2\.png.*theta must be in \[0, 90\) degrees, got 90.8"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_a_truncated_exr_and_absurd_pixels_are_refused_naming_the_file(tmp_path):
@@ -305,12 +307,12 @@ def test_a_truncated_exr_and_absurd_pixels_are_refused_naming_the_file(tmp_path)
     io.write_exr(good, torch.rand(3, 8, 8))
     (tmp_path / "tl020_pl000_tv000_pv000.exr").write_bytes(good.read_bytes()[:-40])
     with pytest.raises(BtfInputError, match=r"tl020_pl000_tv000_pv000\.exr.*truncated"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
     image = torch.rand(3, 8, 8)
     image[0, 1, 1] = 1e30
     io.write_exr(tmp_path / "tl020_pl000_tv000_pv000.exr", image)
     with pytest.raises(BtfInputError, match=r"tl020_pl000_tv000_pv000\.exr.* 1e\+30, beyond 65504"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_a_csv_row_of_three_columns_is_named_by_its_line(tmp_path):

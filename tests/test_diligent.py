@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from btftorch import io
-from btftorch.hfs import photometric_stereo
+from btftorch import io, samplesets
 from btftorch.metrics import angular_error
+from btftorch.photometric import photometric_stereo
 
 DILIGENT = Path(__file__).resolve().parents[2] / "shared" / "data" / "diligent"
 
@@ -27,16 +27,20 @@ def _write_folder(folder: Path, *, intensities: bool = True) -> dict:
     names = [f"{i + 1:03d}.png" for i in range(4)]
     for name, image in zip(names, stored):
         io.write_image(folder / name, image, bits=16, srgb=False)  # linear values, as published
-    (folder / io.DILIGENT_NAMES).write_text("\n".join(names) + "\n")
-    (folder / io.DILIGENT_LIGHTS).write_text("\n".join(" ".join(f"{v:.6f}" for v in row) for row in lights.tolist()))
+    (folder / samplesets.DILIGENT_NAMES).write_text("\n".join(names) + "\n")
+    (folder / samplesets.DILIGENT_LIGHTS).write_text(
+        "\n".join(" ".join(f"{v:.6f}" for v in row) for row in lights.tolist())
+    )
     if intensities:
-        (folder / io.DILIGENT_INTENSITIES).write_text("\n".join(" ".join(map(str, row)) for row in gains.tolist()))
+        (folder / samplesets.DILIGENT_INTENSITIES).write_text(
+            "\n".join(" ".join(map(str, row)) for row in gains.tolist())
+        )
     mask = torch.zeros(3, 6, 7)
     mask[:, 1:5, 2:6] = 1.0
     io.write_image(folder / "mask.png", mask, bits=8, srgb=False)
     normals = torch.zeros(3, 6, 7)
     normals[2, 1:5, 2:6] = 2.0  # not unit on disk: the reader normalises
-    io.write_exr(folder / io.DILIGENT_NORMALS, normals)
+    io.write_exr(folder / samplesets.DILIGENT_NORMALS, normals)
     (folder / "Normal_gt.png").write_bytes((folder / "mask.png").read_bytes())  # not a sample
     stored = torch.round(stored * 65535) / 65535  # what 16 bits hold
     return {"lights": lights, "gains": gains, "stored": stored, "mask": mask[0] > 0}
@@ -44,8 +48,8 @@ def _write_folder(folder: Path, *, intensities: bool = True) -> dict:
 
 def test_the_layout_is_read_with_intensities_divided_frame_and_mask(tmp_path):
     truth = _write_folder(tmp_path / "obj")
-    assert io.is_diligent(tmp_path / "obj")
-    samples = io.read_sampleset(tmp_path / "obj")
+    assert samplesets.is_diligent(tmp_path / "obj")
+    samples = samplesets.read_sampleset(tmp_path / "obj")
     assert len(samples) == 4 and samples.light_intensity is None  # unit white light once divided
     expected = truth["stored"] / truth["gains"][:, :, None, None]
     torch.testing.assert_close(samples.images, expected, atol=1e-6, rtol=1e-5)
@@ -54,28 +58,28 @@ def test_the_layout_is_read_with_intensities_divided_frame_and_mask(tmp_path):
     torch.testing.assert_close(back.float(), truth["lights"], atol=1e-5, rtol=0)  # x right, y up, z to the camera
     assert (samples.configs[:, 2:] == 0).all()
     assert torch.equal(samples.mask, truth["mask"])
-    normals = io.read_normal_map(tmp_path / "obj" / io.DILIGENT_NORMALS)
+    normals = io.read_normal_map(tmp_path / "obj" / samplesets.DILIGENT_NORMALS)
     assert torch.equal(normals[2][truth["mask"]], torch.ones(16)) and (normals[:, ~truth["mask"]] == 0).all()
     # every file of the layout counts as an input of the run (its digest)
-    listed = {p.name for p in io.sampleset_files(tmp_path / "obj")}
-    assert set(io.DILIGENT_FILES) <= listed
+    listed = {p.name for p in samplesets.sampleset_files(tmp_path / "obj")}
+    assert set(samplesets.DILIGENT_FILES) <= listed
 
 
 def test_without_intensities_the_images_are_kept_and_bad_tables_are_refused(tmp_path):
     truth = _write_folder(tmp_path / "obj", intensities=False)
-    torch.testing.assert_close(io.read_sampleset(tmp_path / "obj").images, truth["stored"], atol=1e-6, rtol=0)
-    (tmp_path / "obj" / io.DILIGENT_LIGHTS).write_text("0 0 1\n0.1 0.2\n0 0 1\n0 0 1\n")
+    torch.testing.assert_close(samplesets.read_sampleset(tmp_path / "obj").images, truth["stored"], atol=1e-6, rtol=0)
+    (tmp_path / "obj" / samplesets.DILIGENT_LIGHTS).write_text("0 0 1\n0.1 0.2\n0 0 1\n0 0 1\n")
     with pytest.raises(io.BtfInputError, match=r"light_directions.txt, line 2: expected 3 numbers"):
-        io.read_sampleset(tmp_path / "obj")
-    (tmp_path / "obj" / io.DILIGENT_LIGHTS).write_text("0 0 1\n0 0 1\n")
+        samplesets.read_sampleset(tmp_path / "obj")
+    (tmp_path / "obj" / samplesets.DILIGENT_LIGHTS).write_text("0 0 1\n0 0 1\n")
     with pytest.raises(io.BtfInputError, match="has 2 rows but filenames.txt lists 4 images"):
-        io.read_sampleset(tmp_path / "obj")
+        samplesets.read_sampleset(tmp_path / "obj")
 
 
 @pytest.mark.skipif(not (DILIGENT / "pot2").is_dir(), reason="DiLiGenT development copies absent")
 def test_least_squares_on_all_96_lights_reproduces_the_benchmark_figure_on_pot2():
-    samples = io.read_sampleset(DILIGENT / "pot2")
-    truth = io.read_normal_map(DILIGENT / "pot2" / io.DILIGENT_NORMALS)
+    samples = samplesets.read_sampleset(DILIGENT / "pot2")
+    truth = io.read_normal_map(DILIGENT / "pot2" / samplesets.DILIGENT_NORMALS)
     lights = torch.stack(
         (
             torch.sin(samples.configs[:, 0]) * torch.cos(samples.configs[:, 1]),

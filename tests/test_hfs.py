@@ -5,9 +5,10 @@ import math
 import pytest
 import torch
 
-from btftorch import hfs
+from btftorch import hfs, integration, photometric
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
+from btftorch.geometry import config_directions
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height
 from btftorch.render import render
 
@@ -32,7 +33,7 @@ def test_baseline_recovers_a_sinusoid_and_its_albedo():
     albedo = torch.full((3, 32, 32), 0.5)
     albedo[1] = 0.7
     images = render(height, albedo, EIGHT, shadows=False).images
-    z, rho = hfs.baseline(images, EIGHT)
+    z, rho = photometric.baseline(images, EIGHT)
     assert normal_error_stats(normals_from_height(z), normals_from_height(height))["normal_mean_deg"] < 0.1
     assert height_rmse(z, height) < 1e-3
     torch.testing.assert_close(rho, albedo, atol=1e-3, rtol=0)
@@ -41,7 +42,7 @@ def test_baseline_recovers_a_sinusoid_and_its_albedo():
 def test_integration_inverts_the_renderers_normals():
     height = sinusoid(24, 40, amplitude=2.0, period=8)
     height = height - height.mean()
-    torch.testing.assert_close(hfs.integrate_normals(normals_from_height(height)), height, atol=1e-4, rtol=0)
+    torch.testing.assert_close(integration.integrate_normals(normals_from_height(height)), height, atol=1e-4, rtol=0)
 
 
 def test_plane_is_recovered_flat_from_a_flat_start():
@@ -72,7 +73,7 @@ def test_classification_marks_the_cast_shadow_of_a_box():
     albedo = torch.full((1, 32, 48), 0.5)
     grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
     images = render(height, albedo, grazing).images
-    lights = hfs.light_matrix(grazing)
+    lights = photometric.light_matrix(grazing)
     classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
     cast = render(height, albedo, grazing).shadow
     assert cast[0].sum() > 20
@@ -89,7 +90,7 @@ def test_too_few_or_coplanar_lights_fail_clearly():
     coplanar = configs((30, 0), (50, 0), (60, 180), (20, 180))
     images = torch.rand(4, 1, 8, 8)
     with pytest.raises(BtfInputError, match="coplanar"):
-        hfs.baseline(images, coplanar)
+        photometric.baseline(images, coplanar)
     res = hfs.solve(images, coplanar)
     assert any("coplanar" in w for w in res.warnings)
     assert torch.isfinite(res.height).all()
@@ -101,10 +102,10 @@ def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
     albedo = torch.full((1, 32, 48), 0.5)
     grazing = configs((70, 0), (70, 90), (70, 180), (70, 270), (30, 45), (30, 135), (30, 225), (30, 315))
     images = render(height, albedo, grazing).images
-    lights = hfs.light_matrix(grazing)
+    lights = photometric.light_matrix(grazing)
     truth = normals_from_height(height)
-    plain, _ = hfs.photometric_stereo(images, lights)
-    trimmed, _ = hfs.photometric_stereo(images, lights, drop_dark=0.25, drop_bright=0.25)
+    plain, _ = photometric.photometric_stereo(images, lights)
+    trimmed, _ = photometric.photometric_stereo(images, lights, drop_dark=0.25, drop_bright=0.25)
     plain_err = normal_error_stats(plain, truth)["normal_mean_deg"]
     trimmed_err = normal_error_stats(trimmed, truth)["normal_mean_deg"]
     assert plain_err > 1.0
@@ -116,7 +117,7 @@ def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
 def test_fit_lobe_recovers_the_renderers_glossy_lobe_and_refuses_one_on_lambert():
     height = sinusoid(amplitude=1.5)
     albedo = torch.full((3, 32, 32), 0.4)
-    lights, views = hfs.light_matrix(EIGHT), hfs.config_directions(EIGHT.double())[1].float()
+    lights, views = photometric.light_matrix(EIGHT), config_directions(EIGHT.double())[1].float()
     everything = torch.ones(8, 32, 32)
     glossy = render(height, albedo, EIGHT, brdf=Brdf(specular=0.3, roughness=0.25), shadows=False).images
     lobe = hfs.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from btftorch.hfs import integrate_normals
-from btftorch.integration import integrate_normals_masked
+from btftorch.integration import integrate_normals, integrate_normals_masked
 
 
 def _grid(size: int):

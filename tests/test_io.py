@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from btftorch import io
+from btftorch import io, samplesets
 from btftorch.conventions import MANIFEST_FORMAT
 from btftorch.errors import BtfInputError
 
@@ -27,7 +27,7 @@ def rand_image(c=3, h=6, w=5, seed=0):
 def make_set(n_configs, c=3, h=4, w=5, light=False, mask=False):
     configs = torch.deg2rad(torch.tensor(n_configs, dtype=torch.float64))
     images = torch.rand((len(n_configs), c, h, w), generator=torch.Generator().manual_seed(1))
-    return io.SampleSet(
+    return samplesets.SampleSet(
         images=images,
         configs=configs,
         light_intensity=torch.rand(len(n_configs), 3) + 0.5 if light else None,
@@ -214,8 +214,8 @@ CONFIGS = [[0, 0, 0, 0], [7.5, 33.25, 15, 90], [45, 180, 30, 330], [75, 359.5, 6
 def test_sampleset_round_trip_exr(tmp_path):
     samples = make_set(CONFIGS, light=True, mask=True)
     samples.meta = {"source": "test"}
-    io.write_sampleset(tmp_path / "set", samples, meta={"run": 3})
-    back = io.read_sampleset(tmp_path / "set")
+    samplesets.write_sampleset(tmp_path / "set", samples, meta={"run": 3})
+    back = samplesets.read_sampleset(tmp_path / "set")
     assert len(back) == 4
     assert torch.equal(back.images, samples.images)
     assert (back.configs - samples.configs).abs().max().item() < 1e-9
@@ -233,8 +233,8 @@ def test_sampleset_round_trip_exr(tmp_path):
 @pytest.mark.parametrize("ext", ["png", "tif"])
 def test_sampleset_round_trip_srgb(tmp_path, ext):
     samples = make_set(CONFIGS)
-    io.write_sampleset(tmp_path, samples, ext=ext, bits=16)
-    back = io.read_sampleset(tmp_path)
+    samplesets.write_sampleset(tmp_path, samples, ext=ext, bits=16)
+    back = samplesets.read_sampleset(tmp_path)
     assert json.loads((tmp_path / "manifest.json").read_text())["color_space"] == "srgb"
     assert (back.images - samples.images).abs().max().item() <= 0.5 / 65535 * SLOPE + 1e-6
     assert (back.configs - samples.configs).abs().max().item() < 1e-9
@@ -251,7 +251,7 @@ def test_sampleset_camera_space_and_linear_png(tmp_path):
         "samples": [{"file": "a.png", "theta_l": 10, "phi_l": 20, "theta_v": 30, "phi_v": 40}],
     }
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
-    back = io.read_sampleset(tmp_path)
+    back = samplesets.read_sampleset(tmp_path)
     assert back.space == "camera"
     assert torch.allclose(back.images, torch.full((1, 1, 2, 2), 0.5), atol=1e-5)
     assert back.configs_degrees()[0].tolist() == pytest.approx([10, 20, 30, 40])
@@ -260,7 +260,7 @@ def test_sampleset_camera_space_and_linear_png(tmp_path):
 def test_sampleset_name_collision(tmp_path):
     samples = make_set([[10, 20, 0, 0], [10, 20, 0, 0]])
     with pytest.raises(ValueError, match="same"):
-        io.write_sampleset(tmp_path, samples)
+        samplesets.write_sampleset(tmp_path, samples)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -277,7 +277,7 @@ def test_angle_named_folder(tmp_path):
     io.write_height(tmp_path / "height.exr", torch.zeros(4, 5))
     io.write_albedo(tmp_path / "albedo.exr", image)
     (tmp_path / "notes.txt").write_text("not an image")
-    back = io.read_sampleset(tmp_path)
+    back = samplesets.read_sampleset(tmp_path)
     assert back.files == sorted(named)
     expected = torch.tensor([named[f] for f in back.files], dtype=torch.float64)
     assert torch.allclose(back.configs, torch.deg2rad(expected), atol=1e-12)
@@ -289,9 +289,9 @@ def test_angle_named_mask_and_mask_argument(tmp_path):
     m = torch.zeros(1, 3, 4)
     m[0, 1, 2] = 1
     io.write_image(tmp_path / "mask.png", m, srgb=False)
-    assert io.read_sampleset(tmp_path).mask.nonzero().tolist() == [[1, 2]]
+    assert samplesets.read_sampleset(tmp_path).mask.nonzero().tolist() == [[1, 2]]
     io.write_image(tmp_path / "valid.png", 1 - m, srgb=False)
-    back = io.read_sampleset(tmp_path, mask=tmp_path / "valid.png")
+    back = samplesets.read_sampleset(tmp_path, mask=tmp_path / "valid.png")
     assert back.mask.dtype == torch.bool and back.mask.sum().item() == 11 and not back.mask[1, 2]
 
 
@@ -309,7 +309,7 @@ def test_rti_folder(tmp_path):
     # Unnormalised vectors on purpose: (0, 0, 2) is the pole, (1, 0, 1) is theta 45 phi 0, ...
     vectors = [(0, 0, 2), (1, 0, 1), (0, 2 * s, 2 * s), (-0.5, 0, 0.5 * math.sqrt(3)), (0, -1, 1)]
     write_rti(tmp_path, vectors)
-    back = io.read_sampleset(tmp_path)
+    back = samplesets.read_sampleset(tmp_path)
     expected = [[0, 0], [45, 0], [45, 90], [30, 180], [45, 270]]
     deg = back.configs_degrees()
     assert torch.allclose(deg[:, :2], torch.tensor(expected, dtype=torch.float64), atol=1e-9)
@@ -321,7 +321,7 @@ def test_rti_folder(tmp_path):
 def test_rti_item1():
     if not RTI_ITEM1.is_dir():
         pytest.skip(f"{RTI_ITEM1} not present")
-    back = io.read_sampleset(RTI_ITEM1)
+    back = samplesets.read_sampleset(RTI_ITEM1)
     assert len(back) == 60
     assert back.images.shape == (60, 3, 439, 487)  # 487 wide, 439 high
     deg = back.configs_degrees()
@@ -334,20 +334,20 @@ def test_rti_item1():
 
 def test_bad_folder_missing(tmp_path):
     with pytest.raises(BtfInputError, match="nowhere"):
-        io.read_sampleset(tmp_path / "nowhere")
+        samplesets.read_sampleset(tmp_path / "nowhere")
 
 
 def test_bad_folder_empty(tmp_path):
     (tmp_path / "readme.txt").write_text("x")
     with pytest.raises(BtfInputError, match="no samples"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_different_sizes(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     io.write_exr(tmp_path / "tl010_pl000_tv000_pv000.exr", torch.zeros(3, 4, 6))
     with pytest.raises(BtfInputError) as e:
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
     msg = str(e.value)
     assert "tl000_pl000_tv000_pv000.exr" in msg and "tl010_pl000_tv000_pv000.exr" in msg
     assert "6 x 4" in msg and "5 x 4" in msg
@@ -357,7 +357,7 @@ def test_bad_mixed_channels(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     io.write_exr(tmp_path / "tl010_pl000_tv000_pv000.exr", torch.zeros(1, 4, 5))
     with pytest.raises(BtfInputError, match="tl010_pl000_tv000_pv000.exr.*channel"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 @pytest.mark.parametrize("name", ["tl010_pl000_tv000.exr", "photo.exr", "tl010_pl000_tv000_pv000_tl020.exr"])
@@ -365,7 +365,7 @@ def test_bad_unparseable_name(tmp_path, name):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     io.write_exr(tmp_path / name, torch.zeros(3, 4, 5))
     with pytest.raises(BtfInputError, match=name.replace(".", r"\.")):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 # 91: a light more than the calibration rounding (0.5 deg, clamped) below the horizon
@@ -373,7 +373,7 @@ def test_bad_unparseable_name(tmp_path, name):
 def test_bad_theta_too_large(tmp_path, name):
     io.write_exr(tmp_path / name, torch.zeros(3, 4, 5))
     with pytest.raises(BtfInputError, match=f"{name}.*theta"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_theta_negative(tmp_path):
@@ -386,7 +386,7 @@ def test_bad_theta_negative(tmp_path):
     }
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BtfInputError, match="a.exr.*theta"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -395,68 +395,68 @@ def test_bad_non_finite_pixels(tmp_path, bad):
     image[1, 2, 3] = bad
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", image)
     with pytest.raises(BtfInputError, match="tl000_pl000_tv000_pv000.exr.*NaN"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_mask_size(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     io.write_image(tmp_path / "mask.png", torch.ones(1, 4, 6), srgb=False)
     with pytest.raises(BtfInputError) as e:
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
     assert "mask.png" in str(e.value) and "6 x 4" in str(e.value) and "5 x 4" in str(e.value)
 
 
 def test_bad_mask_argument_missing(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     with pytest.raises(BtfInputError, match="nomask.png"):
-        io.read_sampleset(tmp_path, mask=tmp_path / "nomask.png")
+        samplesets.read_sampleset(tmp_path, mask=tmp_path / "nomask.png")
 
 
 def test_bad_lp_count(tmp_path):
     write_rti(tmp_path, [(0, 0, 1), (1, 0, 1)], count=3)
     with pytest.raises(BtfInputError, match=r"dirs\.lp.*3"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_lp_names_missing_file(tmp_path):
     write_rti(tmp_path, [(0, 0, 1), (1, 0, 1)])
     os.remove(tmp_path / "image01.png")
     with pytest.raises(BtfInputError, match=r"dirs\.lp.*image01\.png"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_lp_unlisted_image(tmp_path):
     write_rti(tmp_path, [(0, 0, 1), (1, 0, 1)])
     io.write_image(tmp_path / "extra.png", torch.zeros(3, 3, 4))
     with pytest.raises(BtfInputError, match=r"dirs\.lp.*extra\.png"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_lp_light_below_horizon(tmp_path):
     write_rti(tmp_path, [(0, 0, 1), (1, 0, -0.1)])
     with pytest.raises(BtfInputError, match=r"image01\.png.*theta"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_lp_two_files(tmp_path):
     write_rti(tmp_path, [(0, 0, 1)])
     (tmp_path / "other.lp").write_text("0\n")
     with pytest.raises(BtfInputError, match=r"other\.lp"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_lp_line(tmp_path):
     write_rti(tmp_path, [(0, 0, 1)])
     (tmp_path / "dirs.lp").write_text("1\nimage00.png 0.1 zero 1\n")
     with pytest.raises(BtfInputError, match=r"dirs\.lp, line 2"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_corrupt_image(tmp_path):
     io.write_exr(tmp_path / "tl000_pl000_tv000_pv000.exr", torch.zeros(3, 4, 5))
     (tmp_path / "tl010_pl000_tv000_pv000.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
     with pytest.raises(BtfInputError, match=r"tl010_pl000_tv000_pv000\.png"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def write_manifest(folder, **changes):
@@ -474,7 +474,7 @@ def write_manifest(folder, **changes):
 def test_bad_manifest_format(tmp_path):
     write_manifest(tmp_path, format="btftorch.sampleset/99")
     with pytest.raises(BtfInputError, match=r"manifest\.json.*'format'"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 @pytest.mark.parametrize("key", ["format", "color_space", "space", "samples"])
@@ -484,32 +484,32 @@ def test_bad_manifest_missing_key(tmp_path, key):
     del manifest[key]
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BtfInputError, match=rf"manifest\.json.*'{key}'"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_manifest_sample_key(tmp_path):
     write_manifest(tmp_path, samples=[{"file": "a.exr", "theta_l": 0, "phi_l": 0, "phi_v": 0}])
     with pytest.raises(BtfInputError, match=r"manifest\.json.*samples\[0\].*'theta_v'"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_manifest_value(tmp_path):
     write_manifest(tmp_path, samples=[{"file": "a.exr", "theta_l": "ten", "phi_l": 0, "theta_v": 0, "phi_v": 0}])
     with pytest.raises(BtfInputError, match=r"samples\[0\]\.theta_l"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_manifest_json(tmp_path):
     write_manifest(tmp_path)
     (tmp_path / "manifest.json").write_text('{"format": ')
     with pytest.raises(BtfInputError, match=r"manifest\.json.*JSON"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_bad_manifest_missing_file(tmp_path):
     write_manifest(tmp_path, samples=[{"file": "b.exr", "theta_l": 0, "phi_l": 0, "theta_v": 0, "phi_v": 0}])
     with pytest.raises(BtfInputError, match=r"b\.exr"):
-        io.read_sampleset(tmp_path)
+        samplesets.read_sampleset(tmp_path)
 
 
 def test_manifest_wins_over_names(tmp_path):
@@ -518,7 +518,7 @@ def test_manifest_wins_over_names(tmp_path):
         tmp_path,
         samples=[{"file": "tl010_pl020_tv030_pv040.exr", "theta_l": 1, "phi_l": 2, "theta_v": 3, "phi_v": 4}],
     )
-    back = io.read_sampleset(tmp_path)
+    back = samplesets.read_sampleset(tmp_path)
     assert back.configs_degrees()[0].tolist() == pytest.approx([1, 2, 3, 4])
     assert back.files == ["tl010_pl020_tv030_pv040.exr"]
 

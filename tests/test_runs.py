@@ -17,10 +17,10 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from btftorch import app, io, pipeline, runs
+from btftorch import app, io, pipeline, runs, samplesets
 from btftorch.conventions import MANIFEST_NAME
 from btftorch.errors import BtfInputError, BtfOutputError
-from btftorch.io import SampleSet, read_sampleset, write_sampleset
+from btftorch.samplesets import SampleSet, read_sampleset, write_sampleset
 
 # Quick everywhere: the baseline solver, no held-out relighting, no contact sheets.
 QUICK = ["solver=baseline", "solver.heldout=0", "btfsynth.method=nearest", "output.contact_sheet=false"]
@@ -56,7 +56,7 @@ def _images(folder: Path) -> set[str]:
     return {
         p.relative_to(folder).as_posix()
         for p in folder.rglob("*")
-        if p.suffix in io.IMAGE_EXTS and p.name not in io.RESERVED_NAMES
+        if p.suffix in io.IMAGE_EXTS and p.name not in samplesets.RESERVED_NAMES
     }
 
 
