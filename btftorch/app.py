@@ -163,6 +163,10 @@ def _main(cfg: DictConfig) -> dict | None:
             _record_failure(hydra_cfg, out, err)
             return None
         sys.exit(2 if isinstance(err, BtfInputError) else 1)
+    from .runs import summary  # noqa: PLC0415
+
+    for line in summary(metrics, out):
+        log.info("%s", line)
     log.info("run folder: %s", out)
     return metrics
 

@@ -352,7 +352,7 @@ def synthesis_options(bc: BtfsynthConfig) -> dict:
 
 
 def choose_method(
-    samples: SampleSet, bc: BtfsynthConfig, solver: SolverConfig, options: dict
+    samples: SampleSet, bc: BtfsynthConfig, solver: SolverConfig, options: dict, *, capture: str = "tile"
 ) -> tuple[tuple[str, str], dict]:
     """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
     others with the same solver, and take the candidate that predicts the held-out ones best
@@ -374,7 +374,7 @@ def choose_method(
     kept = SampleSet(images=images, configs=samples.configs, light_intensity=samples.light_intensity, mask=mask).subset(
         keep
     )
-    fit = hfs.recover(kept, solver)
+    fit = hfs.recover(kept, solver, capture=capture)
     trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf, "periodic": periodic}
     return select_method(kept.images, kept.configs, images[held], samples.configs[held], **trial)
 
@@ -392,6 +392,7 @@ class BtfsynthInputs:
     spec: str
     synthesized: Surface | None = None
     periodic: bool = False
+    capture: str = "tile"
 
 
 @dataclass
@@ -438,6 +439,11 @@ def run(
         **synthesis_options(bc),
     )
     figures: dict = {"mode": bc.mode, "configs": len(wanted), "shard": [bc.shard, bc.num_shards]}
+    if bc.rotate is None and inputs.capture == "object" and bc.mode == "reconstruct":
+        # An object's lights are absolute: a sample rotated to another azimuth shows the
+        # wrong image (isotropy holds for its material, not for the object).
+        options["rotate"] = False
+        figures["rotate"] = "off: an object capture"
     names = sample_names(wanted, "exr")
     todo = torch.tensor([not (resume and (folder / n).is_file()) for n in names], dtype=torch.bool)
     figures["resumed"] = int((~todo).sum())
@@ -453,7 +459,9 @@ def run(
         method, shading = "blockcopy", "reference"
         figures["auto_rule"] = "synthesize mode: blockcopy with verbatim (reference) shading"
     if method == "auto" and todo.any():
-        (method, shading), figures["auto_scores_db"] = choose_method(samples, bc, solver, options)
+        (method, shading), figures["auto_scores_db"] = choose_method(
+            samples, bc, solver, options, capture=inputs.capture
+        )
         figures["time_select_s"] = time.perf_counter() - t0
     elif method == "auto":  # nothing left to make: the earlier run's choice stands
         meta = (

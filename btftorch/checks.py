@@ -148,6 +148,7 @@ def _ranges(cfg: Config) -> list[str]:
     p += _choice("solver.method", sc.method, schemas.SolverMethod)
     p += _choice("solver.init", sc.init, schemas.HfsInit)
     p += _choice("solver.specular", sc.specular, schemas.SpecularMode)
+    p += _number("solver.trim", sc.trim, 0, 0.5, high_open=True)
     for key in ("levels", "stages", "history", "line_search_evals"):
         p += _integer(f"solver.{key}", getattr(sc, key), 1)
     p += _integer("solver.max_iter", sc.max_iter, 0)
@@ -206,6 +207,14 @@ def _dataset_ranges(ds) -> list[str]:
             p.append("dataset.path is required for dataset=folder (dataset.path=FOLDER)")
         p += _integer("dataset.downsample", ds.downsample, 1)
         p += _integer("dataset.holdout", ds.holdout, 0)
+        p += _choice("dataset.capture", ds.capture, schemas.CaptureKind)
+        p += _integer("dataset.lights", ds.lights, MIN_LIGHTS, optional=True)
+        p += _integer("dataset.lights_seed", ds.lights_seed, None)
+        if ds.lights is not None and ds.holdout:
+            p.append(
+                f"dataset.lights={ds.lights} and dataset.holdout={ds.holdout}: choose one "
+                "(lights keeps that many spread captures and holds out the others)"
+            )
         return p
     p += _integer("dataset.seed", ds.seed, None)
     p += _number("dataset.brdf.specular", ds.brdf.specular, 0, 1)
@@ -439,7 +448,10 @@ def _samples_shape(cfg: Config, stages: list[str], problems: list[str]) -> tuple
             f"{MIN_LIGHTS} captures) for {count} captures in {ds.path}; got {ds.holdout}"
         )
         return None
-    return count - ds.holdout, h // k, w // k
+    if ds.lights is not None and _is_int(ds.lights) and ds.lights > count:
+        problems.append(f"dataset.lights={ds.lights}: {ds.path} has {count} captures")
+        return None
+    return (count - ds.holdout if ds.lights is None else ds.lights), h // k, w // k
 
 
 def _map_size(key: str, path: str, minimum: int) -> list[str]:

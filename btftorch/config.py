@@ -64,8 +64,16 @@ class Interpolation(Choice):
 
 
 class SolverMethod(Choice):
+    auto = "auto"
     hfs = "hfs"
+    photometric = "photometric"
     baseline = "baseline"
+
+
+class CaptureKind(Choice):
+    auto = "auto"
+    object = "object"
+    tile = "tile"
 
 
 class HfsInit(Choice):
@@ -189,12 +197,21 @@ class HeightmapDataset(RenderedDataset):
 
 @dataclass
 class FolderDataset:
+    """Captured samples from a folder. capture: object (one fixed view, absolute lights: not
+    periodic, references not rotated) | tile (a rectified, periodic material sample) | auto
+    (object when every sample has one view). lights: keep this many captures spread over the
+    light directions by farthest-point selection (seeded by lights_seed), the others held out
+    (as holdout does, which it excludes)."""
+
     kind: str = "folder"
     path: str = MISSING
     mask: Optional[str] = None
     isotropic: bool = True
     downsample: int = 1
     holdout: int = 0
+    capture: CaptureKind = CaptureKind.auto
+    lights: Optional[int] = None
+    lights_seed: int = 0
 
 
 @dataclass
@@ -210,15 +227,19 @@ class RenderConfig:
 
 @dataclass
 class SolverConfig(HfsOptions):
-    """Height from shading (method hfs) or its baseline (least-squares photometric stereo).
+    """The height, albedo and normals of the samples (btftorch.hfs.recover).
 
-    The HfsOptions fields (btftorch.hfs_options) with their defaults (init and specular as
-    choices), plus the method and the number of held-out lights a synthetic job is scored under.
+    method: auto (photometric on an object capture, hfs on a tile) | hfs (height from
+    shading) | photometric (robust per-pixel photometric stereo, each pixel's `trim` share of
+    darkest and of brightest samples left out, integrated) | baseline (plain least squares,
+    integrated). The HfsOptions fields (btftorch.hfs_options) with their defaults (init and
+    specular as choices), plus the number of held-out lights a synthetic job is scored under.
     """
 
     init: HfsInit = HfsInit.baseline
     specular: SpecularMode = SpecularMode.fit
-    method: SolverMethod = SolverMethod.hfs
+    method: SolverMethod = SolverMethod.auto
+    trim: float = 0.2
     heldout: int = 16
 
 

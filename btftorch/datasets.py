@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field, is_dataclass
@@ -23,11 +24,13 @@ from .brdf import Brdf
 from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig, SyntheticDataset
 from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degrees
 from .errors import BtfInputError
-from .geometry import all_pairs, config_directions
-from .io import atomic_write, read_albedo, read_height, write_albedo, write_height
+from .geometry import all_pairs, config_directions, spread_subset
+from .io import atomic_write, read_albedo, read_height, read_normal_map, write_albedo, write_height
 from .render import render
-from .samplesets import SampleSet, read_sampleset, write_sampleset
+from .samplesets import DILIGENT_NORMALS, SampleSet, read_sampleset, write_sampleset
 from .viz import contact_sheet
+
+log = logging.getLogger(__name__)
 
 #: Rendering more pixels than this in one job pays for compiling the marchers (about 30 s).
 COMPILE_PIXELS = 10_000_000
@@ -46,13 +49,23 @@ class GroundTruth:
     boundary: str = "periodic"
 
 
+#: What a set of samples shows: a captured object (one fixed view, absolute lights: the height
+#: has a free boundary and references are not rotated) or a rectified tile of a material.
+CAPTURES = ("object", "tile")
+
+
 @dataclass
 class Dataset:
-    """Samples to work from, and the ground truth when the data is synthetic."""
+    """Samples to work from, and the ground truth when the data is synthetic. capture: one
+    of CAPTURES, and why (capture_reason); normals_truth (3, H, W): measured unit normals
+    (DiLiGenT's normal_gt.exr; zero where unknown), when the folder has them."""
 
     samples: SampleSet
     truth: GroundTruth | None = None
     isotropic: bool = True
+    capture: str = "tile"
+    capture_reason: str = "a rendered tile"
+    normals_truth: torch.Tensor | None = None
 
 
 # ----------------------------------------------------------------------------- configurations
@@ -305,16 +318,67 @@ def heightmap_truth(
     return GroundTruth(height=height, albedo=albedo, brdf=brdf, boundary=boundary)
 
 
-def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True, downsample: int = 1) -> Dataset:
-    """Captured samples from a folder (any form of CONVENTIONS.md); no ground truth.
+def recognise_capture(configs: torch.Tensor, setting: str = "auto") -> tuple[str, str]:
+    """(capture, reason) of samples at configs (N, 4) radians: `setting` when it is object or
+    tile, else (auto) an object when every sample has one view (a fixed camera: RTI,
+    DiLiGenT, a single-view manifest), a tile otherwise.
+
+    >>> import math
+    >>> recognise_capture(torch.tensor([[0.3, 0.0, 0.0, 0.0], [0.5, 2.0, 0.0, 0.0]]))
+    ('object', 'auto: all 2 samples have one view (theta_v 0.0, phi_v 0.0 deg)')
+    """
+    if setting in CAPTURES:
+        return setting, "set by dataset.capture"
+    views = torch.unique(torch.round(torch.rad2deg(configs[:, 2:]) * 1e3) / 1e3, dim=0)
+    if len(views) == 1:
+        tv, pv = views[0].tolist()
+        return "object", f"auto: all {len(configs)} samples have one view (theta_v {tv:.1f}, phi_v {pv:.1f} deg)"
+    return "tile", f"auto: the samples have {len(views)} views"
+
+
+def spread_lights(configs: torch.Tensor, count: int, *, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(kept, held out) indices of N samples (N, 4) radians: `count` kept, spread over the light
+    directions by farthest-point selection from a seeded first (:func:`btftorch.geometry.spread_subset`),
+    in the order chosen; the others held out, in folder order.
+
+    >>> c = torch.deg2rad(torch.tensor([[40.0, a, 0, 0] for a in range(0, 360, 45)]))
+    >>> kept, held = spread_lights(c, 4, seed=0)
+    >>> sorted(kept.tolist()), held.tolist()
+    ([0, 2, 4, 6], [1, 3, 5, 7])
+    """
+    n = len(configs)
+    if isinstance(count, bool) or not isinstance(count, int) or not 3 <= count <= n:
+        raise BtfInputError(f"dataset.lights must be a whole number in [3, {n}] (the captures), got {count!r}")
+    kept = spread_subset(config_directions(configs.to(torch.float64))[0], count, seed=seed)
+    held = torch.ones(n, dtype=torch.bool)
+    held[kept] = False
+    return kept, held.nonzero().squeeze(1)
+
+
+def folder_dataset(
+    path: str,
+    *,
+    mask: str | None = None,
+    isotropic: bool = True,
+    downsample: int = 1,
+    capture: str = "auto",
+) -> Dataset:
+    """Captured samples from a folder (any form of CONVENTIONS.md); no ground truth but the
+    measured normals a DiLiGenT folder has (normal_gt.exr).
 
     downsample: average each `downsample` x `downsample` block of texels into one (the edge
     rows and columns that do not fill a block are dropped); a coarse texel is valid when all
-    of its fine texels are.
+    of its fine texels are. capture: see :func:`recognise_capture`.
     """
     if isinstance(downsample, bool) or not isinstance(downsample, int) or downsample < 1:
         raise BtfInputError(f"dataset.downsample must be a whole number of at least 1, got {downsample!r}")
     samples = read_sampleset(path, mask=mask)
+    normals_file = Path(path) / DILIGENT_NORMALS
+    normals = read_normal_map(normals_file) if normals_file.is_file() else None
+    if normals is not None and normals.shape[-2:] != samples.images.shape[-2:]:
+        raise BtfInputError(
+            f"{normals_file}: normals are {tuple(normals.shape[-2:])}, the images {tuple(samples.images.shape[-2:])}"
+        )
     if downsample > 1:
         k = downsample
         h, w = samples.images.shape[-2] // k, samples.images.shape[-1] // k
@@ -329,8 +393,15 @@ def folder_dataset(path: str, *, mask: str | None = None, isotropic: bool = True
                     f"{path}: dataset.downsample={k} leaves no valid texel: no {k} x {k} block "
                     "of the mask is valid throughout"
                 )
+        if normals is not None:
+            pooled = F.avg_pool2d(normals[None, :, : h * k, : w * k], k)[0]
+            length = pooled.norm(dim=0, keepdim=True)
+            normals = torch.where(length > 0.5, pooled / length.clamp_min(1e-12), torch.zeros_like(pooled))
         samples.meta = {**samples.meta, "downsample": k}
-    return Dataset(samples=samples, truth=None, isotropic=isotropic)
+    kind, reason = recognise_capture(samples.configs, capture)
+    return Dataset(
+        samples=samples, truth=None, isotropic=isotropic, capture=kind, capture_reason=reason, normals_truth=normals
+    )
 
 
 def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -375,7 +446,9 @@ def build_dataset(
     """The Dataset a dataset config describes (synthetic, heightmap or folder); configs_deg:
     the configurations the ground truth will be rendered at too (for the compile decision)."""
     if ds.kind == "folder":
-        return folder_dataset(ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample)
+        return folder_dataset(
+            ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample, capture=ds.capture
+        )
     brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
     if ds.kind == "synthetic":
         truth = synthetic_truth(
@@ -429,9 +502,12 @@ def run(
     if ds.kind == "folder":
         warnings = data.samples.meta.get("read_warnings", []) + check_captures(data.samples, ds.path)
     heldout = None
-    if ds.kind == "folder" and ds.holdout:
-        keep, held = holdout_split(data.samples.configs, ds.holdout)
-        heldout = data.samples.subset(held)
+    if ds.kind == "folder" and (ds.holdout or ds.lights is not None):
+        if ds.lights is not None:
+            keep, held = spread_lights(data.samples.configs, ds.lights, seed=ds.lights_seed)
+        else:
+            keep, held = holdout_split(data.samples.configs, ds.holdout)
+        heldout = data.samples.subset(held) if len(held) else None
         data.samples = data.samples.subset(keep)
     outputs = DatasetOutputs(
         data=data, periodic=data.truth is not None and data.truth.boundary == "periodic", heldout=heldout
@@ -446,6 +522,9 @@ def run(
     )
     if heldout is not None:
         figures["heldout_captures"] = len(heldout)
+    figures["capture"], figures["capture_reason"] = data.capture, data.capture_reason
+    if ds.kind == "folder":
+        log.info("capture: %s (%s)", data.capture, data.capture_reason)
     if warnings:
         figures["warnings"] = warnings
     if data.truth is not None and truth_configs_deg is not None:

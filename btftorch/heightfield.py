@@ -18,11 +18,18 @@ def wrap(x: torch.Tensor, period: float) -> torch.Tensor:
     return torch.where(xw >= period, xw - period, xw)
 
 
-def height_slopes(height: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Surface-frame slopes (dh/dx, dh/dy) of a periodic height map (..., H, W) in texels.
+def height_slopes(height: torch.Tensor, *, periodic: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Surface-frame slopes (dh/dx, dh/dy) of a height map (..., H, W) in texels.
 
-    Central differences; y is up, so dh/dy = -dh/drow.
+    Central differences; y is up, so dh/dy = -dh/drow. A periodic map wraps around; otherwise
+    (a free border, at least 2 x 2) the border texels take one-sided differences.
+
+    >>> ramp = torch.arange(4.0).expand(3, 4)
+    >>> height_slopes(ramp, periodic=False)[0][0].tolist(), height_slopes(ramp)[0][0].tolist()
+    ([1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0])
     """
+    if not periodic:
+        return torch.gradient(height, dim=-1)[0], -torch.gradient(height, dim=-2)[0]
     dh_dx = 0.5 * (torch.roll(height, -1, -1) - torch.roll(height, 1, -1))
     dh_dy = -0.5 * (torch.roll(height, -1, -2) - torch.roll(height, 1, -2))
     return dh_dx, dh_dy

@@ -42,13 +42,13 @@ from .datasets import GroundTruth, random_configs, render_options
 from .errors import BtfInputError
 from .geometry import config_directions
 from .hfs_options import HfsOptions
-from .integration import integrate_normals
-from .io import atomic_write, read_albedo, read_height, write_albedo, write_exr, write_height
+from .integration import integrate_normals, integrate_normals_masked
+from .io import atomic_write, read_albedo, read_height, write_albedo, write_exr, write_height, write_normal_maps
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
-from .photometric import baseline, check_lights, light_matrix, photometric_stereo
+from .photometric import check_lights, light_matrix, photometric_stereo
 from .render import render
 from .samplesets import SampleSet
-from .viz import contact_sheet, energy_plot
+from .viz import contact_sheet, energy_plot, height_picture, normals_picture
 
 log = logging.getLogger(__name__)
 
@@ -83,10 +83,16 @@ class HfsResult:
     1 shadow, 2 highlight); weights (K, H, W); residual (K, H, W) RMS over channels;
     energy: one row per L-BFGS iteration (level, stage, iteration, energy); warnings; brdf:
     the fitted glossy lobe (specular 0 when off), on the renderer's scale. classes, weights
-    and residual are None where no solve made them (the baseline, a recovery read back)."""
+    and residual are None where no solve made them (the baseline, a recovery read back).
+    normals (3, H, W): per-pixel unit normals where the method made them (photometric), else
+    None (the height's own, :meth:`surface_normals`). periodic: the height tiles (else its
+    border is free). method: what made it."""
 
     height: torch.Tensor
     albedo: torch.Tensor
+    normals: torch.Tensor | None = None
+    periodic: bool = True
+    method: str = "hfs"
     classes: torch.Tensor | None = None
     weights: torch.Tensor | None = None
     residual: torch.Tensor | None = None
@@ -94,14 +100,29 @@ class HfsResult:
     warnings: list = field(default_factory=list)
     brdf: Brdf = Brdf()
 
+    def height_normals(self) -> torch.Tensor:
+        """Unit normals (3, H, W) of the height (one-sided at a free border)."""
+        return normals_from_height(self.height, periodic=self.periodic)
+
+    def surface_normals(self) -> torch.Tensor:
+        """The recovery's normals (3, H, W): the per-pixel ones where made, else the height's."""
+        return self.height_normals() if self.normals is None else self.normals
+
 
 # ----------------------------------------------------------------------------- energy
 
 
-def _second_differences(z: torch.Tensor) -> torch.Tensor:
-    zxx = torch.roll(z, -1, 1) - 2 * z + torch.roll(z, 1, 1)
-    zyy = torch.roll(z, -1, 0) - 2 * z + torch.roll(z, 1, 0)
-    zxy = torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z
+def _second_differences(z: torch.Tensor, periodic: bool = True) -> torch.Tensor:
+    """z_xx^2 + z_yy^2 + 2 z_xy^2 (H, W); on a free boundary (not periodic) only the
+    differences whose texels all lie in the map count (the rest are 0)."""
+    if periodic:
+        zxx = torch.roll(z, -1, 1) - 2 * z + torch.roll(z, 1, 1)
+        zyy = torch.roll(z, -1, 0) - 2 * z + torch.roll(z, 1, 0)
+        zxy = torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z
+    else:
+        zxx = F.pad(z[:, 2:] - 2 * z[:, 1:-1] + z[:, :-2], (1, 1))
+        zyy = F.pad(z[2:] - 2 * z[1:-1] + z[:-2], (0, 0, 1, 1))
+        zxy = F.pad(z[1:, 1:] - z[1:, :-1] - z[:-1, 1:] + z[:-1, :-1], (0, 1, 0, 1))
     return zxx.square() + zyy.square() + 2 * zxy.square()
 
 
@@ -113,12 +134,12 @@ def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
     return torch.exp(-(grad.square().sum(0)) / sigma**2)
 
 
-def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None) -> torch.Tensor:
+def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None, periodic: bool = True) -> torch.Tensor:
     """Normals (1 or K, 3, H, W) of height z at each pixel, or at its rectified hit (K, H, W, 2)."""
-    n = normals_from_height(z)
+    n = normals_from_height(z, periodic=periodic)
     if hits is None:
         return n[None]
-    padded = F.pad(n[None], (2, 2, 2, 2), mode="circular").expand(k, -1, -1, -1)
+    padded = F.pad(n[None], (2, 2, 2, 2), mode="circular" if periodic else "replicate").expand(k, -1, -1, -1)
     sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
     return sampled * torch.rsqrt(sampled.square().sum(1, keepdim=True).clamp_min(1e-16))
 
@@ -137,9 +158,9 @@ class Lobe:
     views: torch.Tensor
 
 
-def _shading(z, lights, hits, lobe: Lobe | None = None):
+def _shading(z, lights, hits, lobe: Lobe | None = None, periodic: bool = True):
     """max(0, n . l) (K, H, W) of height z, and the lobe's term per unit specular (or None)."""
-    n = _normal_field(z, lights.shape[0], hits)
+    n = _normal_field(z, lights.shape[0], hits, periodic)
     cos_i = _dot(n, lights)
     if lobe is None or lobe.specular <= 0:
         return cos_i.clamp_min(0), None
@@ -158,9 +179,11 @@ def _diffuse_part(images, e, spec):
     return images if spec is None else images - e[:, :, None, None] * spec[:, None]
 
 
-def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None, lobe=None):
-    """(data, smoothness, albedo) of height z under the current weights; see the module docstring."""
-    shade, spec = _shading(z, lights, hits, lobe)
+def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None, lobe=None, *, periodic=True):
+    """(data, smoothness, albedo) of height z under the current weights; see the module docstring.
+
+    periodic: the height tiles; otherwise its border is free (one-sided slopes there)."""
+    shade, spec = _shading(z, lights, hits, lobe, periodic)
     if spec is not None:
         spec = lobe.specular * spec
     albedo = _albedo(_diffuse_part(images, e, spec), e, shade, weights, prior, mu)
@@ -168,7 +191,7 @@ def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=N
     # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
     # gradient of a 256 x 256 map look converged before the first step.
     data = (weights[:, None] * (images - pred).square()).sum() / images.shape[0]
-    smooth = lam * (smooth_w * _second_differences(z)).sum()
+    smooth = lam * (smooth_w * _second_differences(z, periodic)).sum()
     return data, smooth, albedo
 
 
@@ -178,7 +201,7 @@ def _predict(albedo, e, shade, spec):
     return e[:, :, None, None] * (diffuse if spec is None else diffuse + spec[:, None])
 
 
-def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID) -> Lobe:
+def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID, periodic=True) -> Lobe:
     """The global GGX lobe (specular >= 0, roughness in grid's range) that best explains the images.
 
     For each roughness the albedo per pixel and channel and the one specular are a linear
@@ -188,7 +211,7 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
     No lobe (specular 0) unless the best one removes LOBE_MIN_GAIN of the squared residual.
     """
     with torch.no_grad():
-        shade, _ = _shading(z, lights, hits)
+        shade, _ = _shading(z, lights, hits, None, periodic)
         diffuse = e[:, :, None, None] * shade[:, None]
         w = albedo_weights[:, None]
         den = (w * diffuse.square()).sum(0).clamp_min(1e-12)
@@ -202,7 +225,7 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
             return Lobe(0.0, grid[0], views)  # Lambert explains the images already
 
         def fit(roughness: float) -> tuple[float, float]:
-            _, lobe = _shading(z, lights, hits, Lobe(1.0, roughness, views))
+            _, lobe = _shading(z, lights, hits, Lobe(1.0, roughness, views), periodic)
             basis = off_albedo(e[:, :, None, None] * lobe[:, None])
             ks = max(0.0, ((w * obs * basis).sum() / (w * basis.square()).sum().clamp_min(1e-12)).item())
             return (w * (obs - ks * basis).square()).sum().item(), ks
@@ -234,7 +257,9 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
 # ----------------------------------------------------------------------------- classification
 
 
-def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None, lobe=None, cast=None):
+def classify(
+    images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None, lobe=None, cast=None, *, periodic=True
+):
     """Classes and weights (K, H, W) of every sample under height z, albedo (C, H, W) and lobe.
 
     Highlights are samples brighter than the model's prediction (Lambert, plus the fitted
@@ -242,7 +267,7 @@ def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None,
     shadows of z if already known (otherwise rendered when opts.cast_shadows).
     """
     with torch.no_grad():
-        shade, spec = _shading(z, lights, hits, lobe)
+        shade, spec = _shading(z, lights, hits, lobe, periodic)
         if spec is not None:
             spec = lobe.specular * spec
         diffuse = _predict(albedo, e, shade, spec).mean(1)
@@ -251,7 +276,7 @@ def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None,
         classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8)
         dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
         if opts.cast_shadows:
-            dark |= cast_shadows(z, configs) if cast is None else cast
+            dark |= cast_shadows(z, configs, periodic=periodic) if cast is None else cast
         bright = observed > diffuse + opts.highlight_margin * scale
         classes[bright] = HIGHLIGHT
         classes[dark] = SHADOW
@@ -261,22 +286,27 @@ def classify(images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None,
     return classes, weights
 
 
-def cast_shadows(z: torch.Tensor, configs: torch.Tensor) -> torch.Tensor:
-    """(K, H, W) bool: each pixel's surface point is in cast shadow of height z (the renderer's test)."""
-    return render(z, torch.ones(1, *z.shape), configs.to(torch.float32)).shadow
+def cast_shadows(z: torch.Tensor, configs: torch.Tensor, *, periodic: bool = True) -> torch.Tensor:
+    """(K, H, W) bool: each pixel's surface point is in cast shadow of height z (the renderer's
+    test; beyond a free border the height extends outward)."""
+    boundary = "periodic" if periodic else "clamp"
+    return render(z, torch.ones(1, *z.shape), configs.to(torch.float32), boundary=boundary).shadow
 
 
 # ----------------------------------------------------------------------------- solver
 
 
-def _hit_grid(z: torch.Tensor, configs: torch.Tensor) -> torch.Tensor | None:
+def _hit_grid(z: torch.Tensor, configs: torch.Tensor, periodic: bool = True) -> torch.Tensor | None:
     """Grid-sample coordinates (K, H, W, 2) of each rectified pixel's hit on height z, padded by 2."""
     if (configs[:, 2] == 0).all():
         return None
     h, w = z.shape
-    hit = render(z.detach(), torch.ones(1, h, w), configs.to(torch.float32), shadows=False).hit
-    u = torch.remainder(hit[:, 0], w) + 2
-    v = torch.remainder(hit[:, 1], h) + 2
+    boundary = "periodic" if periodic else "clamp"
+    hit = render(z.detach(), torch.ones(1, h, w), configs.to(torch.float32), shadows=False, boundary=boundary).hit
+    if periodic:
+        u, v = torch.remainder(hit[:, 0], w) + 2, torch.remainder(hit[:, 1], h) + 2
+    else:
+        u, v = hit[:, 0].clamp(0, w - 1) + 2, hit[:, 1].clamp(0, h - 1) + 2
     return torch.stack((u / (w + 3) * 2 - 1, v / (h + 3) * 2 - 1), dim=-1)
 
 
@@ -284,8 +314,8 @@ def _down(x: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(x, 2) if x.ndim == 4 else F.avg_pool2d(x[None], 2)[0]
 
 
-def _up_height(z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    padded = F.pad(z[None, None], (1, 1, 1, 1), mode="circular")
+def _up_height(z: torch.Tensor, size: tuple[int, int], periodic: bool = True) -> torch.Tensor:
+    padded = F.pad(z[None, None], (1, 1, 1, 1), mode="circular" if periodic else "replicate")
     up = F.interpolate(padded, scale_factor=2, mode="bilinear", align_corners=False)[0, 0, 2:-2, 2:-2]
     return 2 * up[: size[0], : size[1]]
 
@@ -298,13 +328,14 @@ def _levels(h: int, w: int, wanted: int) -> int:
     return levels
 
 
-def _start(name: str, images, lights, e):
-    """Initial height (H, W) and albedo prior (C, H, W) of a named start."""
+def _start(name: str, images, lights, e, valid, periodic: bool = True):
+    """Initial height (H, W) and albedo prior (C, H, W) of a named start; on a free boundary
+    the normals are integrated inside the mask `valid` (H, W) with a free edge."""
     if name == "flat":
         return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
     trim = ROBUST_TRIM if name == "robust" else 0.0
     n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
-    z0 = integrate_normals(n0)
+    z0 = integrate_normals(n0) if periodic else integrate_normals_masked(n0, valid > 0.5)
     _check_finite(z0, f"the {name} start (least-squares normals, integrated)")
     return z0, rho0
 
@@ -322,11 +353,15 @@ def solve(
     *,
     intensity: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
+    periodic: bool = True,
     opts: HfsOptions = HfsOptions(),
 ) -> HfsResult:
     """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
 
-    mask (H, W) bool: pixels outside carry no data term. Deterministic (no random choice).
+    mask (H, W) bool: pixels outside carry no data term. periodic: the surface tiles (a
+    rectified tile); otherwise (a captured object) the height has a free boundary at the image
+    border, its cast shadows see the border extended outward, and the start integrates the
+    normals inside the mask. Deterministic (no random choice).
     With opts.specular="fit" a global GGX lobe joins the model (:func:`fit_lobe`, refitted
     between stages); it is returned as result.brdf.
     """
@@ -349,9 +384,9 @@ def solve(
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
     z, albedo, lobe, classes, weights, energy = _solve_from(
-        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, opts
+        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts
     )
-    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs), lobe)
+    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
     lit = (classes != SHADOW) & (valid > 0.5)
     rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
     glossy = lobe is not None and lobe.specular > 0
@@ -361,9 +396,19 @@ def solve(
         # pyramid often does better. Keep whichever explains the samples that neither
         # solution calls shadow better.
         other = _solve_from(
-            "flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), images, e, lights, views, configs, valid, opts
+            "flat",
+            _levels(h, w, max(opts.levels, GLOSSY_LEVELS)),
+            images,
+            e,
+            lights,
+            views,
+            configs,
+            valid,
+            periodic,
+            opts,
         )
-        other_residual = _residual(images, e, lights, *other[:2], _hit_grid(other[0], configs), other[2])
+        hits = _hit_grid(other[0], configs, periodic)
+        other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
         common = lit & (other[3] != SHADOW)
         mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
         log.info("residual from the %s start %.4g, from a flat start %.4g", init, mine, theirs)
@@ -388,15 +433,16 @@ def solve(
         classes=classes,
         weights=weights,
         residual=torch.nan_to_num(residual),
+        periodic=periodic,
         energy=energy,
         warnings=warnings,
         brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness),
     )
 
 
-def _solve_from(start, levels, images, e, lights, views, configs, valid, opts):
+def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts):
     """Coarse to fine from a named start; returns z, albedo, lobe, classes, weights, energy rows."""
-    z, rho0 = _start(start, images, lights, e)
+    z, rho0 = _start(start, images, lights, e, valid, periodic)
     pyramid = [(images, valid, rho0)]
     for _ in range(levels - 1):
         pyramid.append(tuple(_down(x) for x in pyramid[-1]))
@@ -405,42 +451,43 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, opts):
     for level in range(levels - 1, -1, -1):
         im, va, rho = pyramid[level]
         if z.shape != im.shape[-2:]:
-            z = _up_height(z, im.shape[-2:])
+            z = _up_height(z, im.shape[-2:], periodic)
+        smooth_w = edge_weights(im, opts.edge_sigma)
         z, albedo, lobe, classes, weights = _solve_level(
-            im, e, lights, views, configs, z, rho, va > 0.5, edge_weights(im, opts.edge_sigma), opts, level, energy
+            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy
         )
     return z, albedo, lobe, classes, weights, energy
 
 
-def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, fit: bool = True):
+def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True):
     """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
 
     Returns lobe (or None), albedo, classes, weights.
     """
-    cast = cast_shadows(z, configs) if opts.cast_shadows else None
-    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast)
+    cast = cast_shadows(z, configs, periodic=periodic) if opts.cast_shadows else None
+    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast, periodic=periodic)
     if opts.specular != "fit" or not fit:
         return None, albedo, classes, weights
-    lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits)
+    lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits, periodic=periodic)
     with torch.no_grad():
         albedo = energy_terms(
-            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe
+            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
         )[2]
-    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast)
+    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic)
     return lobe, albedo, classes, weights
 
 
-def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, opts, level, energy):
+def _solve_level(images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy):
     """Continuation stages at one pyramid level; appends to energy.
 
     Returns z, albedo, lobe (or None), classes, weights.
     """
     z = z0.clone().requires_grad_(True)
-    hits = _hit_grid(z0, configs)
+    hits = _hit_grid(z0, configs, periodic)
     # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
     # each image's overall brightness.
     lobe, _, classes, weights = _refit(
-        images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, fit=bool(z0.std() > 0)
+        images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, periodic, bool(z0.std() > 0)
     )
     lam = opts.smoothness
     for stage in range(opts.stages):
@@ -472,7 +519,7 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
                 return hit[1]
             optimizer.zero_grad()
             data, smooth, _ = energy_terms(
-                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe
+                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe, periodic=periodic
             )
             loss = data + smooth
             loss.backward()
@@ -507,18 +554,31 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, smooth_w, o
             last = value
         _check_finite(z.detach(), f"level {level}, stage {stage} (after {len(energy)} iterations in all)")
         with torch.no_grad():
-            hits = _hit_grid(z.detach(), configs)
-            _, _, albedo = energy_terms(z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe)
-            lobe, albedo, classes, weights = _refit(
-                images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid
+            hits = _hit_grid(z.detach(), configs, periodic)
+            _, _, albedo = energy_terms(
+                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe, periodic=periodic
             )
+            lobe, albedo, classes, weights = _refit(
+                images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid, periodic
+            )
+        done = [row for row in energy if row["level"] == level and row["stage"] == stage]
+        log.info(
+            "hfs %d x %d, stage %d of %d: %d L-BFGS iterations, energy %.5g, %.0f%% of the samples outliers",
+            z.shape[1],
+            z.shape[0],
+            stage + 1,
+            opts.stages,
+            len(done),
+            done[-1]["energy"] if done else last,
+            100 * float((classes != NORMAL).float().mean()),
+        )
         lam *= opts.smoothness_decay
     return z.detach(), albedo.detach(), lobe, classes, weights
 
 
-def _residual(images, e, lights, z, albedo, hits, lobe):
+def _residual(images, e, lights, z, albedo, hits, lobe, periodic=True):
     with torch.no_grad():
-        shade, spec = _shading(z, lights, hits, lobe)
+        shade, spec = _shading(z, lights, hits, lobe, periodic)
         pred = _predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
         return (images - pred).square().mean(1).sqrt()
 
@@ -531,22 +591,67 @@ def solver_options(sc: SolverConfig) -> HfsOptions:
     return HfsOptions(**{f.name: getattr(sc, f.name) for f in fields(HfsOptions)})
 
 
-def recover(samples: SampleSet, sc: SolverConfig) -> HfsResult:
-    """Height and albedo of a sample set by the configured solver (hfs or baseline)."""
-    if sc.method == "hfs":
+def solver_method(sc: SolverConfig, capture: str) -> str:
+    """The method solver.method names; auto: photometric on an object capture, hfs on a tile.
+
+    Measured (BENCHMARKS.md, real captures): on objects (DiLiGenT, RTI) robust per-pixel
+    photometric stereo has the lower normal error and the better relighting; height from
+    shading assumes a tile's mesostructure (a small relief, periodic) and loses there.
+    """
+    if sc.method != "auto":
+        return sc.method
+    return "photometric" if capture == "object" else "hfs"
+
+
+def per_pixel(samples: SampleSet, *, trim: float, periodic: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(height, albedo, normals) by per-pixel photometric stereo leaving out each pixel's
+    `trim` share of darkest and of brightest samples, the normals integrated (Frankot-
+    Chellappa on a tile, a free boundary inside the mask otherwise); height zero-mean (over
+    the mask); outside the mask everything is zero."""
+    if (samples.configs[:, 2] > 0).any():
+        log.warning("per-pixel photometric stereo treats every sample as seen from the normal (theta_v = 0)")
+    lights = light_matrix(samples.configs.to(torch.float32))
+    normals, albedo = photometric_stereo(
+        samples.images, lights, samples.light_intensity, drop_dark=trim, drop_bright=trim
+    )
+    if samples.mask is not None:
+        # Not data: zero, as measured normal maps leave the background (DiLiGenT).
+        normals, albedo = normals * samples.mask, albedo * samples.mask
+    if periodic:
+        height = integrate_normals(normals)
+        height = height - height.mean()
+    else:  # zero-mean inside the mask, zero outside
+        mask = torch.ones(normals.shape[1:], dtype=torch.bool) if samples.mask is None else samples.mask
+        height = integrate_normals_masked(normals, mask)
+    _check_finite(height, "the integrated per-pixel normals")
+    return height, albedo, normals
+
+
+def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> HfsResult:
+    """Height, albedo (and per-pixel normals) of a sample set by the configured solver
+    (:func:`solver_method`); capture: object (the height's border is free) or tile (periodic)."""
+    method = solver_method(sc, capture)
+    periodic = capture != "object"
+    if method == "hfs":
         return solve(
             samples.images,
             samples.configs.to(torch.float32),
             intensity=samples.light_intensity,
             mask=samples.mask,
+            periodic=periodic,
             opts=solver_options(sc),
         )
-    if sc.method == "baseline":
-        if (samples.configs[:, 2] > 0).any():
-            log.warning("the baseline treats every sample as seen from the normal (theta_v = 0)")
-        height, albedo = baseline(samples.images, samples.configs.to(torch.float32), samples.light_intensity)
-        return HfsResult(height=height - height.mean(), albedo=albedo)
-    raise BtfInputError(f"solver.method must be hfs or baseline; got '{sc.method}'")
+    if method in ("photometric", "baseline"):
+        trim = sc.trim if method == "photometric" else 0.0
+        height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic)
+        return HfsResult(
+            height=height,
+            albedo=albedo,
+            normals=normals if method == "photometric" else None,
+            periodic=periodic,
+            method=method,
+        )
+    raise BtfInputError(f"solver.method must be auto, hfs, photometric or baseline; got '{sc.method}'")
 
 
 @dataclass
@@ -557,16 +662,32 @@ class HfsOutputs:
     figures: dict
 
 
-def run(samples: SampleSet, sc: SolverConfig) -> HfsOutputs:
-    """The hfs stage: height and albedo recovered from the samples (:func:`recover`)."""
+def run(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> HfsOutputs:
+    """The hfs stage: height, albedo and normals recovered from the samples (:func:`recover`)."""
     t0 = time.perf_counter()
-    result = recover(samples, sc)
-    # The baseline sorts out no sample: none is an outlier.
-    outliers = 0.0 if result.classes is None else (result.classes != NORMAL).float().mean().item()
+    method = solver_method(sc, capture)
+    log.info(
+        "solver %s%s on %d images of %d x %d (%s capture)",
+        method,
+        " (solver.method=auto)" if sc.method == "auto" else "",
+        len(samples),
+        samples.images.shape[-1],
+        samples.images.shape[-2],
+        capture,
+    )
+    result = recover(samples, sc, capture=capture)
+    # Per-pixel methods sort out no sample: none is an outlier. Pixels outside the mask are no data.
+    outliers = 0.0
+    if result.classes is not None:
+        counted = result.classes if samples.mask is None else result.classes[:, samples.mask]
+        outliers = counted.ne(NORMAL).float().mean().item()
     return HfsOutputs(
         result,
         {
-            "method": sc.method,
+            "method": result.method,
+            "capture": capture,
+            "boundary": "periodic" if result.periodic else "free",
+            "normals": "per pixel" if result.normals is not None else "from the height",
             "time_solve_s": time.perf_counter() - t0,
             "images": len(samples),
             "warnings": result.warnings,
@@ -580,12 +701,40 @@ def run(samples: SampleSet, sc: SolverConfig) -> HfsOutputs:
 CLASS_COLORS = ((0.55, 0.55, 0.55), (0.05, 0.05, 0.4), (1.0, 0.8, 0.1))
 
 
-def write_outputs(folder: Path, result: HfsResult, configs_deg: torch.Tensor, *, contact_max: int) -> None:
-    """Height and albedo maps into `folder`; classes, weights, residuals and energy where the solve made them."""
+def write_outputs(
+    folder: Path,
+    result: HfsResult,
+    configs_deg: torch.Tensor,
+    *,
+    contact_max: int,
+    mask: torch.Tensor | None = None,
+    truth_normals: torch.Tensor | None = None,
+) -> None:
+    """Height, albedo and normal maps into `folder` (height.exr, albedo.exr, normals.exr and
+    normals.png, height.png with a colorbar; normals_error.png, truth | recovered | error,
+    where truth_normals (3, H, W) are known); classes, weights, residuals and energy where
+    the solve made them. mask (H, W): the pixels that are data (pictures leave others blank)."""
     write_height(folder / "height.exr", result.height)
     write_albedo(
         folder / "albedo.exr", result.albedo if result.albedo.shape[0] == 3 else result.albedo.expand(3, -1, -1)
     )
+    normals = result.surface_normals()
+    write_normal_maps(folder, normals)
+    height_picture(
+        folder / "height.png",
+        result.height,
+        mask=mask,
+        title=f"height ({result.method}; {'periodic' if result.periodic else 'free boundary'})",
+    )
+    if truth_normals is not None:
+        known = truth_normals.norm(dim=0) > 0.5
+        normals_picture(
+            folder / "normals_error.png",
+            normals,
+            truth_normals,
+            mask=known if mask is None else known & mask,
+            title=f"normals ({'per pixel' if result.normals is not None else 'from the height'}, {result.method})",
+        )
     if result.residual is not None:
         write_exr(folder / "residual.exr", result.residual[:, None].amax(0))
         peak = float(result.residual.max().clamp_min(1e-8))
@@ -624,13 +773,32 @@ def write_energy(folder: Path, energy: list[dict]) -> None:
     energy_plot(folder / "energy.png", energy)
 
 
+def score_normals(result: HfsResult, truth_normals: torch.Tensor, mask: torch.Tensor | None = None) -> dict:
+    """Mean and median angular error (degrees) of the recovery's normals against measured
+    ones (3, H, W), where those are known (non-zero) and inside `mask`: the normals written
+    (normal_mean_deg, ...), and the height's own (height_normal_mean_deg, ...) where the
+    written ones are per pixel. The DiLiGenT benchmark's protocol."""
+    known = truth_normals.norm(dim=0) > 0.5
+    if mask is not None:
+        known &= mask
+    if not known.any():
+        return {}
+    figures = normal_error_stats(result.surface_normals(), truth_normals, known)
+    if result.normals is not None:
+        of_height = normal_error_stats(result.height_normals(), truth_normals, known)
+        figures.update({f"height_{key}": value for key, value in of_height.items()})
+    figures["normal_pixels"] = int(known.sum())
+    return figures
+
+
 def score(result: HfsResult, truth: GroundTruth, *, heldout: int, seed: int, render_cfg: RenderConfig) -> dict:
     """Normal errors, height RMSE and relighting PSNR under `heldout` new lights (fixed view).
 
     The recovery is relit with its own (fitted) brdf; the truth with the true one.
     """
     height, albedo = result.height, result.albedo
-    figures = normal_error_stats(normals_from_height(height), normals_from_height(truth.height))
+    figures = score_normals(result, normals_from_height(truth.height))
+    figures.pop("normal_pixels", None)
     figures["height_rmse"] = height_rmse(height, truth.height)
     if heldout > 0:
         opts = render_options(render_cfg, truth.height.numel() * 2 * heldout)

@@ -18,9 +18,10 @@ from .errors import BtfInputError
 from .heightfield import height_slopes
 
 
-def normals_from_height(height: torch.Tensor) -> torch.Tensor:
-    """Unit normals (3, H, W) of a periodic height map (H, W) in texels: (-dh/dx, -dh/dy, 1)."""
-    dh_dx, dh_dy = height_slopes(height)
+def normals_from_height(height: torch.Tensor, *, periodic: bool = True) -> torch.Tensor:
+    """Unit normals (3, H, W) of a height map (H, W) in texels: (-dh/dx, -dh/dy, 1); a map
+    that does not tile takes one-sided differences at its border (see height_slopes)."""
+    dh_dx, dh_dy = height_slopes(height, periodic=periodic)
     # The norm is known in closed form; torch's norm over the leading dim is ~10x slower.
     inv = torch.rsqrt(1 + dh_dx.square() + dh_dy.square())
     return torch.stack((-dh_dx * inv, -dh_dy * inv, inv))

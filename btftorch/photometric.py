@@ -50,13 +50,23 @@ def photometric_stereo(
     *,
     drop_dark: float = 0.0,
     drop_bright: float = 0.0,
+    weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham).
 
     images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
     the channel mean, the albedo per channel. With the defaults every sample counts (the
     baseline, no outlier handling); drop_dark / drop_bright leave out that share of each
-    pixel's darkest / brightest samples (shadows, highlights), keeping at least 3.
+    pixel's darkest / brightest samples (shadows, highlights), keeping at least 3. weights
+    (K, H, W) > 0: each sample's weight in the fit (e.g. height from shading's classes).
+
+    >>> rows = [[0.0, 0, 1], [0.5, 0, 1], [0, 0.5, 1], [-0.4, -0.3, 1]]
+    >>> lights = torch.nn.functional.normalize(torch.tensor(rows), dim=1)
+    >>> n = torch.nn.functional.normalize(torch.tensor([0.2, -0.1, 1.0]), dim=0)
+    >>> images = 0.5 * (lights @ n).clamp_min(0).reshape(4, 1, 1, 1)
+    >>> normals, albedo = photometric_stereo(images, lights)
+    >>> torch.allclose(normals[:, 0, 0], n, atol=1e-5), round(albedo.item(), 5)
+    (True, 0.5)
     """
     check_lights(lights, regularised=False)
     k, c, h, w = images.shape
@@ -66,6 +76,8 @@ def photometric_stereo(
     n_bright = min(int(drop_bright * k), k - 3 - n_dark)
     rank = gray.argsort(0).argsort(0)
     keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
+    if weights is not None:
+        keep = keep * weights.reshape(k, -1).double()
     lk = lights.double()
     # Per-pixel normal equations: each pixel may keep a different subset of lights.
     ata = torch.einsum("kp,ki,kj->pij", keep, lk, lk)

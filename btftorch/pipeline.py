@@ -26,6 +26,7 @@ from .errors import BtfInputError
 from .heightsynth import Surface
 from .hfs import HfsResult
 from .io import remove_temporaries
+from .metrics import normals_from_height
 from .runs import (
     claim_folder,
     finished_metrics,
@@ -74,13 +75,25 @@ def run_dataset_stage(cfg: Config, out: Path, state: RunState) -> dict:
 
 def run_hfs_stage(cfg: Config, out: Path, state: RunState) -> dict:
     data = _need(state.dataset, "hfs", "dataset").data
-    outputs = hfs.run(data.samples, cfg.solver)
+    outputs = hfs.run(data.samples, cfg.solver, capture=data.capture)
     state.recovered = outputs.result
-    hfs.write_outputs(out / "hfs", outputs.result, data.samples.configs_degrees(), contact_max=cfg.output.contact_max)
+    truth_normals = data.normals_truth
+    if truth_normals is None and data.truth is not None:
+        truth_normals = normals_from_height(data.truth.height, periodic=data.truth.boundary == "periodic")
+    hfs.write_outputs(
+        out / "hfs",
+        outputs.result,
+        data.samples.configs_degrees(),
+        contact_max=cfg.output.contact_max,
+        mask=data.samples.mask,
+        truth_normals=truth_normals,
+    )
     if data.truth is not None:
         outputs.figures["accuracy"] = hfs.score(
             outputs.result, data.truth, heldout=cfg.solver.heldout, seed=cfg.dataset.seed, render_cfg=cfg.render
         )
+    elif data.normals_truth is not None:
+        outputs.figures["accuracy"] = hfs.score_normals(outputs.result, data.normals_truth, data.samples.mask)
     return outputs.figures
 
 
@@ -102,6 +115,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, state: RunState) -> dict:
         spec=spec,
         synthesized=state.synthesized,
         periodic=dataset.periodic,
+        capture=dataset.data.capture,
     )
     folder = out / "btfsynth" / "btf"
     outputs = btfsynth.run(inputs, cfg.btfsynth, cfg.solver, folder=folder, resume=state.resume)

@@ -56,6 +56,8 @@ MAX_STEPS = 1_000_000
 _WARN_STEPS = 100_000
 #: Refinement of the grid for interpolation="bicubic".
 BICUBIC_SCALE = 4
+#: A normal map's z is capped below at this when it becomes slopes (a grazing normal).
+MIN_NORMAL_Z = 1e-3
 #: Pixels rendered together; bounds the working memory (about 150 bytes a pixel).
 DEFAULT_CHUNK = 1 << 19
 #: Bisection iterations of the fixed-step marcher's hits: within step / 2^10.
@@ -390,10 +392,22 @@ def _pad_for_clamp(height: torch.Tensor, margin: int) -> torch.Tensor:
     return F.pad(height[None, None], (margin, margin, margin, margin), mode="replicate")[0, 0]
 
 
-def _texel_field(height: torch.Tensor, albedo: torch.Tensor) -> torch.Tensor:
-    """Per-texel shading data (H, W, 2 + C): surface-frame slopes dh/dx, dh/dy, then albedo."""
-    dh_dx, dh_dy = height_slopes(height)
-    return torch.cat((dh_dx[None], dh_dy[None], albedo), 0).permute(1, 2, 0).contiguous()
+def _texel_field(height: torch.Tensor, albedo: torch.Tensor, slopes: torch.Tensor | None) -> torch.Tensor:
+    """Per-texel shading data (H, W, 2 + C): surface-frame slopes dh/dx, dh/dy (the height's,
+    or `slopes` (2, H, W) of a normal map), then albedo."""
+    if slopes is None:
+        slopes = torch.stack(height_slopes(height))
+    return torch.cat((slopes, albedo), 0).permute(1, 2, 0).contiguous()
+
+
+def normal_slopes(normals: torch.Tensor) -> torch.Tensor:
+    """The slopes (dh/dx, dh/dy) (2, H, W) a unit normal map (3, H, W) shades with: -n_x / n_z,
+    -n_y / n_z, the normal's z capped below at MIN_NORMAL_Z (a grazing normal, unbounded slope).
+
+    >>> normal_slopes(torch.tensor([-0.6, 0.0, 0.8]).reshape(3, 1, 1)).flatten().tolist()
+    [0.75, -0.0]
+    """
+    return -normals[:2] / normals[2:3].clamp_min(MIN_NORMAL_Z)
 
 
 def _shade_hits(field, hit_u, hit_v, in_shadow, omega_l, omega_v, brdf: Brdf):
@@ -438,6 +452,7 @@ def render(
     compiled: bool = False,
     chunk: int = DEFAULT_CHUNK,
     progress: bool = False,
+    normals: torch.Tensor | None = None,
 ) -> RenderResult:
     """Rectified images of a height map under N (light, view) configurations.
 
@@ -450,6 +465,8 @@ def render(
     silhouettes and normals for BICUBIC_SCALE^2 times the cells).
     compiled: fuse the marchers with torch.compile (pays off above ~10 M pixels).
     chunk: pixels rendered together (bounds memory). progress: a progress bar on a terminal.
+    normals (3, H, W) unit, or None: a normal map that shades in place of the height's own
+    normals (the height still decides visibility and cast shadows).
     Returns a :class:`RenderResult`; images (N, C, H, W).
 
     >>> h = torch.zeros(8, 8); rho = torch.full((1, 8, 8), 0.5)
@@ -458,6 +475,8 @@ def render(
     0.25
     """
     _check_inputs(height, albedo, configs, light_intensity, boundary)
+    if normals is not None and normals.shape != (3, *height.shape):
+        raise BtfInputError(f"normals must be (3, {height.shape[0]}, {height.shape[1]}), got {tuple(normals.shape)}")
     if method not in ("maxmip", "fixed"):
         raise BtfInputError(f"method must be 'maxmip' or 'fixed', got {method!r}")
     if interpolation not in ("bilinear", "bicubic"):
@@ -465,20 +484,24 @@ def render(
     rows_h, cols_w = height.shape
     height = height.to(torch.float32)
     albedo = albedo.to(torch.float32)
+    slopes = None if normals is None else normal_slopes(normals.to(torch.float32))
     margin = 0
     if boundary == "clamp":
         reach = float(height.max() - height.min()) * math.tan(float(configs[:, [0, 2]].max()))
         margin = min(int(math.ceil(reach)) + 2, 2 * max(rows_h, cols_w))
         height = _pad_for_clamp(height, margin)
         albedo = F.pad(albedo[None], (margin,) * 4, mode="replicate")[0]
+        if slopes is not None:
+            slopes = F.pad(slopes[None], (margin,) * 4, mode="replicate")[0]
     # Bicubic: march a bilinear surface over a grid refined `scale` times by bicubic
     # interpolation; lengths (heights included) are in fine texels until the hits come out.
     scale = BICUBIC_SCALE if interpolation == "bicubic" else 1
     if scale > 1:
         height = refine_bicubic(height, scale) * scale
         albedo = refine_bicubic(albedo, scale).clamp_min(0)
+        slopes = None if slopes is None else refine_bicubic(slopes, scale)
     pyr = build_max_mipmap(height)
-    field = _texel_field(height, albedo)
+    field = _texel_field(height, albedo, slopes)
     z_top = float(height.max()) + _RELIEF_MARGIN
     z_bottom = float(height.min()) - _RELIEF_MARGIN
     check_march_cost(

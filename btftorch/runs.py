@@ -278,3 +278,65 @@ def write_marker(out: Path, digest: RunDigest) -> None:
     """Mark `out` as the folder of the run `digest`, before any of its outputs."""
     with atomic_write(out / RUN_MARKER) as tmp:
         Path(tmp).write_text(json.dumps(asdict(digest), indent=1))
+
+
+def summary(metrics: dict, out: str | os.PathLike) -> list[str]:
+    """The lines that close a run's log: per stage what was done and its key figures, then
+    where the files are and the time. From metrics.json as :func:`btftorch.pipeline.run`
+    returns it.
+
+    >>> summary({"stages": {"hfs": {"method": "photometric", "boundary": "free", "normals": "per pixel",
+    ...     "time_s": 1.0, "accuracy": {"normal_mean_deg": 15.2, "normal_median_deg": 12.5}}},
+    ...     "time_total_s": 2.0}, "run")[0]
+    'hfs: photometric, free boundary, normals per pixel; normal error mean 15.20 deg, median 12.50 deg; 1.0 s'
+    """
+    out = Path(out)
+    stages = metrics.get("stages", {})
+    lines = []
+    if "skipped" in metrics:
+        return [f"skipped: {metrics['skipped'].get('reason', '')}"]
+    ds = stages.get("dataset")
+    if ds:
+        held = f", {ds['heldout_captures']} held out" if ds.get("heldout_captures") else ""
+        lines.append(
+            f"dataset: {ds['samples']} samples of {ds['image_size'][1]} x {ds['image_size'][0]}{held}; "
+            f"{ds.get('capture', 'tile')} ({ds.get('capture_reason', '')})"
+        )
+    solved = stages.get("hfs")
+    if solved:
+        acc = solved.get("accuracy", {})
+        parts = [
+            f"{solved['method']}, {solved.get('boundary', 'periodic')} boundary, "
+            f"normals {solved.get('normals', 'from the height')}"
+        ]
+        if "normal_mean_deg" in acc:
+            parts.append(
+                f"normal error mean {acc['normal_mean_deg']:.2f} deg, median {acc['normal_median_deg']:.2f} deg"
+            )
+        if "height_normal_mean_deg" in acc:
+            parts.append(f"the height's own normals {acc['height_normal_mean_deg']:.2f} deg")
+        if "height_rmse" in acc:
+            parts.append(f"height RMSE {acc['height_rmse']:.2f} texels")
+        lines.append(f"hfs: {'; '.join(parts)}; {solved.get('time_s', 0):.1f} s")
+    synth = stages.get("btfsynth")
+    if synth:
+        acc = synth.get("accuracy", {})
+        score = ""
+        if "psnr_db" in acc:
+            held = f" on {acc['heldout_captures']} held-out captures" if "heldout_captures" in acc else ""
+            score = f"; PSNR {acc['psnr_db']:.2f} dB, SSIM {acc.get('ssim', float('nan')):.3f}{held}"
+        took = f"{synth.get('time_s', 0):.1f} s"
+        lines.append(f"btfsynth: {synth['method']}/{synth['shading']}, {synth['configs']} images{score}; {took}")
+    for name in ("heightsynth", "scene"):
+        if name in stages:
+            lines.append(f"{name}: done in {stages[name].get('time_s', 0):.1f} s")
+    files = []
+    if solved:
+        files.append(f"{out / 'hfs'} (height.exr, albedo.exr, normals.exr, normals.png, height.png)")
+    if synth:
+        files.append(f"{out / 'btfsynth' / 'btf'} ({synth['configs']} EXR images, manifest.json)")
+    files.append(str(out / "metrics.json"))
+    lines.append("files: " + "; ".join(files))
+    peak = metrics.get("peak_rss_mib")
+    lines.append(f"total {metrics.get('time_total_s', 0):.1f} s" + (f", peak memory {peak:.0f} MiB" if peak else ""))
+    return lines

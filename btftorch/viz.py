@@ -109,3 +109,47 @@ def _save(fig, path: str | os.PathLike) -> None:
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def height_picture(
+    path: str | os.PathLike, height: torch.Tensor, *, mask: torch.Tensor | None = None, title: str = "height"
+) -> None:
+    """A PNG of a height map (H, W) in texels with a colorbar; texels outside `mask` (H, W)
+    bool are left blank and do not set the colour range."""
+    values = height.detach().double().clone()
+    if mask is not None:
+        values[~mask] = float("nan")
+    fig, ax = plt.subplots(figsize=(5.2, 4.4 * height.shape[0] / max(height.shape[1], 1) + 0.6))
+    shown = ax.imshow(values.numpy(), cmap="viridis", interpolation="nearest")
+    fig.colorbar(shown, ax=ax, label="height (texels)")
+    ax.set_title(title, fontsize=9)
+    ax.axis("off")
+    _save(fig, path)
+
+
+def normals_picture(
+    path: str | os.PathLike,
+    recovered: torch.Tensor,
+    truth: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    title: str = "",
+) -> None:
+    """A PNG of truth | recovered normals (3, H, W), shown as 0.5 + 0.5 n, and their angular
+    error in degrees with a colorbar; outside `mask` (H, W) bool the error is blank."""
+    cos = (recovered * truth).sum(0).clamp(-1, 1)
+    error = torch.rad2deg(torch.acos(cos)).double()
+    if mask is not None:
+        error[~mask] = float("nan")
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4 * truth.shape[1] / max(truth.shape[2], 1) + 0.8))
+    for ax, normals, name in ((axes[0], truth, "truth"), (axes[1], recovered, "recovered")):
+        ax.imshow((0.5 + 0.5 * normals).clamp(0, 1).permute(1, 2, 0).numpy(), interpolation="nearest")
+        ax.set_title(name, fontsize=9)
+    shown = axes[2].imshow(error.numpy(), cmap="magma", vmin=0, vmax=max(10.0, float(error.nanquantile(0.95))))
+    fig.colorbar(shown, ax=axes[2], label="angular error (deg)")
+    axes[2].set_title(f"error: mean {float(error.nanmean()):.2f} deg", fontsize=9)
+    for ax in axes:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _save(fig, path)

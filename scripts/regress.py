@@ -99,10 +99,10 @@ JOBS: dict[str, list[str]] = {
         "scene.tolerance_deg=30",
         "scene.texels_per_unit=16",
     ],
-    # a folder dataset (the samples the first job wrote, as captured photos) with solver=hfs_photo
+    # a folder dataset (the samples the first job wrote, as captured photos: several views,
+    # so a tile) with the default solver
     "folder_photo_fast": [
         "dataset=folder",
-        "solver=hfs_photo",
         "preset=fast",
         "dataset.path={run}/stones_glossy_fast/samples",
         "dataset.downsample=1",

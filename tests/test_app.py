@@ -37,7 +37,7 @@ def test_default_config_is_the_embedded_synthetic_material():
     assert isinstance(cfg, config.Config)
     assert isinstance(cfg.dataset, config.SyntheticDataset)
     assert cfg.stages == ["dataset", "hfs", "btfsynth"] and cfg.dataset.family == "stones"
-    assert isinstance(cfg.solver, config.SolverConfig) and cfg.solver.method == "hfs"
+    assert isinstance(cfg.solver, config.SolverConfig) and cfg.solver.method == "auto"
 
 
 @pytest.mark.parametrize("group", ["synthetic", "heightmap", "folder"])
@@ -216,7 +216,7 @@ def test_folder_dataset_downsamples_by_block_averages(tmp_path):
 def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
     fitted = []
     recover = hfs.recover
-    monkeypatch.setattr(hfs, "recover", lambda s, sc: fitted.append(s.images.shape[-2:]) or recover(s, sc))
+    monkeypatch.setattr(hfs, "recover", lambda s, sc, **kw: fitted.append(s.images.shape[-2:]) or recover(s, sc, **kw))
     job = _btf_job("dataset.size=[40,48]", "btfsynth.method=auto", "btfsynth.holdout=3", "btfsynth.select_crop=24")
     chosen = pipeline.run(job, tmp_path)["stages"]["btfsynth"]
     assert fitted == [(40, 48), (24, 24)]  # the hfs stage's whole fit, then auto's refit on the crop

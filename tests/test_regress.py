@@ -490,7 +490,7 @@ def test_every_suite_entry_composes_with_the_schema():
             assert Path(ds.height).is_file()
         else:
             assert plain.suite.requires == [ds.path] and ds.path.endswith(name)
-            assert plain.solver.shadow_weight == 0.5  # solver=hfs_photo
+            assert plain.solver.method == "auto" and plain.dataset.capture == "auto"  # recognised as objects
     families = {app.to_config(c).dataset.family for c in cfgs if c.dataset.kind == "synthetic"}
     assert families == {"stones", "bumps", "cracks", "weave", "grooves"}
     assert {app.to_config(c).dataset.kind for c in cfgs} == {"synthetic", "heightmap", "folder"}

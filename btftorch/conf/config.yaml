@@ -5,7 +5,7 @@ defaults:
   - btftorch_schema
   - dataset: synthetic
   - render: default
-  - solver: hfs
+  - solver: auto
   - heightsynth: default
   - btfsynth: default
   - scene: default

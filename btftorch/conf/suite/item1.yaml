@@ -6,17 +6,14 @@
 # listed as a skip with the note below, not a failed sweep.
 defaults:
   - override /dataset: folder
-  - override /solver: hfs_photo
 dataset:
   path: ${oc.env:BTFTORCH_DATA,../shared/data}/rti/item1
   mask: null
   isotropic: true
   # kept out of every stage and predicted by the BTF: the job's held-out PSNR
   holdout: 8
-# A captured object, not a rectified tile: its lights are absolute, so a sample rotated to
-# another azimuth shows the wrong image (isotropy holds for the material, not the object).
-btfsynth:
-  rotate: false
+# One fixed view: recognised as a captured object (dataset.capture=auto), so the solver is
+# per-pixel photometric stereo with a free boundary and references are not rotated.
 stages: [dataset, hfs, heightsynth, btfsynth]
 suite:
   entry: item1
