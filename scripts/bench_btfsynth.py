@@ -10,7 +10,7 @@ Parts (--part, default all):
   pixels in cast shadow in the truth. Families: stones and cracks (isotropic), grooves
   (anisotropic: no rotation).
 - real: the RTI captures of ../shared/data/rti (item1, item6; halved), --real-inputs lights
-  spread over the set as samples (hfs_photo preset), the other lights held out.
+  spread over the set as samples (the former hfs_photo preset), the other lights held out.
 - speed: time per 256 x 256 image (template, references, copying) for k = 1 and 3, and the
   whole ubo81 x ubo81 BTF at --full-size with and without the isotropic economy (peak RSS).
 - sweep: held-out PSNR against time per image over block sizes, k and methods (stones).

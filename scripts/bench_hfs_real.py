@@ -48,14 +48,10 @@ def spread_lights(lights: torch.Tensor, count: int, seed: int) -> torch.Tensor:
 
 
 def photo_options() -> hfs.HfsOptions:
-    """The solver=hfs_photo preset as shipped (btftorch/conf/solver/hfs_photo.yaml over HfsOptions)."""
-    from dataclasses import fields
-
-    from omegaconf import OmegaConf
-
-    preset = OmegaConf.load(ROOT / "btftorch" / "conf" / "solver" / "hfs_photo.yaml")
-    names = {f.name for f in fields(hfs.HfsOptions)}
-    return hfs.HfsOptions(**{k: v for k, v in OmegaConf.to_container(preset).items() if k in names})
+    """The former solver=hfs_photo preset (looser classes, milder outlier weights), removed in
+    issue 17 when the default became right on real captures; kept here so the figures it made
+    in BENCHMARKS.md can be reproduced."""
+    return hfs.HfsOptions(shadow_ratio=0.2, highlight_margin=0.3, shadow_weight=0.5, highlight_weight=0.5)
 
 
 def relight_psnr(height, albedo, configs, photos, brdf: Brdf = Brdf()) -> float:
