@@ -45,6 +45,7 @@ from .metrics import masked_psnr, psnr, ssim, ssim_map
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
 from .render import render
 from .samplesets import SampleSet, sample_names, write_manifest
+from .transfer import coverage_of, model_renders, transfer, transfer_weights
 from .viz import contact_sheet
 
 if TYPE_CHECKING:
@@ -52,7 +53,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-METHODS = ("blockcopy", "nearest", "blend", "render")
+METHODS = ("blockcopy", "nearest", "blend", "render", "transfer")
 MODES = ("reconstruct", "synthesize")
 SHADINGS = ("template", "reference")
 
@@ -88,6 +89,7 @@ def synthesize_btf(
     height: torch.Tensor | None = None,
     albedo: torch.Tensor | None = None,
     brdf: Brdf = Brdf(),
+    normals: torch.Tensor | None = None,
     method: str = "blockcopy",
     mode: str = "reconstruct",
     k: int = 3,
@@ -107,9 +109,12 @@ def synthesize_btf(
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
     images (N, C, H', W') with configs (N, 4) radians; height (H, W) texels (for the template,
-    and for method "render" with albedo (C, H, W)); brdf: the material's fitted lobe, used by
-    the template and the render. Methods: "blockcopy" (the paper), "nearest", "blend",
-    "render" (see the module docstring).
+    and for methods "render" and "transfer" with albedo (C, H, W)); brdf: the material's
+    fitted lobe, used by the template and the render; normals (3, H, W): per-pixel normals
+    that shade the template and the render in place of the height's (the height still casts
+    the shadows). Methods: "blockcopy" (the paper), "nearest", "blend", "render", "transfer"
+    (the samples registered through the recovered geometry, :mod:`btftorch.transfer`; its
+    references are never rotated: registration needs the same surface point).
 
     mode: "reconstruct" (the captured surface: height and samples the same size, H' = H) or
     "synthesize" (a new surface, any size; blockcopy and render only; blocks are searched
@@ -144,7 +149,7 @@ def synthesize_btf(
         )
     check_targets(targets)
     n, c, h, w = images.shape
-    needs_height = method in ("blockcopy", "render")
+    needs_height = method in ("blockcopy", "render", "transfer")
     if needs_height and height is None:
         raise BtfInputError(f"btfsynth.method={method} needs a height map (run the hfs stage first)")
     if mode == "reconstruct" and needs_height and tuple(height.shape) != (h, w):
@@ -152,20 +157,27 @@ def synthesize_btf(
             f"the height map is {tuple(height.shape)} but the samples are {h} x {w}: "
             "in reconstruct mode they must be the same size"
         )
-    if mode == "synthesize" and not needs_height:
+    if normals is not None and (height is None or tuple(normals.shape) != (3, *height.shape)):
+        raise BtfInputError(f"normals must be (3, H, W) of the height map, got {tuple(normals.shape)}")
+    if mode == "synthesize" and (not needs_height or method == "transfer"):
         raise BtfInputError(
             f"btfsynth.method={method} copies the captured surface and cannot make a new one: "
             "use blockcopy or render in synthesize mode"
         )
-    if method == "render" and albedo is None:
-        raise BtfInputError("btfsynth.method=render needs the recovered albedo (run the hfs stage first)")
+    if method in ("render", "transfer") and albedo is None:
+        raise BtfInputError(f"btfsynth.method={method} needs the recovered albedo (run the hfs stage first)")
     size = tuple(height.shape) if needs_height else (h, w)
     if mode == "synthesize":
         search_radius = None  # a new surface's texels have no place in the samples: search them all
     made = targets
     if economy:
         made, inverse, rotation, mirrored = canonical_configs(targets)
-    refs = reference_set(made, configs, k=1 if method == "nearest" else k, isotropic=rotate)
+    refs = reference_set(
+        made,
+        configs,
+        k=min(k + 1, n) if method == "transfer" else 1 if method == "nearest" else k,
+        isotropic=rotate and method != "transfer",
+    )
     warnings = [m for m in [check_coverage(refs, max_distance=max_distance)] if m]
     batches = _batches(
         made,
@@ -174,6 +186,9 @@ def synthesize_btf(
         height=height,
         albedo=albedo,
         brdf=brdf,
+        normals=normals,
+        sample_configs=configs,
+        max_distance=max_distance,
         method=method,
         periodic=periodic,
         block_sizes=block_sizes,
@@ -215,6 +230,9 @@ def _batches(
     height,
     albedo,
     brdf,
+    normals,
+    sample_configs,
+    max_distance,
     method,
     periodic,
     block_sizes,
@@ -231,10 +249,34 @@ def _batches(
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
     template_albedo = torch.ones(1, *size) if albedo is None or method != "blockcopy" else to_gray(albedo.clamp_min(0))
+    model = None
+    if method == "transfer":  # the model at every sample, once
+        model = model_renders(height, albedo, sample_configs, brdf=brdf, normals=normals, periodic=periodic)
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)))
-        if method == "render":
-            yield index, render(height, albedo, targets32[index], brdf=brdf, boundary=boundary).images
+        if method in ("render", "transfer"):
+            made = render(height, albedo, targets32[index], brdf=brdf, normals=normals, boundary=boundary)
+            if method == "render":
+                yield index, made.images
+            else:
+                coverage = coverage_of(refs.distance[index, 0], max_distance)
+                # k + 1 references were found: the last only tapers the weights.
+                distance = refs.distance[index]
+                if distance.shape[1] == 1:
+                    distance = torch.cat((distance, 2 * distance + 1), 1)
+                yield (
+                    index,
+                    transfer(
+                        made,
+                        refs.index[index, : distance.shape[1] - 1],
+                        transfer_weights(distance),
+                        coverage,
+                        images,
+                        model,
+                        sample_configs,
+                        periodic=periodic,
+                    ),
+                )
             continue
         templates = glossy = None
         if method == "blockcopy":
@@ -244,6 +286,7 @@ def _batches(
                 torch.cat((template_albedo, torch.zeros(1, *size))),
                 targets32[index],
                 brdf=brdf,
+                normals=normals,
                 boundary=boundary,
             ).images
             templates = both[:, :1]
@@ -289,6 +332,10 @@ def _gain(copied: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
 
 #: What ``method="auto"`` chooses among: (method, shading) pairs.
 AUTO_CANDIDATES = (("blockcopy", "template"), ("blockcopy", "reference"), ("blend", "template"), ("render", "template"))
+#: ... and on an object capture (one fixed view), the registered transfer too: measured there
+#: (BENCHMARKS.md, real captures) 1.2-2.8 dB above the render. On tiles it is a method to ask
+#: for; it joins auto there once the independent-truth suite (issue 18) has measured it.
+OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
 
 
 def select_method(
@@ -312,6 +359,8 @@ def select_method(
     Returns the winner and the score of every candidate ("method/shading": dB).
     """
     pool = [c for c in candidates if mode == "reconstruct" or c[0] in ("blockcopy", "render")]
+    if options.get("height") is None or options.get("albedo") is None:
+        pool = [c for c in pool if c[0] != "transfer"]
     options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False}
     scores: dict[str, float] = {}
     for method, shading in pool:
@@ -375,8 +424,16 @@ def choose_method(
         keep
     )
     fit = hfs.recover(kept, solver, capture=capture)
-    trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf, "periodic": periodic}
-    return select_method(kept.images, kept.configs, images[held], samples.configs[held], **trial)
+    trial = {
+        **options,
+        "height": fit.height,
+        "albedo": fit.albedo,
+        "brdf": fit.brdf,
+        "normals": fit.normals,
+        "periodic": periodic,
+    }
+    candidates = OBJECT_CANDIDATES if capture == "object" else AUTO_CANDIDATES
+    return select_method(kept.images, kept.configs, images[held], samples.configs[held], candidates=candidates, **trial)
 
 
 @dataclass
@@ -434,6 +491,7 @@ def run(
         height=height,
         albedo=albedo,
         brdf=recovered.brdf,
+        normals=recovered.normals if bc.mode == "reconstruct" else None,
         isotropic=inputs.isotropic,
         periodic=periodic,
         **synthesis_options(bc),
@@ -494,7 +552,7 @@ def run(
     elapsed = time.perf_counter() - t0
     figures["time_synthesis_s"] = elapsed
     figures["time_per_image_s"] = elapsed / max(1, int(todo.sum()))
-    size = tuple(height.shape) if method in ("blockcopy", "render") else tuple(samples.images.shape[-2:])
+    size = tuple(height.shape) if method in ("blockcopy", "render", "transfer") else tuple(samples.images.shape[-2:])
     return BtfsynthOutputs(names, wanted, bc.mode, method, shading, options, (samples.images.shape[1], *size), figures)
 
 
@@ -580,14 +638,28 @@ def score(
     return accuracy
 
 
-def score_heldout(outputs: BtfsynthOutputs, samples: SampleSet, held: SampleSet) -> dict | None:
+def score_heldout(
+    outputs: BtfsynthOutputs, samples: SampleSet, held: SampleSet, *, folder: Path | None = None
+) -> dict | None:
     """PSNR and SSIM of the captures `held` (kept out of every stage) predicted from `samples`
-    the way the BTF was made: real data has no truth BTF. None in synthesize mode."""
+    the way the BTF was made: real data has no truth BTF. None in synthesize mode. Where the
+    BTF in `folder` holds every held-out configuration (e.g. configs = the held-out lights),
+    its images are the prediction; otherwise they are made."""
     if outputs.mode != "reconstruct":
         return None
-    predicted = synthesize_btf(
-        held.configs, samples.images, samples.configs, method=outputs.method, shading=outputs.shading, **outputs.options
-    )[0].clamp(0, 1)
+    gap = (held.configs[:, None].double() - outputs.targets[None].double()).abs().amax(2)  # (held, targets)
+    closest, at = gap.min(1) if gap.numel() else (torch.ones(len(held)), torch.zeros(len(held), dtype=torch.long))
+    if folder is not None and bool((closest < 1e-6).all()):
+        predicted = torch.stack([read_exr(folder / outputs.names[i]) for i in at.tolist()]).clamp(0, 1)
+    else:
+        predicted = synthesize_btf(
+            held.configs,
+            samples.images,
+            samples.configs,
+            method=outputs.method,
+            shading=outputs.shading,
+            **outputs.options,
+        )[0].clamp(0, 1)
     captured, mask = held.images.clamp(0, 1), held.mask
     return {
         "psnr_db": psnr(predicted, captured) if mask is None else masked_psnr(predicted, captured, mask),

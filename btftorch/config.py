@@ -103,6 +103,7 @@ class BtfsynthMethod(Choice):
     nearest = "nearest"
     blend = "blend"
     render = "render"
+    transfer = "transfer"
 
 
 class Shading(Choice):

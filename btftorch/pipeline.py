@@ -125,7 +125,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, state: RunState) -> dict:
     )
     accuracy = btfsynth.score(folder, outputs, dataset.truth_btf, dataset.truth_shadow)
     if accuracy is None and dataset.heldout is not None:
-        accuracy = btfsynth.score_heldout(outputs, dataset.data.samples, dataset.heldout)
+        accuracy = btfsynth.score_heldout(outputs, dataset.data.samples, dataset.heldout, folder=folder)
     if accuracy is not None:
         outputs.figures["accuracy"] = accuracy
     return outputs.figures

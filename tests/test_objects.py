@@ -15,7 +15,7 @@ from btftorch import app, datasets, hfs, io, pipeline, samplesets
 from btftorch.config import SolverConfig
 from btftorch.errors import BtfInputError
 from btftorch.heightfield import height_slopes
-from btftorch.metrics import angular_error, normals_from_height
+from btftorch.metrics import angular_error, masked_psnr, normals_from_height
 from btftorch.render import render
 from btftorch.samplesets import SampleSet
 
@@ -236,3 +236,31 @@ def test_lights_and_holdout_together_are_refused_before_any_stage(tmp_path):
     cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'dome'}", "dataset.lights=20"]))
     with pytest.raises(BtfInputError, match="12 captures"):
         pipeline.run(cfg, tmp_path / "run2")
+
+
+def test_the_held_out_captures_are_scored_on_the_btf_itself_when_it_holds_them(tmp_path):
+    _diligent_folder(tmp_path / "dome")
+    configs = _fixed_view(TWELVE)
+    kept, held = datasets.spread_lights(configs, 8, seed=0)
+    rows = ["theta_l,phi_l,theta_v,phi_v"] + [
+        ",".join(f"{v:.12f}" for v in row) for row in torch.rad2deg(configs[held]).tolist()
+    ]
+    (tmp_path / "held.csv").write_text("\n".join(rows) + "\n")
+    cfg = app.to_config(
+        _compose(
+            [
+                "dataset=folder",
+                f"dataset.path={tmp_path / 'dome'}",
+                "dataset.lights=8",
+                f"configs={tmp_path / 'held.csv'}",
+                "btfsynth.method=render",
+            ]
+        )
+    )
+    metrics = pipeline.run(cfg, tmp_path / "run")
+    btf = samplesets.read_sampleset(tmp_path / "run" / "btfsynth" / "btf")
+    captured = samplesets.read_sampleset(tmp_path / "dome")
+    order = [int((btf.configs - c).abs().amax(1).argmin()) for c in captured.configs[held]]
+    predicted = btf.images[order].clamp(0, 1)
+    expected = masked_psnr(predicted, captured.images[held].clamp(0, 1), captured.mask)
+    assert metrics["stages"]["btfsynth"]["accuracy"]["psnr_db"] == pytest.approx(expected, abs=1e-4)

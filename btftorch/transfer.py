@@ -1,0 +1,169 @@
+"""Registered transfer: captured samples carried to a wanted configuration through the
+recovered geometry, so that what the samples saw (and the model misses) reaches the BTF.
+
+For a wanted configuration C and each of its reference samples r (the nearest by the plain
+configuration distance, not rotated: registration needs the same surface point):
+
+1. the surface point P each output pixel sees: the hit of its view ray on the recovered
+   height (the renderer's, rectified as CONVENTIONS: the ray through the pixel's point of
+   the reference plane z = 0);
+2. where P appears in the reference: the point of the reference plane its view ray (toward
+   the reference's viewer) crosses, p_r = P_xy - P_z (w_x, w_y) / w_z (rows go down);
+3. whether P is what the reference shows there (visibility: the reference's own hit at p_r
+   within VISIBLE_TEXELS of P, softly);
+4. the reference's captured value at p_r times the model's change of configuration,
+   (M_C(P) + e) / (M_r(P) + e), the model being the render of the recovery (height, albedo,
+   lobe, and the per-pixel normals where the solver made them; cast shadows included);
+   a reference is trusted less as the change grows (:data:`CHANGE_SCALE`, in log ratio);
+5. the references blended by their configuration weights (continuous as the target moves),
+   and the render itself mixed in with a weight that grows from 0 at a captured
+   configuration to FALLBACK_WEIGHT at the coverage distance: where no reference sees a
+   point, or the change is large, the result falls back smoothly to the render.
+
+At a captured configuration the nearest reference is that sample with all the weight, its
+point is the pixel itself and the change is 1: the sample is reproduced.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .brdf import Brdf
+from .geometry import config_directions
+from .heightfield import bilinear
+from .render import RenderResult, render
+
+#: The 3D distance (texels) at which a reference's hit no longer counts as the same point.
+VISIBLE_TEXELS = 0.75
+#: A reference's weight falls as exp(-(log change / CHANGE_SCALE)^2).
+CHANGE_SCALE = 1.0
+#: The render's weight beside references of total weight 1, at the coverage distance.
+FALLBACK_WEIGHT = 0.1
+#: e in the model's change, as a share of the model's mean radiance: keeps the change finite
+#: in shadow (measured on the RTI captures: 0.02 lets shadowed references blow up, 0.2 not).
+RATIO_FLOOR = 0.2
+
+
+def model_renders(
+    height: torch.Tensor,
+    albedo: torch.Tensor,
+    configs: torch.Tensor,
+    *,
+    brdf: Brdf = Brdf(),
+    normals: torch.Tensor | None = None,
+    periodic: bool = True,
+    chunk: int = 8,
+) -> RenderResult:
+    """The model (render of the recovery) at configs (N, 4) radians: images and hits."""
+    parts = [
+        render(
+            height,
+            albedo,
+            configs[i : i + chunk].to(torch.float32),
+            brdf=brdf,
+            normals=normals,
+            boundary="periodic" if periodic else "clamp",
+        )
+        for i in range(0, len(configs), chunk)
+    ]
+    return RenderResult(
+        images=torch.cat([p.images for p in parts]),
+        hit=torch.cat([p.hit for p in parts]),
+        shadow=torch.cat([p.shadow for p in parts]),
+        steps=max(p.steps for p in parts),
+    )
+
+
+def seen_at(hit: torch.Tensor, views: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where surface points hit (b, 3, P) (column, row, height) appear in rectified images of
+    view directions views (b, 3): (column, row) (b, P) on the reference plane.
+
+    >>> col, row = seen_at(torch.tensor([[[4.0], [2.0], [1.0]]]), torch.tensor([[0.6, 0.0, 0.8]]))
+    >>> col.item(), row.item()
+    (3.25, 2.0)
+    """
+    slope_x = views[:, 0] / views[:, 2]
+    slope_y = views[:, 1] / views[:, 2]
+    col = hit[:, 0] - hit[:, 2] * slope_x[:, None]
+    row = hit[:, 1] + hit[:, 2] * slope_y[:, None]
+    return col, row
+
+
+def transfer(
+    target: RenderResult,
+    nearest: torch.Tensor,
+    weights: torch.Tensor,
+    coverage: torch.Tensor,
+    images: torch.Tensor,
+    model: RenderResult,
+    sample_configs: torch.Tensor,
+    *,
+    periodic: bool = True,
+) -> torch.Tensor:
+    """Images (b, C, H, W) at b targets from the captured `images` (N, C, H, W).
+
+    target: the model at the targets (images, hits); nearest (b, k) sample indices and their
+    weights (b, k) (summing to 1); coverage (b,) in [0, 1]: 0 at a captured configuration,
+    1 at or beyond the coverage distance (scales the render's weight); model: the model at
+    the samples' configurations sample_configs (N, 4) radians.
+    """
+    b, c, h, w = target.images.shape
+    views = config_directions(sample_configs.to(torch.float64))[1].to(torch.float32)
+    floor = RATIO_FLOOR * float(model.images.mean().clamp_min(1e-6))
+    # One field per sample: captured value, model value, the sample's own hit (unwrapped).
+    fields = torch.cat((images, model.images, model.hit), 1).permute(0, 2, 3, 1).contiguous()
+    fallback = FALLBACK_WEIGHT * coverage.to(torch.float32)
+    num = fallback[:, None, None] * target.images.reshape(b, c, -1)
+    den = fallback[:, None].expand(b, h * w).clone()
+    point = target.hit.reshape(b, 3, -1)
+    for j in range(nearest.shape[1]):
+        ref = nearest[:, j]
+        col, row = seen_at(point, views[ref])
+        if not periodic:
+            col, row = col.clamp(0, w - 1), row.clamp(0, h - 1)
+        layer = ref[:, None].expand(b, h * w).reshape(-1)
+        got = bilinear(fields, col.reshape(-1), row.reshape(-1), layer).reshape(b, h * w, -1).permute(0, 2, 1)
+        captured, modelled, seen = got[:, :c], got[:, c : 2 * c], got[:, 2 * c :]
+        gap = seen - point
+        if periodic:  # hits are unwrapped: compare them modulo the tile
+            gap[:, 0] = torch.remainder(gap[:, 0] + w / 2, w) - w / 2
+            gap[:, 1] = torch.remainder(gap[:, 1] + h / 2, h) - h / 2
+        visible = torch.exp(-(gap.square().sum(1) / VISIBLE_TEXELS**2))
+        # Clamped: a noisy recovery's albedo may dip below 0, and a change must stay positive.
+        change = (target.images.reshape(b, c, -1).clamp_min(0) + floor) / (modelled.clamp_min(0) + floor)
+        trust = torch.exp(-(change.mean(1).log() / CHANGE_SCALE).square())
+        weight = weights[:, j, None].to(torch.float32) * visible * trust
+        num += weight[:, None] * captured * change
+        den += weight
+    # Nothing trusted and no fallback (a captured configuration whose point no reference
+    # sees): the render.
+    empty = den <= 1e-6
+    out = torch.where(empty[:, None], target.images.reshape(b, c, -1), num / den.clamp_min(1e-6)[:, None])
+    return out.reshape(b, c, h, w)
+
+
+def transfer_weights(distance: torch.Tensor) -> torch.Tensor:
+    """Weights (b, k) of the k nearest references from sorted distances (b, k + 1) (the last:
+    the first sample left out): inverse-square in distance, tapered by (1 - d / d_next) so
+    that a reference's weight reaches 0 as it leaves the set (continuous as the target
+    moves); an exact match takes all the weight.
+
+    >>> [round(x, 4) for x in transfer_weights(torch.tensor([[0.1, 0.2, 0.4]]))[0].tolist()]
+    [0.8571, 0.1429]
+    """
+    kept, nxt = distance[:, :-1], distance[:, -1:]
+    taper = (1 - kept / nxt.clamp_min(1e-12)).clamp_min(0)
+    raw = taper / kept.square().clamp_min(1e-18)
+    exact = kept[:, :1] <= 1e-9
+    raw = torch.where(exact, (kept <= 1e-9).to(raw.dtype), raw)
+    total = raw.sum(1, keepdim=True)
+    return torch.where(total > 0, raw / total.clamp_min(1e-30), torch.full_like(raw, 1.0 / kept.shape[1]))
+
+
+def coverage_of(distance: torch.Tensor, max_distance: float) -> torch.Tensor:
+    """(b,) in [0, 1]: the nearest reference's configuration distance (b,) over max_distance,
+    smoothly (sin^2 ramp), 0 at a captured configuration."""
+    x = (distance / max(max_distance, 1e-9)).clamp(0, 1)
+    return torch.sin(x * math.pi / 2).square()

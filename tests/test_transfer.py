@@ -1,0 +1,108 @@
+"""Registered transfer (btftorch.transfer): samples carried through the recovered geometry.
+Known answers: a captured configuration reproduces its sample, the result moves continuously
+between samples, and it carries what the model misses (a lobe the recovery does not have)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from btftorch import btfsynth, datasets
+from btftorch.brdf import Brdf
+from btftorch.errors import BtfInputError
+from btftorch.metrics import psnr
+from btftorch.render import render
+
+
+def _material(size: int = 32, *, specular: float = 0.0):
+    truth = datasets.synthetic_truth("stones", (size, size), seed=1)
+    truth.brdf = Brdf(specular=specular, roughness=0.2)
+    return truth
+
+
+def _configs(rows) -> torch.Tensor:
+    return torch.deg2rad(torch.tensor(rows, dtype=torch.float64))
+
+
+SAMPLES = _configs(
+    [[30, 0, 0, 0], [40, 90, 20, 45], [50, 180, 30, 200], [35, 270, 10, 120], [60, 45, 40, 300], [45, 135, 25, 10]]
+)
+
+
+def _transfer(truth, samples_images, targets, *, brdf=None):
+    return btfsynth.synthesize_btf(
+        targets,
+        samples_images,
+        SAMPLES,
+        height=truth.height,
+        albedo=truth.albedo,
+        brdf=truth.brdf if brdf is None else brdf,
+        method="transfer",
+        rotate=False,
+        k=3,
+    )[0]
+
+
+def test_a_captured_configuration_reproduces_its_sample():
+    truth = _material(specular=0.3)
+    images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    # The recovery has no lobe: the model is wrong, the sample still comes back as captured.
+    out = _transfer(truth, images, SAMPLES[[1, 4]], brdf=Brdf())
+    torch.testing.assert_close(out, images[[1, 4]], atol=2e-3, rtol=0)
+
+
+def test_the_transfer_moves_continuously_between_two_samples():
+    truth = _material()
+    images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    a, b = SAMPLES[1], SAMPLES[5]
+    path = torch.stack([a + (b - a) * t for t in torch.linspace(0, 1, 41, dtype=torch.float64)])
+    out = _transfer(truth, images, path)
+    # Pixels at occluding edges change surfaces as the view moves, in any BTF: measure the
+    # mean change a step against the render's own along the same path.
+    steps = (out[1:] - out[:-1]).abs().mean((1, 2, 3))
+    made = render(truth.height, truth.albedo, path.float(), brdf=truth.brdf).images
+    own = (made[1:] - made[:-1]).abs().mean((1, 2, 3))
+    assert steps.max() < 2 * own.max() + 2e-3, (steps.max(), own.max())
+    assert steps.max() < 0.25 * (out[-1] - out[0]).abs().mean()
+
+
+def test_it_carries_a_lobe_the_model_misses_where_the_render_cannot():
+    truth = _material(specular=0.5)
+    images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    # Targets a few degrees from the samples: the captured gloss is nearly the same there.
+    near = SAMPLES[[0, 2, 3]] + torch.deg2rad(torch.tensor([4.0, 6.0, 0.0, 0.0], dtype=torch.float64))
+    wanted = render(truth.height, truth.albedo, near.float(), brdf=truth.brdf).images
+    lambert = Brdf()
+    carried = _transfer(truth, images, near, brdf=lambert)
+    rendered = render(truth.height, truth.albedo, near.float(), brdf=lambert).images
+    assert psnr(carried, wanted) > psnr(rendered, wanted) + 5, (psnr(carried, wanted), psnr(rendered, wanted))
+
+
+def test_the_transfer_needs_the_captured_surface():
+    truth = _material()
+    images = render(truth.height, truth.albedo, SAMPLES.float()).images
+    with pytest.raises(BtfInputError, match="cannot make a new one"):
+        btfsynth.synthesize_btf(
+            SAMPLES[:1], images, SAMPLES, height=truth.height, albedo=truth.albedo, method="transfer", mode="synthesize"
+        )
+    with pytest.raises(BtfInputError, match="needs the recovered albedo"):
+        btfsynth.synthesize_btf(SAMPLES[:1], images, SAMPLES, height=truth.height, method="transfer")
+
+
+def test_auto_scores_the_transfer_among_its_candidates():
+    truth = _material()
+    images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    best, scores = btfsynth.select_method(
+        images[:4],
+        SAMPLES[:4],
+        images[4:],
+        SAMPLES[4:],
+        candidates=btfsynth.OBJECT_CANDIDATES,
+        height=truth.height,
+        albedo=truth.albedo,
+        rotate=False,
+    )
+    assert "transfer/template" in scores and all(math.isfinite(v) for v in scores.values())
+    assert scores["/".join(best)] == max(scores.values())
