@@ -38,7 +38,7 @@ from . import __version__, hfs
 from .blockcopy import block_copy, to_gray
 from .brdf import Brdf
 from .config import BtfsynthConfig, SolverConfig
-from .datasets import holdout_split, parse_configs
+from .datasets import auto_holdout, holdout_split, parse_configs
 from .errors import BtfInputError
 from .io import read_exr, write_exr, write_image
 from .metrics import masked_psnr, psnr, ssim, ssim_map
@@ -403,15 +403,17 @@ def synthesis_options(bc: BtfsynthConfig) -> dict:
 def choose_method(
     samples: SampleSet, bc: BtfsynthConfig, solver: SolverConfig, options: dict, *, capture: str = "tile"
 ) -> tuple[tuple[str, str], dict]:
-    """btfsynth.method=auto: hold out btfsynth.holdout samples, recover the height from the
+    """btfsynth.method=auto: hold out :func:`auto_holdout` samples, recover the height from the
     others with the same solver, and take the candidate that predicts the held-out ones best
     (reconstruct mode; a new surface has no held-out truth and follows a fixed rule). All of
     it on the central btfsynth.select_crop texels, where the sample is larger. options: the
     keywords of :func:`synthesize_btf` for the whole surface."""
     # The solver needs 3 samples of its own.
-    keep, held = holdout_split(samples.configs, min(bc.holdout, len(samples) - 3))
+    keep, held = holdout_split(samples.configs, auto_holdout(bc.holdout, len(samples), capture=capture))
     images, mask, periodic = samples.images, samples.mask, options["periodic"]
-    crop = bc.select_crop
+    # A tile is stationary, so its centre stands for it; an object is not (item1's centre
+    # picked block copying, the whole image the transfer, 1 dB better on the other lights).
+    crop = bc.select_crop if capture == "tile" else None
     if crop is not None:
         h, w = images.shape[-2:]
         if h > crop or w > crop:

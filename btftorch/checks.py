@@ -23,7 +23,7 @@ from omegaconf import MISSING
 
 from . import config as schemas
 from .config import COMPILE_CHOICES, Config
-from .datasets import parse_configs, sample_configs
+from .datasets import auto_holdout, parse_configs, sample_configs
 from .errors import BtfInputError
 from .io import image_size
 from .samplesets import SampleSet, sampleset_shape
@@ -326,17 +326,13 @@ def _together(cfg: Config, warnings: list[str]) -> list[str]:
             )
         if "btfsynth" in stages and bc.k > count:
             p.append(f"btfsynth.k={bc.k} exceeds the {count} samples")
-        if (
-            "btfsynth" in stages
-            and bc.method == "auto"
-            and bc.mode == "reconstruct"
-            and count >= 4
-            and bc.holdout > count - MIN_LIGHTS
-        ):
-            warnings.append(
-                f"btfsynth.holdout={bc.holdout}: method auto holds out {count - MIN_LIGHTS} of the "
-                f"{count} samples (the solver keeps {MIN_LIGHTS})"
-            )
+        if "btfsynth" in stages and bc.method == "auto" and bc.mode == "reconstruct" and count >= 4:
+            held = auto_holdout(bc.holdout, count)
+            if held < bc.holdout:
+                warnings.append(
+                    f"btfsynth.holdout={bc.holdout}: method auto holds out {held} of the {count} samples "
+                    f"(the solver keeps {MIN_LIGHTS})"
+                )
         p += _block_sizes_fit(cfg, stages, (h, w))
     if "heightsynth" in stages and cfg.heightsynth.exemplar:
         p += _map_size("heightsynth.exemplar", cfg.heightsynth.exemplar, cfg.heightsynth.patch)

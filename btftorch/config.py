@@ -276,7 +276,7 @@ class BtfsynthConfig:
     surface of the heightsynth stage). method: auto (the best of btfsynth.AUTO_CANDIDATES at
     predicting left-out samples, `holdout` of them) | blockcopy | nearest | blend | render.
     select_crop: auto fits and scores on the central crop of at most this many texels a side
-    (None: the whole sample).
+    of a tile (None: the whole sample; an object capture is always scored whole).
     rotate: rotate references to the target (None: when the material is isotropic).
     economy: synthesize only distinct (theta_l, theta_v, |phi_l - phi_v|) and rotate.
     shard / num_shards: this job makes configurations shard, shard + n, shard + 2n, ...

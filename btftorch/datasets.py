@@ -404,6 +404,24 @@ def folder_dataset(
     )
 
 
+def auto_holdout(holdout: int, samples: int, *, capture: str = "tile") -> int:
+    """How many of `samples` method auto holds out: btfsynth.holdout, never more than leaves
+    the solver its 3, and on an object capture at most a quarter of them (at least 1).
+
+    Measured: on the RTI captures from 8 lights, holding out 4 fitted the per-pixel normals
+    to 4 lights and picked the render over the transfer, which predicts the other lights
+    2.8 dB (item6) better; holding out 2 picks the transfer. On a 6-sample synthetic tile
+    (the regression subset) holding out 1 picked a method 2.9 dB worse than holding out 3:
+    one held-out sample is too few to choose by, so tiles keep the larger share.
+
+    >>> auto_holdout(4, 24), auto_holdout(4, 6), auto_holdout(4, 8, capture="object")
+    (4, 3, 2)
+    """
+    if capture == "object":
+        return max(1, min(holdout, samples // 4, samples - 3))
+    return max(1, min(holdout, samples - 3))
+
+
 def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(kept, held out) indices of N samples (N, 4): `count` (at most N - 2) held out, evenly
     spread over the list, for choosing a method by how well it predicts them.

@@ -50,7 +50,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from _bench import ints, names, save_png, write_bytes, write_csv  # noqa: E402
 
-from btftorch import datasets, hfs, relight  # noqa: E402
+from btftorch import btfsynth, datasets, hfs, relight  # noqa: E402
 from btftorch.config import SolverConfig  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
 from btftorch.io import read_normal_map  # noqa: E402
@@ -211,6 +211,7 @@ def run_pipeline(folder: Path, held_configs: torch.Tensor, lights: int, seed: in
         f"configs={configs_file}",
         "stages=[dataset,hfs,btfsynth]",
         "overwrite=true",
+        "resume=false",
     ]
     with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
         cfg = app.to_config(compose(config_name="config", overrides=overrides))
@@ -282,6 +283,23 @@ def part_rti(args) -> list[dict]:
         )
         row = dict(base, method="render", **score(predicted, captured), time_s=t_rec + t_render)
         row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method)
+        mine.append(judged(row, 1.0))
+        predicted, t_transfer = timed(
+            lambda: btfsynth.synthesize_btf(
+                s.configs[held],
+                s.images[chosen],
+                s.configs[chosen],
+                height=rec.height,
+                albedo=rec.albedo,
+                brdf=rec.brdf,
+                normals=rec.normals,
+                method="transfer",
+                periodic=False,
+                rotate=False,
+            )[0]
+        )
+        row = dict(base, method="transfer", **score(predicted, captured), time_s=t_rec + t_transfer)
+        row.update(time_recover_s=t_rec, time_render_s=t_transfer, solver=rec.method)
         mine.append(judged(row, 1.0))
         result = run_pipeline(folder, s.configs[held], args.rti_lights, args.seed, out / "pipeline" / item)
         metrics = result["metrics"]

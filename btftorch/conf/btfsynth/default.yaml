@@ -10,14 +10,15 @@ configs: null
 # reconstruct: the captured surface (the hfs stage's height) | synthesize: the new surface of
 # the heightsynth stage, at its size
 mode: reconstruct
-# auto: whichever of blockcopy (template or reference shading), blend and render best predicts
-#   `holdout` held-out samples from a height recovered without them (synthesize mode: blockcopy
-#   with reference shading) | blockcopy (the method) | nearest | blend | render
+# auto: whichever of blockcopy (template or reference shading), blend, render and (on an object
+#   capture) transfer best predicts `holdout` held-out samples from a height recovered without
+#   them (synthesize mode: blockcopy with reference shading) | blockcopy (the method) | nearest |
+#   blend | render | transfer (the samples carried through the recovered geometry)
 method: auto
 holdout: 4
-# method=auto fits and scores on the central crop of at most this many texels a side (null: the
-# whole sample): the ranking needs a sample of the texture, not all of it, and the refit costs
-# in proportion to its texels
+# method=auto fits and scores a tile on its central crop of at most this many texels a side (null:
+# the whole sample): the ranking needs a sample of the texture, not all of it, and the refit
+# costs in proportion to its texels. An object capture is not a texture: it is scored whole.
 select_crop: 64
 # template: copied blocks keep their colour and take the template's shading | reference: verbatim
 shading: template
