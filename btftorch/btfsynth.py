@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 from tqdm import tqdm
 
-from . import __version__, hfs
+from . import __version__, hfs, hfs_solver
 from .blockcopy import block_copy, to_gray
 from .brdf import Brdf
 from .config import BtfsynthConfig, SolverConfig
@@ -446,7 +446,7 @@ class BtfsynthInputs:
 
     samples: SampleSet
     isotropic: bool
-    recovered: hfs.HfsResult
+    recovered: hfs_solver.HfsResult
     targets_deg: torch.Tensor
     spec: str
     synthesized: Surface | None = None

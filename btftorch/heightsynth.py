@@ -49,7 +49,7 @@ from .metrics import autocorrelation_distance, nearest_patches, texture_metrics
 from .viz import height_panels
 
 if TYPE_CHECKING:
-    from .hfs import HfsResult
+    from .hfs_solver import HfsResult
 
 __all__ = [
     "Synthesis",

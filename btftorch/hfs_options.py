@@ -1,4 +1,4 @@
-"""The options of height from shading (:func:`btftorch.hfs.solve`), apart from the solver.
+"""The options of height from shading (:func:`btftorch.hfs_solver.solve`), apart from the solver.
 
 A module of its own without torch, so that the config schemas (:mod:`btftorch.config`),
 which extend these options, load without torch.
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 @dataclass
 class HfsOptions:
-    """Weights and schedules of :func:`btftorch.hfs.solve`; every length is in texels of the
+    """Weights and schedules of :func:`btftorch.hfs_solver.solve`; every length is in texels of the
     finest level.
 
     levels > 1 solves coarse to fine; measured so far it helps a flat start but loses detail

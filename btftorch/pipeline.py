@@ -24,7 +24,7 @@ from .config import Config
 from .datasets import DatasetOutputs, parse_configs
 from .errors import BtfInputError
 from .heightsynth import Surface
-from .hfs import HfsResult
+from .hfs_solver import HfsResult
 from .io import remove_temporaries
 from .metrics import normals_from_height
 from .runs import (

@@ -42,7 +42,7 @@ from .viz import scene_panels
 
 if TYPE_CHECKING:
     from .datasets import GroundTruth
-    from .hfs import HfsResult
+    from .hfs_solver import HfsResult
 
 #: Largest theta (radians) looked up in the BTF: grazing views at silhouettes are clamped
 #: here (the renderer and the templates need theta < 90 degrees).

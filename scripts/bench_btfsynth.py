@@ -4,7 +4,7 @@
 Parts (--part, default all):
 - accuracy: reconstruct mode on synthetic families with ground truth. Per family: the truth
   (procedural height, per-feature albedo, a GGX lobe), --inputs sparse samples (random lights
-  up to 75 deg, views up to 60 deg, rectified), height, albedo and lobe recovered by hfs.solve
+  up to 75 deg, views up to 60 deg, rectified), height, albedo and lobe recovered by hfs_solver.solve
   (default options), and --heldout configurations drawn from ubo81 x ubo81 (seeded). Every
   method predicts them; PSNR and SSIM (kornia) against the truth's renders, and PSNR over the
   pixels in cast shadow in the truth. Families: stones and cracks (isotropic), grooves
@@ -43,7 +43,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from _bench import names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch import btfsynth, heightsynth, hfs, photometric, references  # noqa: E402
+from btftorch import btfsynth, heightsynth, hfs, hfs_solver, photometric, references  # noqa: E402
 from btftorch.blockcopy import to_gray  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth, ubo81_configs  # noqa: E402
@@ -135,7 +135,7 @@ def predict(
     t0 = time.perf_counter()
     if VARIANTS[label] is None:  # as the pipeline's method=auto: the height refitted without the held-out
         keep, held = btfsynth.holdout_split(configs, 4)
-        fit = hfs.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
+        fit = hfs_solver.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
         trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
         (method, shading), _ = btfsynth.select_method(
             samples[keep], configs[keep], samples[held], configs[held], **trial
@@ -167,7 +167,7 @@ def family_case(fam: str, size: int, inputs: int, heldout: int, seed: int):
     cfg_in = torch.deg2rad(random_configs(inputs, seed=seed + 1, max_theta_l=75, max_theta_v=60).double())
     samples = render(truth.height, truth.albedo, cfg_in.float(), brdf=spec["brdf"]).images
     t0 = time.perf_counter()
-    rec = hfs.solve(samples, cfg_in.float())
+    rec = hfs_solver.solve(samples, cfg_in.float())
     hfs_time = time.perf_counter() - t0
     targets = heldout_configs(heldout, seed + 2)
     ref = render(truth.height, truth.albedo, targets.float(), brdf=spec["brdf"])
@@ -230,7 +230,7 @@ def part_real(args) -> list[dict]:
         pick = spread_lights(photometric.light_matrix(configs.float()), args.real_inputs, args.seed)
         rest = torch.tensor([i for i in range(len(configs)) if i not in set(pick.tolist())])
         t0 = time.perf_counter()
-        rec = hfs.solve(images[pick], configs[pick].float(), opts=photo_options())
+        rec = hfs_solver.solve(images[pick], configs[pick].float(), opts=photo_options())
         hfs_time = time.perf_counter() - t0
         print(
             f"[{item}] {images.shape[-1]}x{images.shape[-2]}, {len(pick)} inputs, {len(rest)} held out, "

@@ -5,7 +5,7 @@ The issue's figures, on synthetic ground truth (procedural height, per-feature R
 fixed view theta_v = 0, lights uniform on a cap of the hemisphere, deterministic seeds):
 
 * accuracy (--part accuracy): for every family x case, the baseline (least-squares
-  photometric stereo + Frankot-Chellappa, photometric.baseline) and hfs.solve with the default
+  photometric stereo + Frankot-Chellappa, photometric.baseline) and hfs_solver.solve with the default
   HfsOptions, each timed, at --size from --images input images. Figures: mean and median
   angular error of the normals (degrees; normals of both heights by the renderer's central
   differences, every pixel), height RMSE (texels, each map's mean removed), and the
@@ -26,11 +26,11 @@ fixed view theta_v = 0, lights uniform on a cap of the hemisphere, deterministic
   at a time around the default (HfsOptions(), --images inputs): the L-BFGS iteration budget
   max_iter, the pyramid depth levels, and the number of input images (each count draws its
   own lights with the same seed, so the default count is the accuracy part's light set).
-  Time of hfs.solve against mean normal error; the baseline at every image count too.
+  Time of hfs_solver.solve against mean normal error; the baseline at every image count too.
   Target: --size 256 from 8 images in under 10 s.
 
 Times are wall-clock seconds of one call (median of --repeats) in this process, after an
-untimed warm-up solve on a small map; the baseline time is photometric.baseline alone (hfs.solve
+untimed warm-up solve on a small map; the baseline time is photometric.baseline alone (hfs_solver.solve
 runs its own baseline as a start, inside its time).
 
 * stability (--part stability): on --stability-family at --stability-size, one factor varied
@@ -75,7 +75,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import ints, names, save_png, write_csv  # noqa: E402
 
-from btftorch import hfs, photometric  # noqa: E402
+from btftorch import hfs, hfs_solver, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import perturb_lights, random_configs, synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
@@ -225,7 +225,7 @@ def warm_up() -> None:
     s = Scene("bumps", 32, 0, "uniform")
     images, cfg = s.inputs("gentle", 4)
     photometric.baseline(images, cfg)
-    hfs.solve(images, cfg, opts=hfs.HfsOptions(max_iter=3, stages=1))
+    hfs_solver.solve(images, cfg, opts=hfs.HfsOptions(max_iter=3, stages=1))
 
 
 # ----------------------------------------------------------------------------- accuracy
@@ -271,7 +271,7 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
                 noise=c["noise"],
             )
             (zb, rhob), tb, _ = timed(lambda: photometric.baseline(images, cfg), args.repeats)
-            res, ts, _ = timed(lambda: hfs.solve(images, cfg, opts=args.opts), args.repeats)
+            res, ts, _ = timed(lambda: hfs_solver.solve(images, cfg, opts=args.opts), args.repeats)
             base = dict(
                 meta,
                 method="baseline",
@@ -297,7 +297,7 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
                 target_met="" if target is None else ratio <= target,
                 baseline_at_floor=base["normal_mean_deg"] < args.error_floor,
                 iterations=len(res.energy),
-                outlier_fraction=(res.classes != hfs.NORMAL).float().mean().item(),
+                outlier_fraction=(res.classes != hfs_solver.NORMAL).float().mean().item(),
                 warnings=" | ".join(res.warnings),
             )
             rows += [base, ours]
@@ -365,7 +365,7 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
 def _time_line(part: str, args, median_s: float, max_s: float, images: int | None = None) -> str:
     images = args.images if images is None else images
     line = (
-        f"{part} time of hfs.solve ({args.size}x{args.size}, {images} images): median {median_s:.2f} s, "
+        f"{part} time of hfs_solver.solve ({args.size}x{args.size}, {images} images): median {median_s:.2f} s, "
         f"max {max_s:.2f} s"
     )
     if args.size == 256 and images == 8:
@@ -388,7 +388,7 @@ def write_accuracy_chart(path: Path, rows: list[dict], args, info: str) -> None:
         bl = [get[(f, "baseline")]["normal_mean_deg"] for f in fams]
         hf = [get[(f, "hfs")]["normal_mean_deg"] for f in fams]
         ax.bar([x - 0.2 for x in xs], bl, 0.4, color="0.6", label="baseline (LS PS + Frankot-Chellappa)")
-        bars = ax.bar([x + 0.2 for x in xs], hf, 0.4, color="C0", label="hfs.solve (default options)")
+        bars = ax.bar([x + 0.2 for x in xs], hf, 0.4, color="C0", label="hfs_solver.solve (default options)")
         target = case_target(case, args)
         for f, b in zip(fams, bars):
             r = get[(f, "hfs")]
@@ -458,7 +458,7 @@ def run_speed(args, common: dict) -> tuple[list[dict], list[str]]:
             warnings="",
         )
         try:
-            res, t, ts = timed(lambda: hfs.solve(images, cfg, opts=opts), args.repeats)
+            res, t, ts = timed(lambda: hfs_solver.solve(images, cfg, opts=opts), args.repeats)
             row.update(
                 time_s=t,
                 time_all_s=" ".join(f"{x:.3f}" for x in ts),
@@ -733,7 +733,7 @@ def run_stability(args, common: dict) -> tuple[list[dict], list[str]]:
                     if method == "baseline":
                         (z, rho), fitted = photometric.baseline(images, given), Brdf()
                     else:
-                        res = hfs.solve(images, given, opts=args.opts)
+                        res = hfs_solver.solve(images, given, opts=args.opts)
                         z, rho, fitted = res.height, res.albedo, res.brdf
                         row["warnings"] = " | ".join(res.warnings)
                 except BtfInputError as exc:
@@ -903,14 +903,14 @@ def main(argv=None) -> None:
             run_speed,
             SPEED_FIELDS,
             lambda path, rows, info: write_speed_chart(path, rows, args, info),
-            f"hfs.solve speed vs accuracy: {args.speed_family}/{args.speed_case}, {args.size}x{args.size}, "
+            f"hfs_solver.solve speed vs accuracy: {args.speed_family}/{args.speed_case}, {args.size}x{args.size}, "
             "one factor varied around the default",
         ),
         "stability": (
             run_stability,
             STAB_FIELDS,
             write_stability_chart,
-            f"stability of hfs.solve and the baseline: {args.stability_family} {args.stability_size}x"
+            f"stability of hfs_solver.solve and the baseline: {args.stability_family} {args.stability_size}x"
             f"{args.stability_size}, one factor varied around gentle / {args.images} images",
         ),
     }

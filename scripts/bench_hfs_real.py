@@ -25,7 +25,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from _bench import write_csv  # noqa: E402
 
-from btftorch import hfs, photometric  # noqa: E402
+from btftorch import hfs, hfs_solver, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
@@ -102,7 +102,7 @@ def main() -> None:
         )
         for name, opts in (("hfs", hfs.HfsOptions()), ("hfs_photo", photo_options())):
             t0 = time.perf_counter()
-            res = hfs.solve(images[pick], configs[pick], opts=opts)
+            res = hfs_solver.solve(images[pick], configs[pick], opts=opts)
             row[f"{name}_time_s"] = time.perf_counter() - t0
             row[f"{name}_psnr_db"] = relight_psnr(res.height, res.albedo, configs[rest], images[rest], res.brdf)
             row[f"{name}_outlier_share"] = (res.classes != 0).float().mean().item()

@@ -2,7 +2,7 @@
 """Benchmark of scene rendering with a BTF (btftorch/scene.py) against geometric ray casting.
 
 The material: the synthetic stones truth (--table x --table texels, per-feature albedo, GGX
-lobe 0.15 / 0.3), --inputs sparse samples, height, albedo and lobe recovered by hfs.solve.
+lobe 0.15 / 0.3), --inputs sparse samples, height, albedo and lobe recovered by hfs_solver.solve.
 Scenes: a sphere, a cylinder and a plane (perspective camera, distant light) at --size,
 --texels-per-unit texels per world unit, relief at true scale. The reference picture is
 surfaces.render_geometric of the TRUE relief and albedo; the BTF path traces the reference
@@ -37,7 +37,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import floats, names, save_png, write_csv  # noqa: E402
 
-from btftorch import hfs, scene, surfaces  # noqa: E402
+from btftorch import hfs_solver, scene, surfaces  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
 from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
 from btftorch.metrics import psnr, ssim  # noqa: E402
@@ -84,7 +84,7 @@ def main() -> None:
     truth = synthetic_truth("stones", (args.table, args.table), seed=args.seed, albedo="per_feature")
     cfg_in = torch.deg2rad(random_configs(args.inputs, seed=args.seed + 1, max_theta_l=75, max_theta_v=60).double())
     samples = render(truth.height, truth.albedo, cfg_in.float(), brdf=brdf).images
-    rec = hfs.solve(samples, cfg_in.float())
+    rec = hfs_solver.solve(samples, cfg_in.float())
     lod = surfaces.build_lod(truth.height, scale=args.texels_per_unit, amplitude=1 / args.texels_per_unit)
     camera = surfaces.Camera(position=(0.0, 0.0, 5.0), fov=math.radians(30))
     light = (

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from btftorch import hfs
+from btftorch import hfs_solver
 from btftorch.geometry import config_directions
 
 
@@ -45,10 +45,12 @@ def _problem(seed: int, views_deg: float):
 @pytest.mark.parametrize("glossy", [False, True])
 def test_the_energy_gradient_matches_finite_differences(views_deg, glossy):
     z, images, e, lights, views, weights, prior, smooth_w, hits = _problem(1, views_deg)
-    lobe = hfs.Lobe(0.3, 0.25, views) if glossy else None
+    lobe = hfs_solver.Lobe(0.3, 0.25, views) if glossy else None
 
     def energy(height):
-        data, smooth, _ = hfs.energy_terms(height, images, e, lights, weights, prior, 1e-3, smooth_w, 0.01, hits, lobe)
+        data, smooth, _ = hfs_solver.energy_terms(
+            height, images, e, lights, weights, prior, 1e-3, smooth_w, 0.01, hits, lobe
+        )
         return data + smooth
 
     assert torch.autograd.gradcheck(energy, (z.clone().requires_grad_(True),), eps=1e-6, atol=1e-6, rtol=1e-4)
@@ -63,7 +65,7 @@ def test_the_smoothness_term_alone_has_its_analytic_gradient():
     weights = torch.zeros(1, 8, 8, dtype=torch.float64)  # no data term
     images = torch.zeros(1, 1, 8, 8, dtype=torch.float64)
     lights = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
-    data, smooth, _ = hfs.energy_terms(
+    data, smooth, _ = hfs_solver.energy_terms(
         z,
         images,
         torch.ones(1, 1, dtype=torch.float64),

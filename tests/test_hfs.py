@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from btftorch import hfs, integration, photometric
+from btftorch import hfs, hfs_solver, integration, photometric
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.geometry import config_directions
@@ -47,7 +47,7 @@ def test_integration_inverts_the_renderers_normals():
 
 def test_plane_is_recovered_flat_from_a_flat_start():
     images = render(torch.zeros(16, 16), torch.full((1, 16, 16), 0.6), EIGHT).images
-    res = hfs.solve(images, EIGHT, opts=hfs.HfsOptions(init="flat"))
+    res = hfs_solver.solve(images, EIGHT, opts=hfs.HfsOptions(init="flat"))
     assert res.height.abs().max() < 1e-3
     torch.testing.assert_close(res.albedo, torch.full((1, 16, 16), 0.6), atol=1e-3, rtol=0)
 
@@ -55,7 +55,7 @@ def test_plane_is_recovered_flat_from_a_flat_start():
 def test_solve_keeps_a_sinusoid_and_energy_never_rises_within_a_stage():
     height = sinusoid()
     images = render(height, torch.full((1, 32, 32), 0.5), EIGHT).images
-    res = hfs.solve(images, EIGHT)
+    res = hfs_solver.solve(images, EIGHT)
     err = normal_error_stats(normals_from_height(res.height), normals_from_height(height))
     assert err["normal_mean_deg"] < 1.0
     assert torch.isfinite(res.height).all() and torch.isfinite(res.albedo).all()
@@ -74,24 +74,24 @@ def test_classification_marks_the_cast_shadow_of_a_box():
     grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
     images = render(height, albedo, grazing).images
     lights = photometric.light_matrix(grazing)
-    classes, weights = hfs.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
+    classes, weights = hfs_solver.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
     cast = render(height, albedo, grazing).shadow
     assert cast[0].sum() > 20
-    assert (classes[cast] == hfs.SHADOW).all()
+    assert (classes[cast] == hfs_solver.SHADOW).all()
     assert (weights[cast] == hfs.HfsOptions().shadow_weight).all()
     lit_flat = ~cast[0] & (height == 0) & (torch.arange(48)[None] < 12)
-    assert (classes[0][lit_flat] == hfs.NORMAL).all()
+    assert (classes[0][lit_flat] == hfs_solver.NORMAL).all()
 
 
 def test_too_few_or_coplanar_lights_fail_clearly():
     images = torch.rand(2, 1, 8, 8)
     with pytest.raises(BtfInputError, match="at least 3 lights"):
-        hfs.solve(images, configs((30, 0), (40, 90)))
+        hfs_solver.solve(images, configs((30, 0), (40, 90)))
     coplanar = configs((30, 0), (50, 0), (60, 180), (20, 180))
     images = torch.rand(4, 1, 8, 8)
     with pytest.raises(BtfInputError, match="coplanar"):
         photometric.baseline(images, coplanar)
-    res = hfs.solve(images, coplanar)
+    res = hfs_solver.solve(images, coplanar)
     assert any("coplanar" in w for w in res.warnings)
     assert torch.isfinite(res.height).all()
 
@@ -110,7 +110,7 @@ def test_trimmed_least_squares_ignores_cast_shadows_that_bias_the_baseline():
     trimmed_err = normal_error_stats(trimmed, truth)["normal_mean_deg"]
     assert plain_err > 1.0
     assert trimmed_err < 0.3 * plain_err
-    res = hfs.solve(images, grazing, opts=hfs.HfsOptions(init="robust", max_iter=10))
+    res = hfs_solver.solve(images, grazing, opts=hfs.HfsOptions(init="robust", max_iter=10))
     assert torch.isfinite(res.height).all()
 
 
@@ -120,11 +120,11 @@ def test_fit_lobe_recovers_the_renderers_glossy_lobe_and_refuses_one_on_lambert(
     lights, views = photometric.light_matrix(EIGHT), config_directions(EIGHT.double())[1].float()
     everything = torch.ones(8, 32, 32)
     glossy = render(height, albedo, EIGHT, brdf=Brdf(specular=0.3, roughness=0.25), shadows=False).images
-    lobe = hfs.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)
+    lobe = hfs_solver.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)
     assert lobe.roughness == pytest.approx(0.25, rel=0.15)
     assert lobe.specular == pytest.approx(0.3, rel=0.1)
     matte = render(height, albedo, EIGHT, shadows=False).images
-    assert hfs.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
+    assert hfs_solver.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
 
 
 def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
@@ -133,7 +133,7 @@ def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
     truth = normals_from_height(height)
     errors = {}
     for specular in ("fit", "off"):
-        res = hfs.solve(images, EIGHT, opts=hfs.HfsOptions(specular=specular))
+        res = hfs_solver.solve(images, EIGHT, opts=hfs.HfsOptions(specular=specular))
         errors[specular] = normal_error_stats(normals_from_height(res.height), truth)["normal_mean_deg"]
         if specular == "fit":
             assert res.brdf.specular > 0.1

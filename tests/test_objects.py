@@ -11,7 +11,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from btftorch import app, datasets, hfs, io, pipeline, samplesets
+from btftorch import app, datasets, hfs, hfs_solver, io, pipeline, samplesets
 from btftorch.config import SolverConfig
 from btftorch.errors import BtfInputError
 from btftorch.heightfield import height_slopes
@@ -95,8 +95,8 @@ def test_one_sided_slopes_at_a_free_border_are_exact_on_a_plane():
 def test_the_smoothness_of_a_free_plane_is_zero_and_of_a_wrapped_one_is_not():
     rows, cols = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
     plane = 0.3 * cols + 0.1 * rows
-    assert hfs._second_differences(plane, periodic=False).abs().max() < 1e-6
-    assert hfs._second_differences(plane, periodic=True).abs().max() > 1
+    assert hfs_solver._second_differences(plane, periodic=False).abs().max() < 1e-6
+    assert hfs_solver._second_differences(plane, periodic=True).abs().max() > 1
 
 
 def test_height_from_shading_with_a_free_boundary_recovers_a_tilted_plane():
@@ -105,8 +105,8 @@ def test_height_from_shading_with_a_free_boundary_recovers_a_tilted_plane():
     albedo = torch.full((1, 24, 24), 0.6)
     configs = _fixed_view(TWELVE).float()
     images = render(plane, albedo, configs, boundary="clamp", shadows=False).images
-    free = hfs.solve(images, configs, periodic=False)
-    wrapped = hfs.solve(images, configs, periodic=True)
+    free = hfs_solver.solve(images, configs, periodic=False)
+    wrapped = hfs_solver.solve(images, configs, periodic=True)
     truth = normals_from_height(plane, periodic=False)
     # The render's clamp extends the border flat outward, so its border texels show half the
     # slope: the interior is the plane.
