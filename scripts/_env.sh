@@ -1,4 +1,5 @@
-# Sourced by scripts/run and scripts/test: make .venv with btftorch and its dev extras.
+# Sourced by scripts/run and scripts/test: make .venv with btftorch, its dev extras and the
+# Mitsuba oracle (tests/test_oracle.py; it skips where mitsuba is absent).
 # Re-installs only when pyproject.toml changed since the last install.
 PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
@@ -7,7 +8,7 @@ fi
 stamp=.venv/.btftorch-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[dev]"
+  .venv/bin/python -m pip install -q -e ".[dev,oracle]"
   touch "$stamp"
 fi
 # torch's idle OpenMP workers must sleep, not spin: spinning makes small ops 10-100x slower
