@@ -220,6 +220,14 @@ def _dataset_ranges(ds) -> list[str]:
     p += _number("dataset.brdf.specular", ds.brdf.specular, 0, 1)
     p += _number("dataset.brdf.roughness", ds.brdf.roughness, 0, 1, low_open=True)
     p += _number("dataset.noise", ds.noise, 0)
+    p += _choice("dataset.renderer", ds.renderer, schemas.TruthRenderer)
+    p += _integer("dataset.spp", ds.spp, 1) + _flag("dataset.interreflection", ds.interreflection)
+    uniform = kind == "heightmap" and ds.albedo is None or getattr(ds, "albedo", None) == "uniform"
+    if ds.renderer == "mitsuba" and _is_number(ds.brdf.specular) and ds.brdf.specular > 0 and not uniform:
+        p.append(
+            "dataset.renderer=mitsuba with brdf.specular > 0 renders Mitsuba's roughplastic, which takes "
+            "one albedo: set dataset.albedo=uniform"
+        )
     p += _choice("dataset.boundary", ds.boundary, schemas.Boundary)
     s = ds.samples
     p += _choice("dataset.samples.kind", s.kind, schemas.SamplingKind)

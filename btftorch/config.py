@@ -39,6 +39,11 @@ class Boundary(Choice):
     clamp = "clamp"
 
 
+class TruthRenderer(Choice):
+    ours = "ours"
+    mitsuba = "mitsuba"
+
+
 class Family(Choice):
     bumps = "bumps"
     stones = "stones"
@@ -169,7 +174,13 @@ class SamplingConfig:
 
 @dataclass
 class RenderedDataset:
-    """What every dataset made by rendering a known surface shares."""
+    """What every dataset made by rendering a known surface shares.
+
+    renderer: who renders the samples and the ground truth: ours (btftorch.render, the model
+    the method fits) or mitsuba (btftorch.oracle: Mitsuba 3 path tracing, an independent
+    truth; brdf.specular > 0 becomes its roughplastic, which needs a uniform albedo), with
+    `spp` samples a pixel and `interreflection` (else direct light and shadows only).
+    """
 
     seed: int = 0
     brdf: BrdfConfig = field(default_factory=BrdfConfig)
@@ -177,6 +188,9 @@ class RenderedDataset:
     boundary: Boundary = Boundary.periodic
     isotropic: bool = True
     samples: SamplingConfig = field(default_factory=SamplingConfig)
+    renderer: TruthRenderer = TruthRenderer.ours
+    spp: int = 64
+    interreflection: bool = True
 
 
 @dataclass

@@ -39,14 +39,59 @@ COMPILE_PIXELS = 10_000_000
 DatasetConfig = SyntheticDataset | HeightmapDataset | FolderDataset
 
 
+@dataclass(frozen=True)
+class Oracle:
+    """An independent renderer of the truth (:mod:`btftorch.oracle`, Mitsuba 3): samples a
+    pixel, interreflection (else direct light and shadows), the random seed."""
+
+    spp: int = 64
+    interreflection: bool = True
+    seed: int = 0
+
+
 @dataclass
 class GroundTruth:
-    """What a synthetic dataset knows exactly: height (H, W) texels, albedo (C, H, W), BRDF."""
+    """What a synthetic dataset knows exactly: height (H, W) texels, albedo (C, H, W), BRDF;
+    oracle: rendered by Mitsuba (else by our renderer, the model the method fits)."""
 
     height: torch.Tensor
     albedo: torch.Tensor
     brdf: Brdf
     boundary: str = "periodic"
+    oracle: Oracle | None = None
+
+
+def truth_images(truth: GroundTruth, configs: torch.Tensor, **render_options) -> tuple[torch.Tensor, torch.Tensor]:
+    """(images (N, C, H, W), cast shadow (N, H, W) bool) of the truth at configs (N, 4) radians:
+    by its oracle when it has one (the shadow by our renderer's test of the same height),
+    else by :func:`btftorch.render.render` with render_options."""
+    ours = render(
+        truth.height,
+        truth.albedo,
+        configs.to(torch.float32),
+        brdf=truth.brdf,
+        boundary=truth.boundary,
+        progress=True,
+        shadows=True,
+        **render_options,
+    )
+    if truth.oracle is None:
+        return ours.images, ours.shadow
+    from .oracle import render_mitsuba  # noqa: PLC0415 - optional: mitsuba loads only for an oracle truth
+
+    glossy = truth.brdf.specular > 0
+    images = render_mitsuba(
+        truth.height,
+        truth.albedo,
+        configs,
+        spp=truth.oracle.spp,
+        max_depth=-1 if truth.oracle.interreflection else 2,
+        seed=truth.oracle.seed,
+        bsdf="roughplastic" if glossy else "diffuse",
+        roughness=truth.brdf.roughness,
+        periodic=truth.boundary == "periodic",
+    )
+    return images, ours.shadow
 
 
 #: What a set of samples shows: a captured object (one fixed view, absolute lights: the height
@@ -255,15 +300,7 @@ def render_samples(
 
     render_options go to :func:`btftorch.render.render` (method, interpolation, compiled, ...).
     """
-    images = render(
-        truth.height,
-        truth.albedo,
-        torch.deg2rad(configs_deg),
-        brdf=truth.brdf,
-        boundary=truth.boundary,
-        progress=True,
-        **render_options,
-    ).images
+    images = truth_images(truth, torch.deg2rad(configs_deg), **render_options)[0]
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
     return SampleSet(images=images, configs=torch.deg2rad(configs_deg))
@@ -458,6 +495,15 @@ def render_options(rc: RenderConfig, pixels: int) -> dict:
     }
 
 
+def missing_renderer(ds: DatasetConfig) -> str | None:
+    """Why this machine cannot render the dataset's truth (Mitsuba absent), or None."""
+    if getattr(ds, "renderer", "ours") != "mitsuba":
+        return None
+    from .oracle import available  # noqa: PLC0415 - optional
+
+    return None if available() else "dataset.renderer=mitsuba: mitsuba is not installed (pip install btftorch[oracle])"
+
+
 def build_dataset(
     ds: DatasetConfig, *, configs_deg: torch.Tensor | None = None, render_cfg: RenderConfig | None = None
 ) -> Dataset:
@@ -481,6 +527,8 @@ def build_dataset(
         truth.boundary = ds.boundary
     else:  # heightmap (checks.check_config knows no other kind)
         truth = heightmap_truth(ds.height, ds.albedo, brdf=brdf, boundary=ds.boundary)
+    if ds.renderer == "mitsuba":
+        truth.oracle = Oracle(spp=ds.spp, interreflection=ds.interreflection, seed=ds.seed)
     s = ds.samples
     sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l, max_theta_v=s.max_theta_v)
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
@@ -550,18 +598,10 @@ def run(
         truth = data.truth
         pixels = truth.height.numel() * len(truth_configs_deg)
         radians = torch.deg2rad(truth_configs_deg)
-        rendered = render(
-            truth.height,
-            truth.albedo,
-            radians,
-            brdf=truth.brdf,
-            boundary=truth.boundary,
-            progress=True,
-            **render_options(render_cfg, pixels),
-        )
-        outputs.truth_btf = SampleSet(images=rendered.images, configs=radians)
+        images, shadow = truth_images(truth, radians, **render_options(render_cfg, pixels))
+        outputs.truth_btf = SampleSet(images=images, configs=radians)
         # Where the truth is in cast shadow: the btfsynth stage scores those pixels apart.
-        outputs.truth_shadow = rendered.shadow
+        outputs.truth_shadow = shadow
         figures["time_ground_truth_s"] = time.perf_counter() - t1
         figures["ground_truth_configs"] = len(truth_configs_deg)
     return outputs
@@ -581,7 +621,13 @@ def write_outputs(out: Path, ds: DatasetConfig, outputs: DatasetOutputs, oc: Out
         with atomic_write(gt / "material.json") as tmp:
             Path(tmp).write_text(
                 json.dumps(
-                    {"brdf": asdict(truth.brdf), "boundary": truth.boundary, "isotropic": data.isotropic}, indent=2
+                    {
+                        "brdf": asdict(truth.brdf),
+                        "boundary": truth.boundary,
+                        "isotropic": data.isotropic,
+                        "renderer": "ours" if truth.oracle is None else {"mitsuba": asdict(truth.oracle)},
+                    },
+                    indent=2,
                 )
             )
     if oc.contact_sheet:

@@ -211,8 +211,12 @@ def run(cfg: Config, out_dir: str | os.PathLike, *, keep: tuple[str, ...] = ()) 
     write_marker(out, digest)
     # A suite entry on data this machine lacks (real captures) is a skip, not a failure.
     missing = [str(path) for path in (cfg.suite.requires or []) if not Path(path).exists()]
+    renderer = datasets.missing_renderer(cfg.dataset)
+    if renderer:
+        missing.append("mitsuba")
     if missing:
-        metrics["skipped"] = {"reason": cfg.suite.note or "required data absent", "missing": missing}
+        reason = renderer or cfg.suite.note or "required data absent"
+        metrics["skipped"] = {"reason": reason, "missing": missing}
         metrics["time_total_s"] = time.perf_counter() - start
         write_metrics(out, metrics)
         log.warning("skipped: %s absent (%s)", ", ".join(missing), cfg.suite.note)
