@@ -99,6 +99,8 @@ JOBS: dict[str, list[str]] = {
         "scene.tolerance_deg=30",
         "scene.texels_per_unit=16",
     ],
+    # an independent truth: samples and ground truth by Mitsuba 3 (path tracing, interreflection)
+    "oracle_cracks_fast": ["suite=oracle_cracks_diffuse", "preset=fast", *TINY, "dataset.spp=16"],
     # a folder dataset (the samples the first job wrote, as captured photos: several views,
     # so a tile) with the default solver
     "folder_photo_fast": [
