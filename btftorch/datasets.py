@@ -68,7 +68,7 @@ def truth_images(truth: GroundTruth, configs: torch.Tensor, **render_options) ->
     ours = render(
         truth.height,
         truth.albedo,
-        configs.to(torch.float32),
+        configs,
         brdf=truth.brdf,
         boundary=truth.boundary,
         progress=True,
