@@ -46,7 +46,7 @@ an edge of a smaller reference for the largest block, around the nearest centre 
 block fits), so every output pixel q copies the reference pixel q + (b - p): with images of
 one size its source lies at most ``search_radius`` from q.
 
-Units: the images are linear radiance (../shared/CONVENTIONS.md); match errors are mean
+Units: the images are linear radiance (docs/CONVENTIONS.md); match errors are mean
 squared differences of gray values (the template's units). No randomness: ties between
 positions go to the first in raster order of the search window, ties between sizes to the
 larger block.

@@ -1,4 +1,4 @@
-"""The contract of ../shared/CONVENTIONS.md in code: frames, directions, names, formats.
+"""The contract of docs/CONVENTIONS.md in code: frames, directions, names, formats.
 
 Surface frame: x = image right (+column), y = image up (-row), z = surface normal.
 A direction (theta, phi) has theta from +z and phi from +x toward +y;

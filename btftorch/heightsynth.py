@@ -24,7 +24,7 @@ Randomness enters by the start of the coarsest level (blocks copied from random 
 by jitter after each upsampling (which breaks up verbatim copies of large regions) and by
 the random choice; every draw uses one local :class:`torch.Generator` from ``seed``.
 
-Heights are in texels and float32 (H, W) as in ../shared/CONVENTIONS.md. They are copied,
+Heights are in texels and float32 (H, W) as in docs/CONVENTIONS.md. They are copied,
 never blended: every output height is one exemplar height (the source map says which), so
 the output's mean is the exemplar's only up to sampling; recentre it where the zero-mean
 convention matters. The exemplar is taken as one period of a tiling (neighbourhoods wrap

@@ -1,4 +1,4 @@
-"""Reading and writing images, height/albedo maps and normal maps (../shared/CONVENTIONS.md).
+"""Reading and writing images, height/albedo maps and normal maps (docs/CONVENTIONS.md).
 
 In memory every image is linear radiance: a float32 torch tensor (C, H, W), or (N, C, H, W)
 for a stack. On disk EXR is linear; PNG, JPEG and TIFF are sRGB-encoded unless a manifest

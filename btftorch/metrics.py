@@ -97,7 +97,7 @@ def masked_psnr(images: torch.Tensor, reference: torch.Tensor, mask: torch.Tenso
 # Figures that compare a synthesised texture with its exemplar, for textures of different
 # sizes: (H, W) maps or (C, H, W) stacks of channels (the same C on both sides). Spectra and
 # autocorrelations treat a texture as one period of a tiling (circular FFT), as the height
-# maps of ../shared/CONVENTIONS.md are; patches never wrap, so the patch figures do not
+# maps of docs/CONVENTIONS.md are; patches never wrap, so the patch figures do not
 # assume it.
 
 

@@ -1,6 +1,6 @@
 """Procedural materials: the synthetic ground truth of the regression tests.
 
-Height maps follow ../shared/CONVENTIONS.md: float32 (H, W), one texel is one unit of
+Height maps follow docs/CONVENTIONS.md: float32 (H, W), one texel is one unit of
 height, zero-mean (the reference plane z = 0 is the mean surface), and periodic: every map
 is a sample of a function on the torus of the map size, so the map tiles seamlessly
 (opposite edges continue each other, derivatives included wherever the family is smooth).

@@ -1,5 +1,5 @@
 """Sample sets on disk: folders of images with their light and view directions
-(../shared/CONVENTIONS.md), read from a manifest, an RTI ``.lp`` file, the DiLiGenT layout or
+(docs/CONVENTIONS.md), read from a manifest, an RTI ``.lp`` file, the DiLiGenT layout or
 angle-named files, and written with a manifest.
 
 A sample set is refused when a pixel is NaN, infinite or beyond :data:`PIXEL_MAX` in

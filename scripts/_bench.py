@@ -6,9 +6,13 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from pathlib import Path
 
 from btftorch.io import atomic_write
+
+#: Where the real captures are (rti/ITEM, diligent/OBJECT): $BTFTORCH_DATA, else ./data.
+DATA = Path(os.environ.get("BTFTORCH_DATA", "data"))
 
 
 def names(text: str) -> list[str]:

@@ -9,7 +9,7 @@ Parts (--part, default all):
   method predicts them; PSNR and SSIM (kornia) against the truth's renders, and PSNR over the
   pixels in cast shadow in the truth. Families: stones and cracks (isotropic), grooves
   (anisotropic: no rotation).
-- real: the RTI captures of ../shared/data/rti (item1, item6; halved), --real-inputs lights
+- real: the RTI captures of $BTFTORCH_DATA/rti (item1, item6; halved), --real-inputs lights
   spread over the set as samples (the former hfs_photo preset), the other lights held out.
 - speed: time per 256 x 256 image (template, references, copying) for k = 1 and 3, and the
   whole ubo81 x ubo81 BTF at --full-size with and without the isotropic economy (peak RSS).
@@ -41,7 +41,7 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-from _bench import names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
+from _bench import DATA, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
 from btftorch import btfsynth, heightsynth, hfs, hfs_solver, photometric, references  # noqa: E402
 from btftorch.blockcopy import to_gray  # noqa: E402
@@ -215,7 +215,7 @@ def part_accuracy(args) -> list[dict]:
 def part_real(args) -> list[dict]:
     from bench_hfs_real import photo_options, spread_lights
 
-    data = ROOT.parent / "shared" / "data" / "rti"
+    data = DATA / "rti"
     rows = []
     if not data.is_dir():
         print(f"{data} not present: real part skipped")

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Height from shading on real captures: recover from a few lights, relight the others.
 
-For each RTI capture under ../shared/data/rti (fixed camera, 48-60 calibrated lights), pick
+For each RTI capture under $BTFTORCH_DATA/rti (fixed camera, 48-60 calibrated lights), pick
 --inputs lights spread over the set (farthest-point order in direction, seeded), recover
 height and albedo with the baseline (least-squares photometric stereo + Frankot-Chellappa)
 and with solver=hfs, render both Lambertian with cast shadows under every other light, and
@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-from _bench import write_csv  # noqa: E402
+from _bench import DATA, write_csv  # noqa: E402
 
 from btftorch import hfs, hfs_solver, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
@@ -61,7 +61,7 @@ def relight_psnr(height, albedo, configs, photos, brdf: Brdf = Brdf()) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "rti"))
+    p.add_argument("--data", default=str(DATA / "rti"))
     p.add_argument("--items", default="item1,item6,item7")
     p.add_argument("--inputs", type=int, default=8)
     p.add_argument("--downsample", type=int, default=2)

@@ -23,7 +23,7 @@ Parts (--part, default all):
   the written normals against the downsampled measured normals, and the time of hfs.recover.
   Writes tradeoff.csv and tradeoff.png (time, log, against error).
 
-Data: $BTFTORCH_DATA (default ../shared/data) /diligent/<object> and /rti/<item>.
+Data: $BTFTORCH_DATA (default ./data) /diligent/<object> and /rti/<item>.
 Outputs (atomic) in --out (outputs/bench_real); the pipeline runs in --out/pipeline/<item>.
 
 Run:  cd /work/main && OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_real.py
@@ -48,7 +48,7 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from _bench import ints, names, save_png, write_bytes, write_csv  # noqa: E402
+from _bench import DATA, ints, names, save_png, write_bytes, write_csv  # noqa: E402
 
 from btftorch import btfsynth, datasets, hfs, relight  # noqa: E402
 from btftorch.config import SolverConfig  # noqa: E402
@@ -410,7 +410,7 @@ def chart_tradeoff(out: Path, rows: list[dict]) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--part", default="all", help="diligent, rti, tradeoff (comma list) or all")
-    p.add_argument("--data", default=os.environ.get("BTFTORCH_DATA", str(ROOT.parent / "shared" / "data")))
+    p.add_argument("--data", default=str(DATA))
     p.add_argument("--objects", default="pot2,goblet,reading")
     p.add_argument("--lights", default="4,8,16,32")
     p.add_argument("--items", default="item1,item6,item7")

@@ -28,7 +28,7 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from _bench import names, write_csv  # noqa: E402
+from _bench import DATA, names, write_csv  # noqa: E402
 
 from btftorch import relight  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
@@ -44,7 +44,7 @@ def gained(predicted: torch.Tensor, captured: torch.Tensor) -> torch.Tensor:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default=os.environ.get("BTFTORCH_DATA", str(ROOT.parent / "shared" / "data")))
+    p.add_argument("--data", default=str(DATA))
     p.add_argument("--items", default="item1,item6,item7")
     p.add_argument("--lights", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)

@@ -5,6 +5,7 @@ least-squares figure, which only the right frame reproduces."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from btftorch import io, samplesets
 from btftorch.metrics import angular_error
 from btftorch.photometric import photometric_stereo
 
-DILIGENT = Path(__file__).resolve().parents[2] / "shared" / "data" / "diligent"
+DILIGENT = Path(os.environ.get("BTFTORCH_DATA", "data")) / "diligent"
 
 
 def _write_folder(folder: Path, *, intensities: bool = True) -> dict:

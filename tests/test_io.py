@@ -12,8 +12,8 @@ from btftorch import io, samplesets
 from btftorch.conventions import MANIFEST_FORMAT
 from btftorch.errors import BtfInputError
 
-# The real captures beside the checkout (../shared/data); the test skips where they are absent.
-RTI_ITEM1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "rti" / "item1"
+# The real captures under $BTFTORCH_DATA (default ./data); the test skips where they are absent.
+RTI_ITEM1 = Path(os.environ.get("BTFTORCH_DATA", "data")) / "rti" / "item1"
 
 # Largest linear error of one sRGB quantisation step: half a step times the curve's slope
 # (d linear / d srgb <= 2.4 / 1.055 on [0, 1]).
