@@ -45,7 +45,7 @@ from .metrics import masked_psnr, psnr, ssim, ssim_map
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
 from .render import render
 from .samplesets import SampleSet, sample_names, write_manifest
-from .transfer import coverage_of, model_renders, transfer, transfer_weights
+from .transfer import coverage_of, transfer, transfer_weights
 from .viz import contact_sheet
 
 if TYPE_CHECKING:
@@ -251,7 +251,7 @@ def _batches(
     template_albedo = torch.ones(1, *size) if albedo is None or method != "blockcopy" else to_gray(albedo.clamp_min(0))
     model = None
     if method == "transfer":  # the model at every sample, once
-        model = model_renders(height, albedo, sample_configs, brdf=brdf, normals=normals, periodic=periodic)
+        model = render(height, albedo, sample_configs.to(torch.float32), brdf=brdf, normals=normals, boundary=boundary)
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)))
         if method in ("render", "transfer"):

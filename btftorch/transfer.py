@@ -30,10 +30,9 @@ import math
 
 import torch
 
-from .brdf import Brdf
 from .geometry import config_directions
 from .heightfield import bilinear
-from .render import RenderResult, render
+from .render import RenderResult
 
 #: The 3D distance (texels) at which a reference's hit no longer counts as the same point.
 VISIBLE_TEXELS = 0.75
@@ -44,36 +43,6 @@ FALLBACK_WEIGHT = 0.1
 #: e in the model's change, as a share of the model's mean radiance: keeps the change finite
 #: in shadow (measured on the RTI captures: 0.02 lets shadowed references blow up, 0.2 not).
 RATIO_FLOOR = 0.2
-
-
-def model_renders(
-    height: torch.Tensor,
-    albedo: torch.Tensor,
-    configs: torch.Tensor,
-    *,
-    brdf: Brdf = Brdf(),
-    normals: torch.Tensor | None = None,
-    periodic: bool = True,
-    chunk: int = 8,
-) -> RenderResult:
-    """The model (render of the recovery) at configs (N, 4) radians: images and hits."""
-    parts = [
-        render(
-            height,
-            albedo,
-            configs[i : i + chunk].to(torch.float32),
-            brdf=brdf,
-            normals=normals,
-            boundary="periodic" if periodic else "clamp",
-        )
-        for i in range(0, len(configs), chunk)
-    ]
-    return RenderResult(
-        images=torch.cat([p.images for p in parts]),
-        hit=torch.cat([p.hit for p in parts]),
-        shadow=torch.cat([p.shadow for p in parts]),
-        steps=max(p.steps for p in parts),
-    )
 
 
 def seen_at(hit: torch.Tensor, views: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
