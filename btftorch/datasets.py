@@ -26,7 +26,7 @@ from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degree
 from .errors import BtfInputError
 from .geometry import all_pairs, config_directions, spread_subset
 from .io import atomic_write, read_albedo, read_height, read_normal_map, write_albedo, write_height
-from .render import render
+from .render import RenderResult, render
 from .samplesets import DILIGENT_NORMALS, SampleSet, read_sampleset, write_sampleset
 from .viz import contact_sheet
 
@@ -61,25 +61,30 @@ class GroundTruth:
     oracle: Oracle | None = None
 
 
-def truth_images(truth: GroundTruth, configs: torch.Tensor, **render_options) -> tuple[torch.Tensor, torch.Tensor]:
-    """(images (N, C, H, W), cast shadow (N, H, W) bool) of the truth at configs (N, 4) radians:
-    by its oracle when it has one (the shadow by our renderer's test of the same height),
-    else by :func:`btftorch.render.render` with render_options."""
-    ours = render(
-        truth.height,
-        truth.albedo,
-        configs,
-        brdf=truth.brdf,
-        boundary=truth.boundary,
-        progress=True,
-        shadows=True,
-        **render_options,
-    )
+def truth_images(
+    truth: GroundTruth, configs: torch.Tensor, *, shadow: bool = True, **render_options
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(images (N, C, H, W), cast shadow (N, H, W) bool, or None when not `shadow`) of the
+    truth at configs (N, 4) radians: by its oracle when it has one (the shadow by our
+    renderer's test of the same height), else by :func:`btftorch.render.render` with
+    render_options."""
+
+    def ours() -> RenderResult:
+        return render(
+            truth.height,
+            truth.albedo,
+            configs,
+            brdf=truth.brdf,
+            boundary=truth.boundary,
+            progress=True,
+            **render_options,
+        )
+
     if truth.oracle is None:
-        return ours.images, ours.shadow
+        made = ours()
+        return made.images, made.shadow if shadow else None
     from .oracle import render_mitsuba  # noqa: PLC0415 - optional: mitsuba loads only for an oracle truth
 
-    glossy = truth.brdf.specular > 0
     images = render_mitsuba(
         truth.height,
         truth.albedo,
@@ -87,11 +92,11 @@ def truth_images(truth: GroundTruth, configs: torch.Tensor, **render_options) ->
         spp=truth.oracle.spp,
         max_depth=-1 if truth.oracle.interreflection else 2,
         seed=truth.oracle.seed,
-        bsdf="roughplastic" if glossy else "diffuse",
+        bsdf="roughplastic" if truth.brdf.specular > 0 else "diffuse",
         roughness=truth.brdf.roughness,
         periodic=truth.boundary == "periodic",
     )
-    return images, ours.shadow
+    return images, ours().shadow if shadow else None
 
 
 #: What a set of samples shows: a captured object (one fixed view, absolute lights: the height
@@ -300,7 +305,7 @@ def render_samples(
 
     render_options go to :func:`btftorch.render.render` (method, interpolation, compiled, ...).
     """
-    images = truth_images(truth, torch.deg2rad(configs_deg), **render_options)[0]
+    images = truth_images(truth, torch.deg2rad(configs_deg), shadow=False, **render_options)[0]
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
     return SampleSet(images=images, configs=torch.deg2rad(configs_deg))
