@@ -34,9 +34,12 @@ from omegaconf import DictConfig, MissingMandatoryValue, OmegaConf  # noqa: E402
 from omegaconf.errors import OmegaConfBaseException  # noqa: E402
 
 from . import config as schemas  # noqa: E402
-from .errors import BtfInputError  # noqa: E402
+from .errors import EXIT_BUG, EXIT_INPUT_ERROR, BtfInputError, run_command  # noqa: E402
 
 log = logging.getLogger("btftorch")
+
+#: The exit status of Ctrl-C: 128 + SIGINT, as a shell reports it.
+_EXIT_INTERRUPTED = 130
 
 
 def register_configs() -> None:
@@ -167,7 +170,7 @@ def _main(cfg: DictConfig) -> dict | None:
         if multirun:
             _record_failure(hydra_cfg, out, err)
             return None
-        sys.exit(2 if isinstance(err, BtfInputError) else 1)
+        sys.exit(EXIT_INPUT_ERROR if isinstance(err, BtfInputError) else EXIT_BUG)
     from .runs import summary  # noqa: PLC0415
 
     for line in summary(metrics, out):
@@ -247,20 +250,20 @@ def _report(err: BaseException) -> int:
     """Say what ended the command outside a job's own report; returns the exit status."""
     if isinstance(err, KeyboardInterrupt):
         print("btftorch: interrupted", file=sys.stderr)
-        return 130
+        return _EXIT_INTERRUPTED
     if isinstance(err, (CompactHydraException, OmegaConfBaseException, BtfInputError)):
         cause = f"\n{err.__cause__}" if isinstance(err.__cause__, OmegaConfBaseException) else ""
         print(f"btftorch: {err}{cause}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT_ERROR
     if isinstance(err, ValueError) and not _job_started:  # Hydra's reading of the command line
         print(f"btftorch: {err} (btftorch --help)", file=sys.stderr)
-        return 2
+        return EXIT_INPUT_ERROR
     if isinstance(err, OSError):  # Hydra's own writes: the run folder, its .hydra/ and log
         print(f"btftorch: cannot write the run folder: {err}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT_ERROR
     traceback.print_exception(err)
     print("btftorch: this is a bug in btftorch; please report it with the traceback above", file=sys.stderr)
-    return 1
+    return EXIT_BUG
 
 
 def main() -> None:
@@ -292,7 +295,7 @@ def main() -> None:
             raise
         sys.exit(_report(err))
     if SweepFailures.failures:
-        sys.exit(1 if any(f.bug for f in SweepFailures.failures) else 2)
+        sys.exit(EXIT_BUG if any(f.bug for f in SweepFailures.failures) else EXIT_INPUT_ERROR)
 
 
 def merge_main(argv: list[str] | None = None) -> int:
@@ -305,13 +308,11 @@ def merge_main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", help="the folder to write (created)")
     parser.add_argument("folders", nargs="+", help="BTF or sample-set folders with a manifest.json")
     args = parser.parse_args(argv)
-    try:
-        count = merge_samplesets(args.folders, args.out)
-    except BtfInputError as err:
-        print(f"btftorch-merge: {err}", file=sys.stderr)
-        return 2
-    print(f"{count} images from {len(args.folders)} folders in {args.out}")
-    return 0
+    return run_command(
+        "btftorch-merge",
+        lambda: merge_samplesets(args.folders, args.out),
+        lambda count: f"{count} images from {len(args.folders)} folders in {args.out}",
+    )
 
 
 if __name__ == "__main__":

@@ -46,12 +46,18 @@ def ggx_lobe(cos_i: torch.Tensor, cos_o: torch.Tensor, cos_h: torch.Tensor, roug
 
 
 def radiance(
-    normal: torch.Tensor, albedo: torch.Tensor, omega_l: torch.Tensor, omega_v: torch.Tensor, brdf: Brdf
+    normal: torch.Tensor,
+    albedo: torch.Tensor,
+    omega_l: torch.Tensor,
+    omega_v: torch.Tensor,
+    brdf: Brdf,
+    shadowed: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Radiance (..., C) under a white light of unit strength of texels with unit normals
-    (..., 3) and albedo (..., C).
+    (..., 3) (:func:`btftorch.heightfield.slope_normal` of a marcher's hit) and albedo (..., C).
 
     omega_l, omega_v (..., 3) broadcast against the normals: unit light and view directions.
+    shadowed (...,) bool or None: points in cast shadow, which get no light.
     """
     cos_i = (normal * omega_l).sum(-1)
     value = albedo * cos_i.clamp_min(0)[..., None]
@@ -59,4 +65,4 @@ def radiance(
         half = F.normalize(omega_l + omega_v, dim=-1)
         lobe = ggx_lobe(cos_i, (normal * omega_v).sum(-1), (normal * half).sum(-1), brdf.roughness)
         value = value + brdf.specular * lobe[..., None]
-    return value
+    return value if shadowed is None else value * (~shadowed)[..., None]

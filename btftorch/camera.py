@@ -11,6 +11,10 @@ import torch.nn.functional as F
 from .errors import BtfInputError
 from .quadrics import positive_number
 
+#: `up`'s part across the view direction (its units) below which it counts as parallel: no
+#: image axis could be built from it.
+_MIN_UP_ACROSS = 1e-9
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -37,7 +41,10 @@ class Camera:
         forward = torch.tensor(self.look_at, dtype=torch.float64) - torch.tensor(self.position, dtype=torch.float64)
         if forward.norm() == 0:
             raise BtfInputError("Camera: look_at must differ from position")
-        if torch.linalg.cross(forward, torch.tensor(self.up, dtype=torch.float64)).norm() < 1e-9 * forward.norm():
+        if (
+            torch.linalg.cross(forward, torch.tensor(self.up, dtype=torch.float64)).norm()
+            < _MIN_UP_ACROSS * forward.norm()
+        ):
             raise BtfInputError("Camera: up must not be parallel to the view direction")
         if not self.orthographic and not 0 < self.fov < math.pi:
             raise BtfInputError(f"Camera: fov must be in (0, pi) radians, got {self.fov}")

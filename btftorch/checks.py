@@ -23,10 +23,11 @@ from omegaconf import MISSING
 
 from . import config as schemas
 from .config import COMPILE_CHOICES, Config
-from .datasets import auto_holdout, parse_configs, sample_configs
+from .configsets import auto_holdout, parse_configs, sample_configs
 from .errors import BtfInputError
+from .formats import capture_shape
 from .io import image_size
-from .samplesets import SampleSet, sampleset_shape
+from .samplesets import SampleSet
 
 log = logging.getLogger(__name__)
 
@@ -285,6 +286,7 @@ def _scene_ranges(sc) -> list[str]:
         p += _number(f"scene.{key}", getattr(sc, key), 0, low_open=True)
     p += _number("scene.fov_deg", sc.fov_deg, 0, 180, low_open=True, high_open=True)
     p += _flag("scene.orthographic", sc.orthographic)
+    p += _choice("scene.path", sc.path, schemas.ScenePath)
     if not (
         isinstance(sc.light, (list, tuple))
         and len(sc.light) == 2
@@ -436,7 +438,7 @@ def _samples_shape(cfg: Config, stages: list[str], problems: list[str]) -> tuple
         problems.append(f"dataset.mask: '{ds.mask}' does not exist")
         return None
     try:
-        count, h, w = sampleset_shape(ds.path, mask=ds.mask)
+        count, h, w = capture_shape(ds.path, mask=ds.mask)
     except BtfInputError as err:
         problems.append(f"dataset.path: {err}")
         return None

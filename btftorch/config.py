@@ -129,6 +129,12 @@ class SceneShape(Choice):
     cylinder = "cylinder"
 
 
+class ScenePath(Choice):
+    auto = "auto"
+    btf = "btf"
+    cast = "cast"
+
+
 class SampleExt(Choice):
     exr = "exr"
     png = "png"
@@ -265,7 +271,7 @@ class SolverConfig(HfsOptions):
 
 @dataclass
 class HeightsynthConfig:
-    """Height-map synthesis (btftorch.heightsynth.synthesize_height; see its parameters).
+    """Height-map synthesis (btftorch.heightsynth_sampler.synthesize_height; see its parameters).
 
     exemplar: a height file (EXR, texels); None takes the height the hfs stage recovered
     (and synthesises its albedo jointly when `albedo` is true). size: output [H, W].
@@ -288,7 +294,7 @@ class HeightsynthConfig:
 
 @dataclass
 class BtfsynthConfig:
-    """BTF synthesis (btftorch.btfsynth.synthesize_btf; see its parameters).
+    """BTF synthesis (btftorch.btfsynth_methods.synthesize_btf; see its parameters).
 
     configs: the wanted configurations (as the top-level `configs`; None: those). mode:
     reconstruct (the captured surface, from the hfs stage's height) | synthesize (the new
@@ -331,7 +337,10 @@ class SceneConfig:
     of the configurations the pictures need. texels_per_unit: table texels per world unit.
     light: [theta, phi] degrees in the world frame (camera on +z, x right, y up). camera:
     distance from the origin on +z, fov_deg, orthographic (then `width` world units across).
-    The BTF is made with the btfsynth settings (method auto: the btfsynth stage's choice).
+    path: how the recovered material is pictured: btf (a BTF made for the configurations the
+    pictures need, with the btfsynth settings, method auto: the btfsynth stage's choice, else
+    blockcopy, then looked up) | cast (its height, albedo and lobe ray cast directly) | auto
+    (both priced first, the cheaper for one frame taken; the break-even frames are logged).
     """
 
     shapes: List[SceneShape] = field(default_factory=lambda: [SceneShape.sphere, SceneShape.cylinder, SceneShape.plane])
@@ -344,6 +353,7 @@ class SceneConfig:
     fov_deg: float = 30.0
     orthographic: bool = False
     width: float = 2.4
+    path: ScenePath = ScenePath.auto
 
 
 @dataclass

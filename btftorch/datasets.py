@@ -2,17 +2,16 @@
 
 Three kinds, one result (:class:`Dataset`): a synthetic material (a procedural height map
 with albedo and BRDF, rendered), a height map given as a file (rendered the same way), and a
-folder of captured samples (no ground truth). The same ``configs`` specification names the
-configurations wherever a stage needs a set of them: a direction-set name or a file.
+folder of captured samples (no ground truth); the configurations a synthetic one is
+rendered at come from :func:`btftorch.configsets.sample_configs`.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
-import math
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 
@@ -21,19 +20,42 @@ import torch.nn.functional as F
 
 from . import __version__, procedural
 from .brdf import Brdf
+from .checks import check_captures
 from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig, SyntheticDataset
-from .conventions import CONFIG_KEYS, angles, check_config_degrees, ubo81_degrees
+from .configsets import holdout_split, perturb_lights, sample_configs
 from .errors import BtfInputError
-from .geometry import all_pairs, config_directions, spread_subset
-from .io import atomic_write, read_albedo, read_height, read_normal_map, write_albedo, write_height
+from .formats import read_capture
+from .geometry import config_directions, spread_subset
+from .io import (
+    atomic_write,
+    read_albedo,
+    read_exr,
+    read_height,
+    read_normal_map,
+    write_albedo,
+    write_exr,
+    write_height,
+)
+from .progress import Progress
 from .render import RenderResult, render
-from .samplesets import DILIGENT_NORMALS, SampleSet, read_sampleset, write_sampleset
+from .samplesets import (
+    DILIGENT_NORMALS,
+    SampleSet,
+    manifest_samples,
+    read_sampleset,
+    sample_names,
+    write_manifest,
+    write_sampleset,
+)
 from .viz import contact_sheet
 
 log = logging.getLogger(__name__)
 
 #: Rendering more pixels than this in one job pays for compiling the marchers (about 30 s).
 COMPILE_PIXELS = 10_000_000
+#: Pixels of the ground-truth BTF rendered and held at once: 81 images at 256 x 256, a whole
+#: ubo81 view (its lights share the view's rays), about 130 MB of images and hits.
+TRUTH_CHUNK_PIXELS = 81 * 256 * 256
 
 #: A dataset config, of any kind.
 DatasetConfig = SyntheticDataset | HeightmapDataset | FolderDataset
@@ -62,7 +84,7 @@ class GroundTruth:
 
 
 def truth_images(
-    truth: GroundTruth, configs: torch.Tensor, *, shadow: bool = True, **render_options
+    truth: GroundTruth, configs: torch.Tensor, *, shadow: bool = True, progress: bool = True, **render_options
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(images (N, C, H, W), cast shadow (N, H, W) bool, or None when not `shadow`) of the
     truth at configs (N, 4) radians: by its oracle when it has one (the shadow by our
@@ -76,26 +98,26 @@ def truth_images(
             configs,
             brdf=truth.brdf,
             boundary=truth.boundary,
-            progress=True,
+            progress=progress,
             **render_options,
         )
 
     if truth.oracle is None:
         made = ours()
         return made.images, made.shadow if shadow else None
-    from .oracle import render_mitsuba  # noqa: PLC0415 - optional: mitsuba loads only for an oracle truth
+    from .oracle import ALL_BOUNCES, DIRECT_LIGHT, render_mitsuba  # noqa: PLC0415 - optional: mitsuba loads only for an oracle truth
 
     images = render_mitsuba(
         truth.height,
         truth.albedo,
         configs,
         spp=truth.oracle.spp,
-        max_depth=-1 if truth.oracle.interreflection else 2,
+        max_depth=ALL_BOUNCES if truth.oracle.interreflection else DIRECT_LIGHT,
         seed=truth.oracle.seed,
         bsdf="roughplastic" if truth.brdf.specular > 0 else "diffuse",
         roughness=truth.brdf.roughness,
         periodic=truth.boundary == "periodic",
-        progress=True,
+        progress=progress,
     )
     return images, ours().shadow if shadow else None
 
@@ -119,213 +141,82 @@ class Dataset:
     normals_truth: torch.Tensor | None = None
 
 
-# ----------------------------------------------------------------------------- configurations
-
-
-def ubo81_configs() -> torch.Tensor:
-    """The full UBO2003 set: 81 views x 81 lights, (6561, 4) degrees, view-major."""
-    d = ubo81_degrees()
-    return all_pairs(d, d)
-
-
-def _covers(index: torch.Tensor) -> bool:
-    """Whether indices into the view-major 81 x 81 set are distinct and name min(n, 81)
-    distinct views and as many distinct lights."""
-    wanted = min(len(index), 81)
-    views, lights = index // 81, index % 81
-    return len(index.unique()) == len(index) and len(views.unique()) >= wanted and len(lights.unique()) >= wanted
-
-
-def ubo81_subset(stride: int) -> torch.Tensor:
-    """Indices of ceil(6561 / stride) configurations of the view-major 81 x 81 set, spread over
-    lights and views alike: every stride-th where stride is prime to 3 (then i * stride mod 81
-    walks through every light); otherwise every (stride +- 1)-th modulo 6561, the step next to
-    stride that covers them (every stride-th of a multiple of 3 would see only 81 / gcd lights:
-    27 gives 3 lights x 81 views).
-
-    >>> index = ubo81_subset(27)
-    >>> len(index), len((index % 81).unique()), len((index // 81).unique())
-    (243, 81, 81)
-    """
-    count = -(-6561 // stride)
-    if stride % 3:
-        return torch.arange(0, 6561, stride)
-    for step in (stride + 1, stride - 1):
-        index = (torch.arange(count) * step) % 6561
-        if step > 0 and _covers(index):
-            return index
-    raise AssertionError(f"no spread step next to {stride}")  # every stride up to 6561 has one (tests)
-
-
-def parse_configs(spec: str, *, key: str = "configs") -> torch.Tensor:
-    """Configurations (N, 4) in degrees named by `spec`.
-
-    - ``ubo81``: all 81 x 81 UBO2003 configurations (view-major);
-    - ``ubo81:K``: ceil(6561 / K) of those, spread over lights and views (:func:`ubo81_subset`);
-    - a path to a JSON file (a list of rows, or of objects with theta_l, phi_l, theta_v,
-      phi_v) or a CSV file (a header naming those columns, or four bare columns).
-    Errors name `key` (the config key the spec came from) and what is wrong.
-
-    >>> parse_configs("ubo81:81").shape
-    torch.Size([81, 4])
-    """
-    spec = str(spec).strip()
-    name, _, arg = spec.partition(":")
-    if name == "ubo81":
-        configs = ubo81_configs()
-        if arg:
-            try:
-                stride = int(arg)
-            except ValueError:
-                stride = 0
-            if stride < 1:
-                raise BtfInputError(f"{key}: '{spec}': the stride after 'ubo81:' must be a positive integer")
-            configs = configs[ubo81_subset(stride)]
-        return configs
-    path = Path(spec)
-    if not path.suffix:
-        raise BtfInputError(f"{key}: '{spec}' is neither a direction set (ubo81, ubo81:K) nor a .json/.csv file")
-    if not path.is_file():
-        raise BtfInputError(f"{key}: configuration file '{spec}' does not exist")
-    rows = _read_config_rows(path, key)
-    configs = torch.tensor(rows, dtype=torch.float64)
-    try:
-        check_config_degrees(configs, f"{key}: {path}")
-    except ValueError as err:
-        raise BtfInputError(str(err)) from None
-    return configs
-
-
-def _read_config_rows(path: Path, key: str) -> list[list[float]]:
-    """The rows of a configuration file; a bad row is named by its number (the line, in a CSV)."""
-    expected = "rows of theta_l, phi_l, theta_v, phi_v (degrees)"
-
-    def bad(where: str, problem: str) -> BtfInputError:
-        return BtfInputError(f"{key}: '{path}', {where}: {problem}; it must hold {expected}")
-
-    numbered = []  # (where, the row's four values as written)
-    try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(path.read_text())
-            if isinstance(data, dict):
-                data = data.get("configs", data.get("samples"))
-            if not isinstance(data, list) or not data:
-                raise ValueError("expected a non-empty list of configurations")
-            for i, row in enumerate(data, start=1):
-                if isinstance(row, dict):
-                    missing = [k for k in CONFIG_KEYS if k not in row]
-                    if missing:
-                        raise bad(f"row {i}", f"{row!r} has no {', '.join(missing)}")
-                    row = [row[k] for k in CONFIG_KEYS]
-                numbered.append((f"row {i}", row))
-        elif path.suffix.lower() == ".csv":
-            with path.open(newline="") as f:
-                reader = csv.reader(f)
-                lines = [(reader.line_num, row) for row in reader if row and not row[0].lstrip().startswith("#")]
-            header = [c.strip() for c in lines[0][1]] if lines else []
-            if all(k in header for k in CONFIG_KEYS):
-                for number, row in lines[1:]:
-                    if len(row) != len(header):
-                        raise bad(
-                            f"line {number}",
-                            f"{row!r} has {len(row)} values for the {len(header)} columns of the header",
-                        )
-                    numbered.append((f"line {number}", [row[header.index(k)] for k in CONFIG_KEYS]))
-            else:
-                numbered = [(f"line {number}", row) for number, row in lines]
-        else:
-            raise ValueError("configuration files are .json or .csv")
-    except BtfInputError:
-        raise
-    except (ValueError, TypeError) as err:
-        raise BtfInputError(f"{key}: cannot read configurations from '{path}': {err}") from None
-    if not numbered:
-        raise BtfInputError(f"{key}: '{path}' must hold {expected}")
-    rows = []
-    for where, row in numbered:
-        try:
-            values = [float(x) for x in row]
-        except (ValueError, TypeError):
-            raise bad(where, f"{row!r} is not numbers") from None
-        if len(values) != 4:
-            raise bad(where, f"{row!r} has {len(values)} values, not 4")
-        rows.append(values)
-    return rows
-
-
-def random_configs(
-    count: int, *, seed: int, max_theta_l: float = 75.0, max_theta_v: float = 60.0, fixed_view: bool = False
-) -> torch.Tensor:
-    """`count` configurations (degrees), directions uniform on the hemisphere's cap.
-
-    Uniform in solid angle up to the given elevations (degrees); with `fixed_view` every view
-    is theta_v = 0 (an RTI-like capture).
-    """
-    gen = torch.Generator().manual_seed(seed)
-
-    def cap(n, max_theta):
-        cos_min = math.cos(math.radians(max_theta))
-        cos_t = 1 - torch.rand(n, generator=gen, dtype=torch.float64) * (1 - cos_min)
-        return torch.rad2deg(torch.acos(cos_t)), torch.rand(n, generator=gen, dtype=torch.float64) * 360
-
-    tl, pl = cap(count, max_theta_l)
-    tv, pv = cap(count, max_theta_v)
-    if fixed_view:
-        tv, pv = torch.zeros_like(tv), torch.zeros_like(pv)
-    return torch.stack((tl, pl, tv, pv), dim=1)
-
-
-def perturb_lights(configs: torch.Tensor, degrees: float, *, seed: int) -> torch.Tensor:
-    """Configurations (N, 4) radians with each light rotated by `degrees` about a random axis
-    perpendicular to it (seeded), kept above 89 deg from the normal: a calibration error.
-
-    >>> c = torch.tensor([[0.5, 1.0, 0.2, 0.0]], dtype=torch.float64)
-    >>> bool(torch.equal(perturb_lights(c, 0.0, seed=0), c))
-    True
-    >>> light = lambda x: config_directions(x)[0]
-    >>> round(math.degrees(float(torch.arccos((light(c) * light(perturb_lights(c, 3.0, seed=1))).sum()))), 6)
-    3.0
-    """
-    if degrees == 0:
-        return configs
-    g = torch.Generator().manual_seed(seed)
-    light, _ = config_directions(configs.double())
-    axis = torch.linalg.cross(light, torch.randn(light.shape, generator=g, dtype=torch.float64))
-    axis = axis / axis.norm(dim=1, keepdim=True)
-    a = math.radians(degrees)
-    rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
-    rotated[:, 2] = rotated[:, 2].clamp_min(math.cos(math.radians(89.0)))
-    theta, phi = angles(rotated)
-    out = configs.clone()
-    out[:, 0], out[:, 1] = theta.to(configs.dtype), phi.to(configs.dtype)
-    return out
-
-
-def sample_configs(
-    kind: str, count: int, *, seed: int, max_theta_l: float, max_theta_v: float, key: str = "dataset.samples"
-) -> torch.Tensor:
-    """The sparse capture configurations (count, 4) in degrees of a sampling `kind`.
-
-    random: uniform directions; rti: lights uniform, view fixed at the normal; ubo81: a
-    seeded random subset of the 81 x 81 UBO2003 configurations within the elevation limits.
-    """
-    if count < 1:
-        raise BtfInputError(f"{key}.count must be at least 1, got {count}")
-    if kind in ("random", "rti"):
-        return random_configs(
-            count, seed=seed, max_theta_l=max_theta_l, max_theta_v=max_theta_v, fixed_view=kind == "rti"
-        )
-    if kind == "ubo81":
-        full = ubo81_configs()
-        full = full[(full[:, 0] <= max_theta_l) & (full[:, 2] <= max_theta_v)]
-        if count > len(full):
-            raise BtfInputError(f"{key}.count={count} exceeds the {len(full)} ubo81 configurations in range")
-        pick = torch.randperm(len(full), generator=torch.Generator().manual_seed(seed))[:count]
-        return full[pick.sort().values]
-    raise BtfInputError(f"{key}.kind must be one of random, rti, ubo81; got '{kind}'")
-
-
 # ----------------------------------------------------------------------------- datasets
+
+
+@dataclass
+class TruthBtf:
+    """The ground-truth BTF on disk: EXR files `names` in `folder` at configs (M, 4) radians,
+    read a few at a time (a dense BTF need not fit in memory)."""
+
+    folder: Path
+    names: list[str]
+    configs: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def read(self, index: Iterable[int]) -> torch.Tensor:
+        """The images (len(index), C, H, W) at positions `index`."""
+        return torch.stack([read_exr(self.folder / self.names[i]) for i in index])
+
+
+def _view_order(configs: torch.Tensor) -> torch.Tensor:
+    """Positions of configs (N, 4) grouped by view, in their order within a view: chunks of
+    whole views, whose lights :func:`btftorch.render.render` marches the view's rays once for."""
+    return torch.sort(torch.unique(configs[:, 2:], dim=0, return_inverse=True)[1], stable=True).indices
+
+
+def cast_shadow(
+    height: torch.Tensor,
+    configs: torch.Tensor,
+    *,
+    boundary: str,
+    chunk_pixels: int = TRUTH_CHUNK_PIXELS,
+    **render_options,
+) -> torch.Tensor:
+    """Where a height map (H, W) lies in cast shadow (N, H, W) bool at configs (N, 4) radians,
+    by :func:`btftorch.render.render`'s test, a chunk of configurations at a time."""
+    shadow = torch.zeros(len(configs), *height.shape, dtype=torch.bool)
+    order, per_chunk = _view_order(configs), max(1, chunk_pixels // height.numel())
+    white = torch.ones(1, *height.shape)
+    for first in range(0, len(configs), per_chunk):
+        idx = order[first : first + per_chunk]
+        shadow[idx] = render(height, white, configs[idx], boundary=boundary, **render_options).shadow
+    return shadow
+
+
+def write_truth_btf(
+    folder: Path,
+    truth: GroundTruth,
+    configs: torch.Tensor,
+    *,
+    resume: bool = False,
+    chunk_pixels: int = TRUTH_CHUNK_PIXELS,
+    **render_options,
+) -> tuple[TruthBtf, torch.Tensor]:
+    """Render the truth at configs (M, 4) radians into `folder`, a chunk of configurations
+    (whole views) at a time, each image a float32 EXR written atomically as its chunk is
+    made; no manifest: the caller writes it once every image is there, so that a killed run
+    leaves none claiming missing files. resume: images already in `folder` are kept, only
+    their cast shadow is found again. Returns the BTF and its cast shadow (M, H, W) bool."""
+    names = sample_names(configs, "exr")
+    present = torch.tensor([resume and (folder / n).is_file() for n in names], dtype=torch.bool)
+    shadow = torch.zeros(len(names), *truth.height.shape, dtype=torch.bool)
+    order, per_chunk = _view_order(configs), max(1, chunk_pixels // truth.height.numel())
+    bar = Progress(len(names), desc="ground truth", unit="image", enabled=True)
+    for first in range(0, len(names), per_chunk):
+        idx = order[first : first + per_chunk]
+        make, kept = idx[~present[idx]], idx[present[idx]]
+        if len(make):
+            images, shadow[make] = truth_images(truth, configs[make], progress=False, **render_options)
+            for i, image in zip(make.tolist(), images):
+                write_exr(folder / names[i], image)
+        if len(kept):
+            shadow[kept] = cast_shadow(truth.height, configs[kept], boundary=truth.boundary, **render_options)
+        bar.update(len(idx))
+    bar.close()
+    return TruthBtf(folder=folder, names=names, configs=configs), shadow
 
 
 def render_samples(
@@ -447,7 +338,7 @@ def folder_dataset(
     """
     if isinstance(downsample, bool) or not isinstance(downsample, int) or downsample < 1:
         raise BtfInputError(f"dataset.downsample must be a whole number of at least 1, got {downsample!r}")
-    samples = read_sampleset(path, mask=mask)
+    samples = read_capture(path, mask=mask)
     normals_file = Path(path) / DILIGENT_NORMALS
     normals = read_normal_map(normals_file) if normals_file.is_file() else None
     if normals is not None and normals.shape[-2:] != samples.images.shape[-2:]:
@@ -477,40 +368,6 @@ def folder_dataset(
     return Dataset(
         samples=samples, truth=None, isotropic=isotropic, capture=kind, capture_reason=reason, normals_truth=normals
     )
-
-
-def auto_holdout(holdout: int, samples: int, *, capture: str = "tile") -> int:
-    """How many of `samples` method auto holds out: btfsynth.holdout, never more than leaves
-    the solver its 3, and on an object capture at most a quarter of them (at least 1).
-
-    Measured: on the RTI captures from 8 lights, holding out 4 fitted the per-pixel normals
-    to 4 lights and picked the render over the transfer, which predicts the other lights
-    2.8 dB (item6) better; holding out 2 picks the transfer. On a 6-sample synthetic tile
-    (the regression subset) holding out 1 picked a method 2.9 dB worse than holding out 3:
-    one held-out sample is too few to choose by, so tiles keep the larger share.
-
-    >>> auto_holdout(4, 24), auto_holdout(4, 6), auto_holdout(4, 8, capture="object")
-    (4, 3, 2)
-    """
-    if capture == "object":
-        return max(1, min(holdout, samples // 4, samples - 3))
-    return max(1, min(holdout, samples - 3))
-
-
-def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(kept, held out) indices of N samples (N, 4): `count` (at most N - 2) held out, evenly
-    spread over the list, for choosing a method by how well it predicts them.
-
-    >>> holdout_split(torch.zeros(6, 4), 2)
-    (tensor([1, 2, 3, 4]), tensor([0, 5]))
-    """
-    n = len(configs)
-    if n < 3 or count < 1:
-        raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples and holdout >= 1, got {n} and {count}")
-    held = torch.linspace(0, n - 1, min(count, n - 2)).round().long().unique()
-    keep = torch.ones(n, dtype=torch.bool)
-    keep[held] = False
-    return keep.nonzero().squeeze(1), held
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -580,14 +437,18 @@ def build_dataset(
 @dataclass
 class DatasetOutputs:
     """What the dataset stage hands on: the samples (and truth) to work from; periodic: the
-    surface tiles; heldout: captures kept out of every stage (dataset.holdout); truth_btf:
-    the ground truth rendered at the wanted configurations, and truth_shadow (M, H, W) where
-    it lies in cast shadow; figures: what metrics.json records of the stage."""
+    surface tiles; heldout: captures kept out of every stage (dataset.holdout); truth_configs
+    (M, 4) radians: where the ground truth is wanted, rendered with truth_options (the render
+    keywords) by :func:`write_outputs` into truth_btf (on disk, ground_truth/btf), and
+    truth_shadow (M, H, W) where it lies in cast shadow; figures: what metrics.json records
+    of the stage."""
 
     data: Dataset
     periodic: bool
     heldout: SampleSet | None = None
-    truth_btf: SampleSet | None = None
+    truth_configs: torch.Tensor | None = None
+    truth_options: dict = field(default_factory=dict)
+    truth_btf: TruthBtf | None = None
     truth_shadow: torch.Tensor | None = None
     figures: dict = field(default_factory=dict)
 
@@ -595,11 +456,9 @@ class DatasetOutputs:
 def run(
     ds: DatasetConfig, render_cfg: RenderConfig, *, truth_configs_deg: torch.Tensor | None = None
 ) -> DatasetOutputs:
-    """Make or read the samples; render the ground truth at truth_configs_deg (N, 4) degrees
-    where the dataset has one and they are given."""
-    # checks imports this module (for the configurations it checks): imported when the stage runs.
-    from .checks import check_captures  # noqa: PLC0415
-
+    """Make or read the samples; where the dataset has a ground truth and truth_configs_deg
+    (N, 4) degrees are given, the truth is to be rendered there, as :func:`write_outputs`
+    writes it (streamed: a dense BTF need not fit in memory)."""
     t0 = time.perf_counter()
     data = build_dataset(ds, configs_deg=truth_configs_deg, render_cfg=render_cfg)
     warnings = []
@@ -632,30 +491,41 @@ def run(
     if warnings:
         figures["warnings"] = warnings
     if data.truth is not None and truth_configs_deg is not None:
-        t1 = time.perf_counter()
-        truth = data.truth
-        pixels = truth.height.numel() * len(truth_configs_deg)
-        radians = torch.deg2rad(truth_configs_deg)
-        images, shadow = truth_images(truth, radians, **render_options(render_cfg, pixels))
-        outputs.truth_btf = SampleSet(images=images, configs=radians)
-        # Where the truth is in cast shadow: the btfsynth stage scores those pixels apart.
-        outputs.truth_shadow = shadow
-        figures["time_ground_truth_s"] = time.perf_counter() - t1
+        outputs.truth_configs = torch.deg2rad(truth_configs_deg)
+        outputs.truth_options = render_options(render_cfg, data.truth.height.numel() * len(truth_configs_deg))
         figures["ground_truth_configs"] = len(truth_configs_deg)
     return outputs
 
 
-def write_outputs(out: Path, ds: DatasetConfig, outputs: DatasetOutputs, oc: OutputConfig) -> None:
-    """samples/ (made samples only), ground_truth/ (when rendered) and the contact sheet, into `out`."""
+def write_outputs(
+    out: Path, ds: DatasetConfig, outputs: DatasetOutputs, oc: OutputConfig, *, resume: bool = False
+) -> None:
+    """samples/ (made samples only), ground_truth/ and the contact sheet, into `out`. The
+    truth's BTF, where run asked for it, is rendered here as it is written
+    (:func:`write_truth_btf`; resume: keeping the images a killed run left), and set in
+    `outputs` (truth_btf on disk, truth_shadow in memory) with its time in the figures."""
     data = outputs.data
     provenance = {"btftorch": __version__, "dataset": asdict(ds) if is_dataclass(ds) else dict(ds)}
     if ds.kind != "folder":
         write_sampleset(out / "samples", data.samples, ext=oc.sample_ext, bits=oc.bits, meta={"provenance": provenance})
-    if outputs.truth_btf is not None:
+    if outputs.truth_configs is not None:
         truth, gt = data.truth, out / "ground_truth"
         write_height(gt / "height.exr", truth.height)
         write_albedo(gt / "albedo.exr", truth.albedo)
-        write_sampleset(gt / "btf", outputs.truth_btf, ext="exr", meta={"provenance": provenance})
+        t0 = time.perf_counter()
+        # Where the truth is in cast shadow: the btfsynth stage scores those pixels apart.
+        btf, outputs.truth_shadow = write_truth_btf(
+            gt / "btf", truth, outputs.truth_configs, resume=resume, **outputs.truth_options
+        )
+        outputs.figures["time_ground_truth_s"] = time.perf_counter() - t0
+        write_manifest(
+            btf.folder,
+            btf.names,
+            btf.configs,
+            size=(truth.albedo.shape[0], *truth.height.shape),
+            meta={"provenance": provenance},
+        )
+        outputs.truth_btf = btf
         with atomic_write(gt / "material.json") as tmp:
             Path(tmp).write_text(
                 json.dumps(
@@ -694,16 +564,13 @@ def load_outputs(run_dir: Path, *, truth_btf: bool) -> DatasetOutputs:
     )
     truth = run_dir / "ground_truth" / "btf"
     if truth_btf and (truth / "manifest.json").is_file():
-        outputs.truth_btf = read_sampleset(truth)
+        names, configs = manifest_samples(truth)
+        outputs.truth_btf = TruthBtf(folder=truth, names=names, configs=configs)
         height = run_dir / "ground_truth" / "height.exr"
         if height.is_file():
             # The cast shadow is not written; the truth's height gives it again, so that a
             # btfsynth job from this run scores shadows as the whole run did.
-            relief = read_height(height)
-            outputs.truth_shadow = render(
-                relief,
-                torch.ones(1, *relief.shape),
-                outputs.truth_btf.configs.to(torch.float32),
-                boundary="periodic" if outputs.periodic else "clamp",
-            ).shadow
+            outputs.truth_shadow = cast_shadow(
+                read_height(height), configs.to(torch.float32), boundary="periodic" if outputs.periodic else "clamp"
+            )
     return outputs

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from .brdf import Brdf
-from .errors import BtfInputError
+from .errors import BtfInputError, run_command
 from .io import atomic_write, write_image
 from .procedural import FAMILIES, make_albedo, make_height
 from .render import render
@@ -110,14 +110,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lights", type=int, default=24, help="how many images, one light each (default: 24)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the relief and the lights (default: 0)")
     args = parser.parse_args(argv)
-    try:
-        out = make_rti_capture(args.out, family=args.family, size=args.size, lights=args.lights, seed=args.seed)
-    except BtfInputError as err:
-        print(f"btftorch-example: {err}", file=sys.stderr)
-        return 2
-    print(f"{args.lights} images and {LP_NAME} in {out}; run btftorch on it with:")
-    print(f"  btftorch dataset=folder dataset.path={out}")
-    return 0
+    return run_command(
+        "btftorch-example",
+        lambda: make_rti_capture(args.out, family=args.family, size=args.size, lights=args.lights, seed=args.seed),
+        lambda out: (
+            f"{args.lights} images and {LP_NAME} in {out}; run btftorch on it with:\n"
+            f"  btftorch dataset=folder dataset.path={out}"
+        ),
+    )
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 
 from . import __version__
-from .errors import BtfInputError
+from .errors import BtfInputError, run_command
 from .hfs import load_outputs
 from .hfs_solver import HfsResult
 from .io import atomic_write, encode_normals, write_exr, write_height, write_image
@@ -325,13 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out_dir", type=Path, help="the folder to write (created, or empty)")
     parser.add_argument("--name", default="material", help="the maps' file-name prefix (default: material)")
     args = parser.parse_args(argv)
-    try:
-        files = export_material(_load_run(args.run_dir), args.out_dir, name=args.name)
-    except BtfInputError as err:
-        print(f"btftorch-export: {err}", file=sys.stderr)
-        return 2
-    print(f"{len(files.files())} files in {args.out_dir}; render with: mitsuba {files.scene_xml}")
-    return 0
+    return run_command(
+        "btftorch-export",
+        lambda: export_material(_load_run(args.run_dir), args.out_dir, name=args.name),
+        lambda files: f"{len(files.files())} files in {args.out_dir}; render with: mitsuba {files.scene_xml}",
+    )
 
 
 if __name__ == "__main__":

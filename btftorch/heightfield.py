@@ -1,4 +1,5 @@
-"""Periodic height fields on the texel grid: wrapping, slopes, bilinear and bicubic sampling.
+"""Periodic height fields on the texel grid: wrapping, slopes and their normals, bilinear and
+bicubic sampling.
 
 The geometry both ray marchers (:mod:`btftorch.render` in texture space, :mod:`btftorch.surfaces`
 on quadrics) and the BTF lookup of :mod:`btftorch.scene` share. A field (H, W) or (H, W, K)
@@ -10,6 +11,7 @@ bicubic where asked (third-order accurate, may overshoot its taps).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 
 def wrap(x: torch.Tensor, period: float) -> torch.Tensor:
@@ -33,6 +35,23 @@ def height_slopes(height: torch.Tensor, *, periodic: bool = True) -> tuple[torch
     dh_dx = 0.5 * (torch.roll(height, -1, -1) - torch.roll(height, 1, -1))
     dh_dy = -0.5 * (torch.roll(height, -1, -2) - torch.roll(height, 1, -2))
     return dh_dx, dh_dy
+
+
+def slope_normal(
+    h_u: torch.Tensor, h_v: torch.Tensor, frame: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+) -> torch.Tensor:
+    """Unit normals (..., 3) of a surface displaced by h along the normal n of a local frame
+    (tangent t, bitangent b, n; each (..., 3)), from the slopes h_u, h_v (...,) along t and b:
+    n - h_u t - h_v b, normalised. frame None: the texture-space heightfield, the plane case
+    (t, b, n) = (x, y, z), where the normal is (-h_u, -h_v, 1) without the products.
+
+    >>> slope_normal(torch.tensor([0.75]), torch.tensor([0.0])).tolist()
+    [[-0.6000000238418579, -0.0, 0.800000011920929]]
+    """
+    if frame is None:
+        return F.normalize(torch.stack((-h_u, -h_v, torch.ones_like(h_u)), -1), dim=-1)
+    t, b, n = frame
+    return F.normalize(n - h_u[..., None] * t - h_v[..., None] * b, dim=-1)
 
 
 def neighbourhoods(table: torch.Tensor, size: int) -> torch.Tensor:

@@ -20,10 +20,12 @@ import torch
 
 from .brdf import Brdf
 from .config import RenderConfig, SolverConfig
-from .datasets import GroundTruth, random_configs, render_options
+from .configsets import random_configs
+from .datasets import GroundTruth, render_options
 from .errors import BtfInputError
+from .hfs_model import NORMAL
 from .hfs_options import HfsOptions
-from .hfs_solver import NORMAL, HfsResult, check_finite, solve
+from .hfs_solver import HfsResult, check_finite, solve
 from .integration import integrate_normals, integrate_normals_masked
 from .io import (
     atomic_write,

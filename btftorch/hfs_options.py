@@ -17,6 +17,16 @@ class HfsOptions:
     levels > 1 solves coarse to fine; measured so far it helps a flat start but loses detail
     of a baseline start (downsampled images are not images of the downsampled surface), so
     the default is one level from the baseline.
+
+    Images with a side above fine_schedule_above_texels (0, the default: none; measured in
+    BENCHMARKS.md, 8x less CPU at 512 x 512 for twice the normal error) are solved with that
+    schedule on their pyramid level of at most full_schedule_texels a side (the choice of start included:
+    baseline, or the flat start when a glossy lobe is found); each finer level then starts
+    from the baseline start at that level plus the upsampled coarser correction and runs only
+    fine_stages stages of fine_max_iter L-BFGS iterations, the lobe kept, the cast shadows
+    upsampled from the coarser level and the rectified views' hits marched once. Finer
+    levels mostly add high frequencies, which converge fast. Images up to
+    fine_schedule_above_texels a side are solved as before.
     """
 
     levels: int = 1
@@ -36,3 +46,7 @@ class HfsOptions:
     cast_shadows: bool = True
     init: str = "baseline"  # baseline | robust (trimmed least squares) | flat
     specular: str = "fit"  # fit: a global GGX lobe joins the model | off: Lambert only
+    fine_schedule_above_texels: int = 0
+    full_schedule_texels: int = 128
+    fine_stages: int = 1
+    fine_max_iter: int = 20

@@ -21,21 +21,40 @@ Images with theta_v > 0 are rectified: their pixels show the view ray's hit, whi
 renderer gives for the current height at each stage; the shading there is sampled from the
 normal field. The baseline is least-squares photometric stereo (Woodham 1980) integrated by
 Frankot-Chellappa.
+
+At real sizes, when asked (a side above HfsOptions.fine_schedule_above_texels; 0, off, by default), the full
+schedule, the choice between the baseline and the flat start included, runs on the pyramid
+level of at most full_schedule_texels a side; every finer level starts from the baseline
+start at that level plus the upsampled coarser correction, z_l = start_l + up(z_{l+1} -
+start_{l+1}), and runs a short schedule (fine_stages x fine_max_iter iterations from the
+full schedule's last lambda; the lobe kept, cast shadows upsampled from the coarser level,
+the hits marched once). That path, its coarse level included, differentiates the data term
+in closed form (:class:`btftorch.hfs_model._EliminatedData`).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-import kornia
 import torch
 import torch.nn.functional as F
 
-from .brdf import Brdf, ggx_lobe
+from .brdf import Brdf
 from .errors import BtfInputError
 from .geometry import config_directions
+from .hfs_model import (
+    NORMAL,
+    SHADOW,
+    cast_shadows,
+    classify,
+    edge_weights,
+    energy_terms,
+    fit_lobe,
+    predict,
+    shading,
+)
 from .hfs_options import HfsOptions
 from .integration import integrate_normals, integrate_normals_masked
 from .metrics import normals_from_height
@@ -44,22 +63,11 @@ from .render import render
 
 log = logging.getLogger(__name__)
 
-NORMAL, SHADOW, HIGHLIGHT = 0, 1, 2
-
-#: Share of the squared residual a fitted lobe must explain to be kept.
-LOBE_MIN_GAIN = 0.02
-#: ... and no lobe is fitted where Lambert leaves under this relative RMS residual.
-LOBE_MIN_RESIDUAL = 0.01
-
 #: Pyramid depth of the flat start tried when a glossy lobe is found (see solve).
 GLOSSY_LEVELS = 3
 #: ... also tried when the solution leaves this relative RMS residual on lit samples.
 GLOSSY_RESIDUAL = 0.15
 
-#: Roughness values tried when fitting the glossy lobe (GGX alpha, log-spaced 0.04 .. 0.5).
-#: Rougher lobes vary with the normal almost like Lambert does and trade off against the
-#: albedo: fitted to Lambertian images they take large, meaningless values.
-ROUGHNESS_GRID = tuple(round(0.04 * 12.5 ** (i / 9), 4) for i in range(10))
 
 #: The robust start leaves out this share of each pixel's darkest and of its brightest samples.
 ROBUST_TRIM = 0.25
@@ -99,190 +107,6 @@ class HfsResult:
     def surface_normals(self) -> torch.Tensor:
         """The recovery's normals (3, H, W): the per-pixel ones where made, else the height's."""
         return self.height_normals() if self.normals is None else self.normals
-
-
-# ----------------------------------------------------------------------------- energy
-
-
-def _second_differences(z: torch.Tensor, periodic: bool = True) -> torch.Tensor:
-    """z_xx^2 + z_yy^2 + 2 z_xy^2 (H, W); on a free boundary (not periodic) only the
-    differences whose texels all lie in the map count (the rest are 0)."""
-    if periodic:
-        zxx = torch.roll(z, -1, 1) - 2 * z + torch.roll(z, 1, 1)
-        zyy = torch.roll(z, -1, 0) - 2 * z + torch.roll(z, 1, 0)
-        zxy = torch.roll(z, (-1, -1), (0, 1)) - torch.roll(z, -1, 0) - torch.roll(z, -1, 1) + z
-    else:
-        zxx = F.pad(z[:, 2:] - 2 * z[:, 1:-1] + z[:, :-2], (1, 1))
-        zyy = F.pad(z[2:] - 2 * z[1:-1] + z[:-2], (0, 0, 1, 1))
-        zxy = F.pad(z[1:, 1:] - z[1:, :-1] - z[:-1, 1:] + z[:-1, :-1], (0, 1, 0, 1))
-    return zxx.square() + zyy.square() + 2 * zxy.square()
-
-
-def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Smoothness weights (H, W) in (0, 1]: low at intensity edges of the mean image (kornia)."""
-    mean = images.mean((0, 1))
-    mean = mean / mean.mean().clamp_min(1e-8)
-    grad = kornia.filters.spatial_gradient(mean[None, None], normalized=True)[0, 0]
-    return torch.exp(-(grad.square().sum(0)) / sigma**2)
-
-
-def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None, periodic: bool = True) -> torch.Tensor:
-    """Normals (1 or K, 3, H, W) of height z at each pixel, or at its rectified hit (K, H, W, 2)."""
-    n = normals_from_height(z, periodic=periodic)
-    if hits is None:
-        return n[None]
-    padded = F.pad(n[None], (2, 2, 2, 2), mode="circular" if periodic else "replicate").expand(k, -1, -1, -1)
-    sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
-    return sampled * torch.rsqrt(sampled.square().sum(1, keepdim=True).clamp_min(1e-16))
-
-
-def _dot(n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """n . d (K, H, W) of normals (1 or K, 3, H, W) and directions (K, 3)."""
-    return sum(n[:, i] * d[:, i, None, None] for i in range(3))
-
-
-@dataclass(frozen=True)
-class Lobe:
-    """A global GGX lobe in the model: specular on the renderer's scale, views (K, 3) unit."""
-
-    specular: float
-    roughness: float
-    views: torch.Tensor
-
-
-def _shading(z, lights, hits, lobe: Lobe | None = None, periodic: bool = True):
-    """max(0, n . l) (K, H, W) of height z, and the lobe's term per unit specular (or None)."""
-    n = _normal_field(z, lights.shape[0], hits, periodic)
-    cos_i = _dot(n, lights)
-    if lobe is None or lobe.specular <= 0:
-        return cos_i.clamp_min(0), None
-    half = F.normalize(lights + lobe.views, dim=-1)
-    return cos_i.clamp_min(0), ggx_lobe(cos_i, _dot(n, lobe.views), _dot(n, half), lobe.roughness)
-
-
-def _albedo(images, e, shade, weights, prior, mu):
-    num = (weights[:, None] * images * e[:, :, None, None] * shade[:, None]).sum(0) + mu * prior
-    den = (weights[:, None] * (e[:, :, None, None] * shade[:, None]) ** 2).sum(0) + mu
-    return num / den
-
-
-def _diffuse_part(images, e, spec):
-    """The images less the lobe's prediction (spec (K, H, W) already times specular), or as is."""
-    return images if spec is None else images - e[:, :, None, None] * spec[:, None]
-
-
-def energy_terms(z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None, lobe=None, *, periodic=True):
-    """(data, smoothness, albedo) of height z under the current weights; see the module docstring.
-
-    periodic: the height tiles; otherwise its border is free (one-sided slopes there)."""
-    shade, spec = _shading(z, lights, hits, lobe, periodic)
-    if spec is not None:
-        spec = lobe.specular * spec
-    albedo = _albedo(_diffuse_part(images, e, spec), e, shade, weights, prior, mu)
-    pred = _predict(albedo, e, shade, spec)
-    # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
-    # gradient of a 256 x 256 map look converged before the first step.
-    data = (weights[:, None] * (images - pred).square()).sum() / images.shape[0]
-    smooth = lam * (smooth_w * _second_differences(z, periodic)).sum()
-    return data, smooth, albedo
-
-
-def _predict(albedo, e, shade, spec):
-    """Modelled images (K, C, H, W): Lambert plus the lobe (spec (K, H, W) times specular, or None)."""
-    diffuse = albedo[None] * shade[:, None]
-    return e[:, :, None, None] * (diffuse if spec is None else diffuse + spec[:, None])
-
-
-def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID, periodic=True) -> Lobe:
-    """The global GGX lobe (specular >= 0, roughness in grid's range) that best explains the images.
-
-    For each roughness the albedo per pixel and channel and the one specular are a linear
-    least-squares problem: projecting every pixel's samples off its albedo direction leaves a
-    1D fit for the specular. The roughness is the best of the grid, refined by a golden-section
-    search. albedo_weights (K, H, W) say which samples count (shadows none).
-    No lobe (specular 0) unless the best one removes LOBE_MIN_GAIN of the squared residual.
-    """
-    with torch.no_grad():
-        shade, _ = _shading(z, lights, hits, None, periodic)
-        diffuse = e[:, :, None, None] * shade[:, None]
-        w = albedo_weights[:, None]
-        den = (w * diffuse.square()).sum(0).clamp_min(1e-12)
-
-        def off_albedo(x):
-            return x - diffuse * ((w * diffuse * x).sum(0) / den)
-
-        obs = off_albedo(images)
-        err_none = (w * obs.square()).sum().item()
-        if err_none <= (LOBE_MIN_RESIDUAL * images.mean().item()) ** 2 * (w.sum().item() * images.shape[1]):
-            return Lobe(0.0, grid[0], views)  # Lambert explains the images already
-
-        def fit(roughness: float) -> tuple[float, float]:
-            _, lobe = _shading(z, lights, hits, Lobe(1.0, roughness, views), periodic)
-            basis = off_albedo(e[:, :, None, None] * lobe[:, None])
-            ks = max(0.0, ((w * obs * basis).sum() / (w * basis.square()).sum().clamp_min(1e-12)).item())
-            return (w * (obs - ks * basis).square()).sum().item(), ks
-
-        errs = [fit(r)[0] for r in grid]
-        i = min(range(len(grid)), key=errs.__getitem__)
-        # Golden-section search in log roughness between the best grid value's neighbours.
-        lo, hi = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, len(grid) - 1)])
-        g = (math.sqrt(5) - 1) / 2
-        left, right = hi - g * (hi - lo), lo + g * (hi - lo)
-        f_left, f_right = fit(math.exp(left))[0], fit(math.exp(right))[0]
-        for _ in range(10):
-            if f_left < f_right:
-                hi, right, f_right = right, left, f_left
-                left = hi - g * (hi - lo)
-                f_left = fit(math.exp(left))[0]
-            else:
-                lo, left, f_left = left, right, f_right
-                right = lo + g * (hi - lo)
-                f_right = fit(math.exp(right))[0]
-        roughness = math.exp((lo + hi) / 2)
-        best_err, ks = fit(roughness)
-        best = Lobe(ks, roughness, views)
-        none = Lobe(0.0, grid[0], views)
-    # A lobe that barely helps is the model bending to noise or shadow, not a highlight.
-    return best if best_err < (1 - LOBE_MIN_GAIN) * err_none else none
-
-
-# ----------------------------------------------------------------------------- classification
-
-
-def classify(
-    images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None, lobe=None, cast=None, *, periodic=True
-):
-    """Classes and weights (K, H, W) of every sample under height z, albedo (C, H, W) and lobe.
-
-    Highlights are samples brighter than the model's prediction (Lambert, plus the fitted
-    lobe if any) by the margin: what the model cannot explain. cast (K, H, W) bool: the cast
-    shadows of z if already known (otherwise rendered when opts.cast_shadows).
-    """
-    with torch.no_grad():
-        shade, spec = _shading(z, lights, hits, lobe, periodic)
-        if spec is not None:
-            spec = lobe.specular * spec
-        diffuse = _predict(albedo, e, shade, spec).mean(1)
-        observed = images.mean(1)
-        scale = (albedo[None] * e[:, :, None, None]).mean(1)
-        classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8)
-        dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
-        if opts.cast_shadows:
-            dark |= cast_shadows(z, configs, periodic=periodic) if cast is None else cast
-        bright = observed > diffuse + opts.highlight_margin * scale
-        classes[bright] = HIGHLIGHT
-        classes[dark] = SHADOW
-        weights = torch.ones_like(observed)
-        weights[classes == SHADOW] = opts.shadow_weight
-        weights[classes == HIGHLIGHT] = opts.highlight_weight
-    return classes, weights
-
-
-def cast_shadows(z: torch.Tensor, configs: torch.Tensor, *, periodic: bool = True) -> torch.Tensor:
-    """(K, H, W) bool: each pixel's surface point is in cast shadow of height z (the renderer's
-    test; beyond a free border the height extends outward)."""
-    boundary = "periodic" if periodic else "clamp"
-    return render(z, torch.ones(1, *z.shape), configs.to(torch.float32), boundary=boundary).shadow
 
 
 # ----------------------------------------------------------------------------- solver
@@ -375,37 +199,15 @@ def solve(
     if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
-    z, albedo, lobe, classes, weights, energy = _solve_from(
-        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts
-    )
-    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
-    lit = (classes != SHADOW) & (valid > 0.5)
-    rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
-    glossy = lobe is not None and lobe.specular > 0
-    if opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
-        # A glossy lobe bends the baseline's normals toward the half vectors, a basin the
-        # descent does not leave (it may even hide the lobe); a flat start climbing the
-        # pyramid often does better. Keep whichever explains the samples that neither
-        # solution calls shadow better.
-        other = _solve_from(
-            "flat",
-            _levels(h, w, max(opts.levels, GLOSSY_LEVELS)),
-            images,
-            e,
-            lights,
-            views,
-            configs,
-            valid,
-            periodic,
-            opts,
+    fine = _fine_levels(h, w, opts)
+    if fine:
+        z, albedo, lobe, classes, weights, energy, residual = _solve_large(
+            init, fine, images, e, lights, views, configs, valid, periodic, opts
         )
-        hits = _hit_grid(other[0], configs, periodic)
-        other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
-        common = lit & (other[3] != SHADOW)
-        mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
-        log.info("residual from the %s start %.4g, from a flat start %.4g", init, mine, theirs)
-        if theirs < mine:
-            (z, albedo, lobe, classes, weights, energy), residual = other, other_residual
+    else:
+        z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
+            init, None, images, e, lights, views, configs, valid, periodic, opts
+        )[:7]
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > WARN_OUTLIER_SHARE:
         warnings.append(
@@ -432,9 +234,117 @@ def solve(
     )
 
 
-def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts):
-    """Coarse to fine from a named start; returns z, albedo, lobe, classes, weights, energy rows."""
-    z, rho0 = _start(start, images, lights, e, valid, periodic)
+def _fine_levels(h: int, w: int, opts: HfsOptions) -> int:
+    """How many pyramid levels above the full schedule's level an h x w image gets (0: none):
+    only with a side above opts.fine_schedule_above_texels, down to sides of at most
+    opts.full_schedule_texels (at least 16), sizes halving exactly."""
+    if opts.fine_schedule_above_texels <= 0 or max(h, w) <= opts.fine_schedule_above_texels:
+        return 0
+    target = max(16, opts.full_schedule_texels)
+    fine = 0
+    while max(h, w) > target and h % 2 == 0 and w % 2 == 0 and min(h, w) >= 32:
+        h, w, fine = h // 2, w // 2, fine + 1
+    return fine
+
+
+def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, closed=False):
+    """The full schedule from start init (its height and albedo prior `given`, or None to make
+    them), then, if a glossy lobe is found or the fit is poor, from a flat start on a pyramid:
+    the one that explains the lit samples better is kept.
+
+    Returns z, albedo, lobe, classes, weights, energy, residual, cast shadows (or None), and
+    the name of the start kept."""
+    h, w = images.shape[-2:]
+    first = _solve_from(
+        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts, given, closed
+    )
+    z, albedo, lobe, classes = first[:4]
+    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
+    lit = (classes != SHADOW) & (valid > 0.5)
+    rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
+    glossy = lobe is not None and lobe.specular > 0
+    won = init
+    if opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
+        # A glossy lobe bends the baseline's normals toward the half vectors, a basin the
+        # descent does not leave (it may even hide the lobe); a flat start climbing the
+        # pyramid often does better. Keep whichever explains the samples that neither
+        # solution calls shadow better.
+        other = _solve_from(
+            "flat",
+            _levels(h, w, max(opts.levels, GLOSSY_LEVELS)),
+            images,
+            e,
+            lights,
+            views,
+            configs,
+            valid,
+            periodic,
+            opts,
+            closed=closed,
+        )
+        hits = _hit_grid(other[0], configs, periodic)
+        other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
+        common = lit & (other[3] != SHADOW)
+        mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
+        log.info("residual from the %s start %.4g, from a flat start %.4g", init, mine, theirs)
+        if theirs < mine:
+            first, residual, won = other, other_residual, "flat"
+    z, albedo, lobe, classes, weights, energy, cast = first
+    return z, albedo, lobe, classes, weights, energy, residual, cast, won
+
+
+def _solve_large(init, fine, images, e, lights, views, configs, valid, periodic, opts):
+    """The size-aware schedule (see HfsOptions): the full schedule `fine` pyramid levels down,
+    then each finer level from its start plus the upsampled correction, a short schedule.
+
+    Returns z, albedo, lobe, classes, weights, energy, residual."""
+    pyramid = [(images, valid, *_start(init, images, lights, e, valid, periodic))]
+    for _ in range(fine):
+        im, va, z0, rho = pyramid[-1]
+        pyramid.append((_down(im), _down(va), _down(z0[None])[0] / 2, _down(rho)))
+    im, va, z0, rho = pyramid[fine]
+    z, albedo, lobe, classes, weights, energy, _, cast, won = _solve_decided(
+        init, (z0, rho), im, e, lights, views, configs, va, periodic, opts, closed=True
+    )
+    for row in energy:
+        row["level"] += fine
+    log.info("hfs: the %s start kept at %d x %d; %d finer levels", won, im.shape[-1], im.shape[-2], fine)
+    # The full schedule's last smoothness onward.
+    lam = opts.smoothness * opts.smoothness_decay ** max(0, opts.stages - opts.fine_stages)
+    short = replace(opts, stages=opts.fine_stages, max_iter=opts.fine_max_iter)
+    for level in range(fine - 1, -1, -1):
+        im, va, z0, rho = pyramid[level]
+        # The start at this level keeps its own high frequencies; the coarser solve corrects
+        # its low ones (a flat start's solution is a correction of the baseline's too).
+        z = z0 + _up_height(z - pyramid[level + 1][2], im.shape[-2:], periodic)
+        if cast is not None:
+            cast = F.interpolate(cast[None].float(), size=im.shape[-2:], mode="nearest")[0] > 0.5
+        z, albedo, lobe, classes, weights, cast, hits = _solve_level(
+            im,
+            e,
+            lights,
+            views,
+            configs,
+            z,
+            rho,
+            va > 0.5,
+            periodic,
+            edge_weights(im, opts.edge_sigma),
+            short,
+            level,
+            energy,
+            lam=lam,
+            lobe=lobe,
+            cast=cast,
+        )
+    residual = _residual(images, e, lights, z, albedo, hits, lobe, periodic)
+    return z, albedo, lobe, classes, weights, energy, residual
+
+
+def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, closed=False):
+    """Coarse to fine from a named start (its height and albedo prior `given`, or None to make
+    them); returns z, albedo, lobe, classes, weights, energy rows, cast shadows (or None)."""
+    z, rho0 = _start(start, images, lights, e, valid, periodic) if given is None else given
     pyramid = [(images, valid, rho0)]
     for _ in range(levels - 1):
         pyramid.append(tuple(_down(x) for x in pyramid[-1]))
@@ -445,43 +355,70 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, periodi
         if z.shape != im.shape[-2:]:
             z = _up_height(z, im.shape[-2:], periodic)
         smooth_w = edge_weights(im, opts.edge_sigma)
-        z, albedo, lobe, classes, weights = _solve_level(
-            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy
+        z, albedo, lobe, classes, weights, cast, _ = _solve_level(
+            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy, closed=closed
         )
-    return z, albedo, lobe, classes, weights, energy
+    return z, albedo, lobe, classes, weights, energy, cast
 
 
 def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True):
     """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
 
-    Returns lobe (or None), albedo, classes, weights.
+    Returns lobe (or None), albedo, classes, weights, cast shadows (or None).
     """
     cast = cast_shadows(z, configs, periodic=periodic) if opts.cast_shadows else None
     classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast, periodic=periodic)
     if opts.specular != "fit" or not fit:
-        return None, albedo, classes, weights
+        return None, albedo, classes, weights, cast
     lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits, periodic=periodic)
     with torch.no_grad():
         albedo = energy_terms(
             z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
         )[2]
     classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic)
-    return lobe, albedo, classes, weights
+    return lobe, albedo, classes, weights, cast
 
 
-def _solve_level(images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy):
+def _keep_lobe(images, e, lights, z, albedo, rho0, smooth_w, opts, configs, hits, valid, periodic, lobe, cast):
+    """Between stages of a short schedule: classes under the kept lobe and cast shadows, then
+    the albedo under them. Returns albedo, classes, weights."""
+    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic)
+    with torch.no_grad():
+        albedo = energy_terms(
+            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
+        )[2]
+    return albedo, classes, weights
+
+
+def _solve_level(
+    images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy, closed=False, **short
+):
     """Continuation stages at one pyramid level; appends to energy.
 
-    Returns z, albedo, lobe (or None), classes, weights.
+    closed: the data term's gradient in closed form (see energy_terms).
+    short (lam, lobe, cast: the smoothness to start from, the lobe and cast shadows (K, H, W)
+    or None): a short schedule that keeps the lobe and cast shadows and marches the
+    rectified views' hits only between its stages, not after the last.
+    Returns z, albedo, lobe (or None), classes, weights, cast shadows (or None), hits.
     """
     z = z0.clone().requires_grad_(True)
     hits = _hit_grid(z0, configs, periodic)
-    # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
-    # each image's overall brightness.
-    lobe, _, classes, weights = _refit(
-        images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, periodic, bool(z0.std() > 0)
-    )
-    lam = opts.smoothness
+    if short:
+        lam, lobe, cast = short["lam"], short["lobe"], short["cast"]
+        valid_f = valid.float()
+        albedo = _keep_lobe(
+            images, e, lights, z0, rho0, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
+        )[0]
+        albedo, classes, weights = _keep_lobe(
+            images, e, lights, z0, albedo, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
+        )
+    else:
+        # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
+        # each image's overall brightness.
+        lobe, _, classes, weights, cast = _refit(
+            images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, periodic, bool(z0.std() > 0)
+        )
+        lam = opts.smoothness
     for stage in range(opts.stages):
         w_all = weights * valid
         # One iteration a call, so every accepted step is logged; max_eval must be given, or
@@ -511,7 +448,19 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, periodic, s
                 return hit[1]
             optimizer.zero_grad()
             data, smooth, _ = energy_terms(
-                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe, periodic=periodic
+                z,
+                images,
+                e,
+                lights,
+                w_all,
+                rho0,
+                opts.albedo_prior,
+                smooth_w,
+                lam,
+                hits,
+                lobe,
+                periodic=periodic,
+                closed=closed or bool(short),
             )
             loss = data + smooth
             loss.backward()
@@ -546,13 +495,32 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, periodic, s
             last = value
         check_finite(z.detach(), f"level {level}, stage {stage} (after {len(energy)} iterations in all)")
         with torch.no_grad():
-            hits = _hit_grid(z.detach(), configs, periodic)
+            if not short or stage < opts.stages - 1:
+                hits = _hit_grid(z.detach(), configs, periodic)
             _, _, albedo = energy_terms(
                 z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe, periodic=periodic
             )
-            lobe, albedo, classes, weights = _refit(
-                images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid, periodic
-            )
+            if short:
+                albedo, classes, weights = _keep_lobe(
+                    images,
+                    e,
+                    lights,
+                    z.detach(),
+                    albedo,
+                    rho0,
+                    smooth_w,
+                    opts,
+                    configs,
+                    hits,
+                    valid,
+                    periodic,
+                    lobe,
+                    cast,
+                )
+            else:
+                lobe, albedo, classes, weights, cast = _refit(
+                    images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid, periodic
+                )
         done = [row for row in energy if row["level"] == level and row["stage"] == stage]
         log.info(
             "hfs %d x %d, stage %d of %d: %d L-BFGS iterations, energy %.5g, %.0f%% of the samples outliers",
@@ -565,11 +533,11 @@ def _solve_level(images, e, lights, views, configs, z0, rho0, valid, periodic, s
             100 * float((classes != NORMAL).float().mean()),
         )
         lam *= opts.smoothness_decay
-    return z.detach(), albedo.detach(), lobe, classes, weights
+    return z.detach(), albedo.detach(), lobe, classes, weights, cast, hits
 
 
 def _residual(images, e, lights, z, albedo, hits, lobe, periodic=True):
     with torch.no_grad():
-        shade, spec = _shading(z, lights, hits, lobe, periodic)
-        pred = _predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
+        shade, spec = shading(z, lights, hits, lobe, periodic)
+        pred = predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
         return (images - pred).square().mean(1).sqrt()

@@ -18,7 +18,7 @@ import math
 import os
 import re
 import secrets
-from collections.abc import Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -140,23 +140,36 @@ def write_exr(path: str | os.PathLike, image: torch.Tensor, *, half: bool = Fals
             raise OSError(str(e)) from None
 
 
+def _rgb_or_y(found: Collection[str]) -> list[str] | None:
+    if all(c in found for c in "RGB"):
+        return ["R", "G", "B"] + (["A"] if "A" in found else [])
+    if "Y" in found or len(found) == 1:
+        return ["Y" if "Y" in found else next(iter(found))]
+    return None
+
+
 def read_exr(path: str | os.PathLike) -> torch.Tensor:
     """Read an EXR file as a linear float32 tensor (C, H, W).
 
     Y -> 1 channel; R, G, B (and A) -> 3 (4) channels; a file with one channel of another
     name gives that channel. Other channels are ignored.
     """
+    return read_exr_channels(path, _rgb_or_y, "Y or R, G, B")
+
+
+def read_exr_channels(
+    path: str | os.PathLike, choose: Callable[[Collection[str]], list[str] | None], wanted: str
+) -> torch.Tensor:
+    """The EXR channels ``choose(the file's channel names)`` names, in its order, as float32
+    (C, H, W); where it names none (None) the file is refused as having no ``wanted`` channels."""
     path = Path(path)
     _check_exists(path, "EXR file")
     try:
         with OpenEXR.File(str(path), separate_channels=True) as exr:
             found = exr.channels()
-            if all(c in found for c in "RGB"):
-                names = ["R", "G", "B"] + (["A"] if "A" in found else [])
-            elif "Y" in found or len(found) == 1:
-                names = ["Y" if "Y" in found else next(iter(found))]
-            else:
-                raise BtfInputError(f"EXR file '{path}': no Y or R, G, B channels (has {', '.join(sorted(found))})")
+            names = choose(found)
+            if names is None:
+                raise BtfInputError(f"EXR file '{path}': no {wanted} channels (has {', '.join(sorted(found))})")
             # Copy inside the block: the arrays are freed with the file.
             planes = [np.array(found[n].pixels, dtype=np.float32) for n in names]
     except BtfInputError:

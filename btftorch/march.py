@@ -1,7 +1,8 @@
-"""The ray-marching core both marchers share: the batch driver, bisection, the shadow bias.
+"""The ray-marching core both marchers share: the batch driver, the fixed step, bisection,
+the shadow bias.
 
-:mod:`btftorch.render` marches heightfields in texture space (max mipmap, fixed step),
-:mod:`btftorch.surfaces` perturbed quadrics (max LOD, fixed step); each writes one step
+:mod:`btftorch.render` marches heightfields in texture space (:mod:`btftorch.maxmip`, fixed
+step), :mod:`btftorch.maxlod` perturbed quadrics (max LOD, fixed step); each writes one step
 function over a batch of rays (constants (F, R), state (S, R)) and its own proof of how many
 steps its rays can take, and hands both to :func:`drive`.
 """
@@ -75,6 +76,21 @@ def drive(
             keep = (~done).nonzero().squeeze(1)
             ids, rays, state = ids[keep], rays[:, keep], state[:, keep]
     return out, iterations, work
+
+
+def fixed_step(
+    below: Callable[[torch.Tensor], torch.Tensor],
+    t: torch.Tensor,
+    t_end: torch.Tensor,
+    step: float,
+    active: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of the fixed-step reference marcher: the rays (R,) at t move to t1 = min(t +
+    step, t_end) and test it with `below(t1)` (R,) bool (inside the relief there). Returns t1,
+    hit (active and below at t1: a crossing bracketed in [t, t1]) and at_end (t1 = t_end);
+    each marcher records them in its own state layout."""
+    t1 = torch.minimum(t + step, t_end)
+    return t1, active & below(t1), t1 >= t_end
 
 
 def bisect(

@@ -54,6 +54,10 @@ SENSOR_CLEARANCE = 1.0
 PIXEL_MODES = ("box", "centre")
 #: BSDFs offered.
 BSDFS = ("diffuse", "roughplastic")
+#: Path depths (Mitsuba's max_depth): direct light only (the camera ray, then the light: cast
+#: shadows, no interreflection), and unlimited bounces.
+DIRECT_LIGHT = 2
+ALL_BOUNCES = -1
 
 
 def available() -> bool:
@@ -170,6 +174,7 @@ def sensor_to_world(shape: tuple[int, int], omega_v: np.ndarray, scale: float, z
     rows_h, cols_w = shape
     half = 0.5 * cols_w * scale
     middle = np.array([(0.5 * (cols_w - 1) + offset[0]) * scale, -(0.5 * (rows_h - 1) + offset[1]) * scale, 0.0])
+    # theta_v < 90 deg (checked): the floor only keeps a grazing view's lift finite.
     lift = (z_top + SENSOR_CLEARANCE) / max(float(omega_v[2]), 1e-6)
     m = np.eye(4)
     m[:3, 0] = (-half, 0.0, 0.0)
@@ -193,7 +198,7 @@ def _check(height, albedo, configs, bsdf, pixel, max_depth, spp):
         raise BtfInputError(f"bsdf must be one of {BSDFS}, got {bsdf!r}")
     if pixel not in PIXEL_MODES:
         raise BtfInputError(f"pixel must be one of {PIXEL_MODES}, got {pixel!r}")
-    if pixel == "centre" and max_depth != 2:
+    if pixel == "centre" and max_depth != DIRECT_LIGHT:
         raise BtfInputError("pixel='centre' is one ray per pixel: only for direct light (max_depth=2)")
     if spp < 1:
         raise BtfInputError(f"spp must be >= 1, got {spp}")
@@ -205,7 +210,7 @@ def render_mitsuba(
     configs: torch.Tensor,
     *,
     spp: int = 64,
-    max_depth: int = 2,
+    max_depth: int = DIRECT_LIGHT,
     seed: int = 0,
     bsdf: str = "diffuse",
     roughness: float = 0.3,

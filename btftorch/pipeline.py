@@ -21,7 +21,8 @@ import torch
 from . import btfsynth, datasets, heightsynth, hfs, scene
 from .checks import check_config
 from .config import Config
-from .datasets import DatasetOutputs, parse_configs
+from .configsets import parse_configs
+from .datasets import DatasetOutputs
 from .errors import BtfInputError
 from .heightsynth import Surface
 from .hfs_solver import HfsResult
@@ -69,7 +70,7 @@ def run_dataset_stage(cfg: Config, out: Path, state: RunState) -> dict:
             btfsynth.targets(cfg.btfsynth, cfg.configs)[0] if "btfsynth" in cfg.stages else parse_configs(cfg.configs)
         )
     state.dataset = datasets.run(cfg.dataset, cfg.render, truth_configs_deg=truth_configs)
-    datasets.write_outputs(out, cfg.dataset, state.dataset, cfg.output)
+    datasets.write_outputs(out, cfg.dataset, state.dataset, cfg.output, resume=state.resume)
     return state.dataset.figures
 
 

@@ -46,6 +46,12 @@ __all__ = [
 
 _F64 = torch.float64
 _ALBEDO_MIN = 1e-3  # albedo values lie in [_ALBEDO_MIN, 1], inside (0, 1]
+#: A map whose peak-to-peak height or standard deviation is at most this is flat (float64
+#: rounding of a constant): it is not rescaled, which would blow its rounding up.
+_FLAT = 1e-12
+#: Elements (rows x W x 25 neighbouring seeds) of one chunk of the Voronoi search: bounds its
+#: temporaries to some tens of MB.
+_VORONOI_CHUNK = 1 << 21
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -101,7 +107,7 @@ def _finish(h: torch.Tensor, amplitude: float) -> torch.Tensor:
     h = h.to(_F64)
     h = h - h.mean()
     ptp = float(h.max() - h.min())
-    if ptp > 1e-12:
+    if ptp > _FLAT:
         h = h * (amplitude / ptp)
     else:
         h = torch.zeros_like(h)
@@ -120,7 +126,7 @@ def _smooth_noise(shape: tuple[int, int], gen: torch.Generator, sigma: float) ->
     filt[0, 0] = 0.0  # no DC: zero-mean
     out = torch.fft.irfft2(torch.fft.rfft2(white) * filt, s=(h, w))
     std = out.std() if out.numel() > 1 else out.new_tensor(0.0)
-    return out / std if float(std) > 1e-12 else torch.zeros_like(out)
+    return out / std if float(std) > _FLAT else torch.zeros_like(out)
 
 
 def _smoothstep(t: torch.Tensor) -> torch.Tensor:
@@ -164,7 +170,7 @@ def _voronoi(
     lab_t = (mj * nx + mi).expand(ny, nx, 5, 5).reshape(ny, nx, 25)
     labels = torch.empty((h, w), dtype=torch.int64)
     border = torch.empty((h, w), dtype=_F64)
-    rows_per_chunk = max(1, (1 << 21) // (25 * w))
+    rows_per_chunk = max(1, _VORONOI_CHUNK // (25 * w))
     xs = torch.arange(w, dtype=_F64)
     for r0 in range(0, h, rows_per_chunk):  # chunks bound memory; not a loop over pixels
         r1 = min(h, r0 + rows_per_chunk)
@@ -568,7 +574,7 @@ def albedo_from_height(
     lo, hi = _color("low", low), _color("high", high)
     hgt = height.to(_F64)
     ptp = float(hgt.max() - hgt.min())
-    t = (hgt - hgt.min()) / ptp if ptp > 1e-12 else torch.full_like(hgt, 0.5)
+    t = (hgt - hgt.min()) / ptp if ptp > _FLAT else torch.full_like(hgt, 0.5)
     s = _smoothstep(t)
     return _clamp_albedo(lo[:, None, None] + (hi - lo)[:, None, None] * s[None])
 

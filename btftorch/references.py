@@ -1,5 +1,5 @@
 """References of a target configuration: the captured samples nearest it, and the warps that
-bring each into the target's place (steps 1, 2 and 4 of :mod:`btftorch.btfsynth`).
+bring each into the target's place (steps 1, 2 and 4 of :mod:`btftorch.btfsynth_methods`).
 
 Isotropic materials use the paper's distance dist_iso (:func:`btftorch.geometry.dist_iso`:
 the minimum over rotations r about the normal, and over mirroring); anisotropic ones the

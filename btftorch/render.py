@@ -10,16 +10,12 @@ horizontal distance travelled and D_z the slope. View rays start above the highe
 descend; shadow rays leave the hit point toward the light and rise until they clear the
 highest point.
 
-Acceleration. The maximum mipmap (Tevs et al. 2008; the paper's level-of-detail maps):
-level 0 holds, per bilinear cell, the max of its four corners; level k the max of 2 x 2 cells
-of level k - 1 (ceil pooling: a map that is not 2^n wide behaves as padded with -inf). A ray
-that stays above a cell's max over the interval it spends in the cell skips the cell and
-climbs one level; otherwise it descends, and at level 0 the first intersection with the
-bilinear patch is solved exactly (a quadratic in t). The first level tested follows the
-length of the interval the ray has to cover. A plain fixed-step marcher over the same
-surface is kept as the reference. Both run on the core they share with the surface caster
-(:mod:`btftorch.march`: batch driver, bisection, shadow bias; :mod:`btftorch.heightfield`:
-samplers, slopes).
+Acceleration. The maximum mipmap (Tevs et al. 2008; the paper's level-of-detail maps, see
+:mod:`btftorch.maxmip`), the first level tested following the length of the interval the
+ray has to cover. A plain fixed-step marcher over the same surface is kept as the
+reference. Both run on the core they share with the surface caster (:mod:`btftorch.march`:
+batch driver, fixed step, bisection, shadow bias; :mod:`btftorch.heightfield`: samplers,
+slopes and their normals; :func:`btftorch.brdf.radiance`: shading).
 """
 
 from __future__ import annotations
@@ -35,20 +31,13 @@ from .brdf import Brdf, radiance
 from .conventions import BOUNDARIES
 from .errors import BtfInputError
 from .geometry import config_directions
-from .heightfield import bilinear, bilinear_corners, height_slopes, neighbourhoods, refine_bicubic, wrap
-from .march import bisect, drive, float32_spacing, shadow_bias
+from .heightfield import bilinear, bilinear_corners, height_slopes, refine_bicubic, slope_normal
+from .march import bisect, drive, fixed_step, float32_spacing, shadow_bias
+from .maxmip import MaxMipmap, Rays, build_max_mipmap, march_steps_bound, maxmip_step, pack_rays, parked
 from .progress import Progress
 
 log = logging.getLogger(__name__)
 
-#: Tolerance of the traversal, along the ray (texels of t): a ray this close to a cell
-#: border, ahead of it, is taken to be in the next cell, and hits this far past a cell's
-#: exit count in the cell. It grows with the float32 rounding of the ray's position (see
-#: _ahead), so that every step crosses a border however far the ray has gone.
-_ADVANCE = 1e-4
-#: ... plus this share of the magnitudes in o + t d: 16 float32 ulps, a margin over the few
-#: ulps that computing a position and its exit distance can lose.
-_ROUNDING = 2.0**-19
 #: A march of more steps than this per ray is refused before it starts (a relief whose rays
 #: cross millions of cells: a height map given in the wrong unit); above _WARN_STEPS it
 #: is warned about.
@@ -68,6 +57,14 @@ _RELIEF_MARGIN = 1e-3
 #: direction whose horizontal part is below _VERTICAL is vertical (no march).
 _SNAP = 1e-6
 _VERTICAL = 1e-7
+#: sin(theta) is clamped to at least this where it divides, which only a vertical direction
+#: (masked out by _VERTICAL) reaches.
+_MIN_SIN = 1e-12
+#: boundary="clamp" pads the map by the rays' reach plus this many texels (the bilinear cell a
+#: ray ends in, and one for rounding), at most this many map sizes on each side, which bounds
+#: the padded map's memory (25 times the map's) for a huge relief.
+_CLAMP_SPARE_TEXELS = 2
+_CLAMP_MAX_SIZES = 2
 
 
 class RenderResult(NamedTuple):
@@ -85,193 +82,27 @@ class RenderResult(NamedTuple):
     steps: int
 
 
-class MaxMipmap(NamedTuple):
-    """Max pyramid of a (periodic) height map, every level flattened into one tensor.
-
-    flat: all levels, level 0 first, row-major. offsets, widths, rows: (levels,) int64.
-    corners: (4, H * W) heights of each bilinear cell's corners (h00, h01, h10, h11),
-    :func:`btftorch.heightfield.neighbourhoods`.
-    size: (H, W) of the wrapped domain (cells == texels).
-    """
-
-    flat: torch.Tensor
-    offsets: torch.Tensor
-    widths: torch.Tensor
-    rows: torch.Tensor
-    corners: torch.Tensor
-    size: tuple[int, int]
-
-
-def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
-    """Max pyramid of a periodic (H, W) height map, down to one cell holding the global max."""
-    h = height.to(torch.float32)
-    corners = neighbourhoods(h, 2)
-    level = corners.amax(dim=0).reshape(h.shape)
-    levels = [level]
-    while max(level.shape) > 1:
-        level = F.max_pool2d(level[None, None], 2, stride=2, ceil_mode=True)[0, 0]
-        levels.append(level)
-    sizes = torch.tensor([lv.numel() for lv in levels])
-    offsets = torch.cumsum(sizes, 0) - sizes
-    return MaxMipmap(
-        flat=torch.cat([lv.reshape(-1) for lv in levels]),
-        offsets=offsets,
-        widths=torch.tensor([lv.shape[1] for lv in levels]),
-        rows=torch.tensor([lv.shape[0] for lv in levels]),
-        corners=corners,
-        size=(h.shape[0], h.shape[1]),
-    )
-
-
-class _Rays(NamedTuple):
-    """A batch of R rays: origin (ou, ov, oz), direction (du, dv, dz), length t_max; all (R,)."""
-
-    ou: torch.Tensor
-    ov: torch.Tensor
-    oz: torch.Tensor
-    du: torch.Tensor
-    dv: torch.Tensor
-    dz: torch.Tensor
-    t_max: torch.Tensor
-
-
-def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
-    """First s in [0, span + reach] where the bilinear patch rises to the ray; inf where none.
-
-    Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
-    a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
-    """
-    h00, h01, h10, h11 = corners.unbind(0)
-    e1 = h01 - h00
-    e2 = h10 - h00
-    e3 = h00 - h01 - h10 + h11
-    a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
-    b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
-    c_coef = e3 * du * dv
-    inf = torch.full_like(a0, math.inf)
-    disc = b_coef * b_coef - 4 * c_coef * a_coef
-    sq = torch.sqrt(disc.clamp_min(0))
-    # Stable quadratic roots: q = -(B + sign(B) sqrt(disc)) / 2, roots q / C and A / q.
-    q = -0.5 * (b_coef + torch.where(b_coef >= 0, sq, -sq))
-    r1 = torch.where(c_coef != 0, q / c_coef, inf)
-    r2 = torch.where(q != 0, a_coef / q, inf)
-    # Roots up to `reach` past the exit count here: a hit exactly on a border (rounding puts
-    # it either side) must not be missed.
-    end = span + reach
-    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= end), r1, inf)
-    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= end), r2, inf)
-    root = torch.minimum(r1, r2)
-    return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
-
-
-def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
-    """Wrapped coordinate and index of the cell (of `size` texels) a ray moving by d enters at x.
-
-    A point on a cell border belongs to the cell ahead of the ray, so the distance to the exit
-    is never zero and a ray never stalls on a border.
-    """
-    xw = wrap(x, period)
-    backward = d < 0
-    xw = torch.where(backward & (xw == 0), torch.full_like(xw, period), xw)
-    index = torch.where(backward, torch.ceil(xw / size) - 1, torch.floor(xw / size))
-    return xw, index
-
-
-def _nudges(o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-ray constants (base, per unit of cell size) of how far ahead (signed, texels) a
-    coordinate o + t d is pushed to find its cell: eps d along the ray (added per step), plus
-    the coordinate's own rounding, _ROUNDING (|o| + cell size), so that an axis the ray hardly
-    moves along (e.g. running on a column's border) is pushed by next to nothing."""
-    sign = torch.sign(d) * _ROUNDING
-    return sign * o.abs(), sign
-
-
-def _maxmip_rays(rays: _Rays) -> torch.Tensor:
-    """The per-ray constants (13, R) that :func:`_maxmip_step` reads."""
-    (base_u, per_u), (base_v, per_v) = _nudges(rays.ou, rays.du), _nudges(rays.ov, rays.dv)
-    return torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs(), base_u, base_v, per_u, per_v))
-
-
-def _maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
-    """One traversal step of every ray; returns the new state.
-
-    rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
-    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit.
-    A ray is done once t > t_max (it is then parked at 2 t_max + 1 and left alone).
-    Written without data-dependent shapes so that torch.compile fuses it into one loop.
-
-    Progress: the cell is found from the position pushed ahead (_ahead) by more than float32
-    rounding can move it, the exit distance from the true position, so every exit lies ahead
-    by more than t's own spacing and a ray moved to its exit is in the next cell at the next
-    step: each advance crosses a cell border (see march_steps_bound).
-    """
-    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv, base_u, base_v, per_u, per_v = rays.unbind(0)
-    t, level_f, t_hit = state.unbind(0)
-    active = t <= t_max
-    level = level_f.to(torch.int64)
-    size = torch.exp2(level_f)
-    eps = _ADVANCE + _ROUNDING * t
-    ahead_u = du * eps + base_u + per_u * size
-    ahead_v = dv * eps + base_v + per_v * size
-    u, cu = _cell(ou + t * du + ahead_u, du, size, cols_w)
-    v, cv = _cell(ov + t * dv + ahead_v, dv, size, rows_h)
-    u, v = u - ahead_u, v - ahead_v  # the true position, in the frame of the cell found
-    # inv_du is +inf for a ray that never crosses a u border.
-    exit_u = torch.where(du > 0, torch.clamp_max(cu * size + size, cols_w) - u, u - cu * size)
-    exit_v = torch.where(dv > 0, torch.clamp_max(cv * size + size, rows_h) - v, v - cv * size)
-    exit_u = torch.where(du == 0, inv_du, exit_u * inv_du)
-    exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
-    t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
-    z_t = oz + dz * t
-    # The lowest point of the ray in the cell, reaching eps past the exit like the root
-    # search, so a hit exactly on the border is not lost to rounding.
-    z_low = torch.where(dz < 0, oz + dz * (t_exit + eps), z_t)
-    width = widths[level]
-    cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
-    cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
-    cell_max = flat[offsets[level] + cv_i * width + cu_i]
-    may_hit = (z_low <= cell_max) & active
-    finest = may_hit & (level == 0)
-    cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
-    s = _first_root(torch.index_select(corners, 1, cell0), u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
-    found = finest & torch.isfinite(s)
-    t_hit = torch.where(found, t + s, t_hit)
-    advance = active & (~may_hit | (finest & ~found))
-    # Climb one level only when the border crossed is also a border of the parent cell
-    # (Tevs et al.); a sibling cell inside the same parent is tested at the same level.
-    across_u = exit_u <= exit_v
-    border = torch.where(across_u, torch.where(du > 0, cu + 1, cu), torch.where(dv > 0, cv + 1, cv))
-    leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
-    climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
-    level_f = torch.where(may_hit & (level > 0), level_f - 1, torch.where(advance, climbed, level_f))
-    # Done rays (a hit, or the end reached) are parked past t_max; 2 t_max + 1 stays past it
-    # in float32 at any length, where t_max + a little would round back onto t_max.
-    done = found | (advance & (t_exit >= t_max))
-    t = torch.where(done, 2 * t_max + 1, torch.where(advance, t_exit, t))
-    return torch.stack((t, level_f, t_hit))
+def _below(rays, corners, size: tuple[int, int]):
+    """The test "on or under the surface at t" (R,) of rays (7, R): ou, ov, oz, du, dv, dz, t_max."""
+    ou, ov, oz, du, dv, dz, _ = rays.unbind(0)
+    return lambda t: bilinear_corners(corners, size, ou + t * du, ov + t * dv) >= oz + t * dz
 
 
 def _fixed_step(rays, state, corners, step: float, rows_h: int, cols_w: int):
-    """One fixed step of every ray: sample at t, record a hit, move on (or park past t_max).
+    """One fixed step of every ray (rays (7, R), state (2, R): t, t_hit).
 
-    rays (7, R): ou, ov, oz, du, dv, dz, t_max. state (2, R): t, t_hit.
+    The texture-space state has no status row (it shares _run with the max-mipmap step): a
+    done ray is parked past t_max, which also keeps its later steps inactive.
     """
-    ou, ov, oz, du, dv, dz, t_max = rays.unbind(0)
+    t_max = rays[6]
     t, t_hit = state.unbind(0)
-    below = (bilinear_corners(corners, (rows_h, cols_w), ou + t * du, ov + t * dv) >= oz + t * dz) & (t <= t_max)
-    t_hit = torch.where(below, t, t_hit)
-    # Parked at 2 t_max + 1 when done (see _maxmip_step).
-    t = torch.where(below | (t >= t_max), 2 * t_max + 1, torch.clamp_max(t + step, t_max))
-    return torch.stack((t, t_hit))
+    t1, hit, at_end = fixed_step(_below(rays, corners, (rows_h, cols_w)), t, t_max, step, t <= t_max)
+    return torch.stack((torch.where(hit | at_end, parked(t_max), t1), torch.where(hit, t1, t_hit)))
 
 
 def _bisect(rays, lo, hi, corners, iterations: int, rows_h: int, cols_w: int):
     """Refine hits bracketed in [lo, hi] (R,) of rays (7, R) by bisection."""
-    ou, ov, oz, du, dv, dz, _ = rays.unbind(0)
-    size = (rows_h, cols_w)
-    return bisect(
-        lambda t: bilinear_corners(corners, size, ou + t * du, ov + t * dv) >= oz + t * dz, lo, hi, iterations
-    )
+    return bisect(_below(rays, corners, (rows_h, cols_w)), lo, hi, iterations)
 
 
 _COMPILED: dict[str, object] = {}
@@ -283,7 +114,7 @@ def _kernel(name: str, compiled: bool):
     Calls with a size-1 dimension run eagerly: torch.compile specialises sizes 0 and 1, so
     they would cost a second compile (tens of seconds) for a trivial batch.
     """
-    fn = {"maxmip": _maxmip_step, "fixed": _fixed_step, "bisect": _bisect, "shade": _shade_hits}[name]
+    fn = {"maxmip": maxmip_step, "fixed": _fixed_step, "bisect": _bisect, "shade": _shade_hits}[name]
     if not compiled:
         return fn
     if name not in _COMPILED:
@@ -316,27 +147,8 @@ def _run(
     return final[-1], steps
 
 
-def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, levels: int) -> torch.Tensor:
-    """The most max-mipmap traversal steps a ray can take (per ray, float64): the bound the
-    marcher is held to.
-
-    A ray of horizontal length t_max and direction (du, dv) crosses at most
-    t_max (|du| + |dv|) + 4 texel borders (the period's edge is one of them, and the
-    tolerance may count one more at each end); every advance crosses at least one border
-    and no border twice, every descent (one level a step) comes from the start level or
-    follows a climb (one level, on an advance), and a hit ends the ray: at most
-    2 borders + levels + 1 steps. The horizontal length is the relief times tan(theta), so
-    a periodic map with a huge relief legitimately crosses many tiles.
-
-    >>> int(march_steps_bound(torch.tensor([10.0]), torch.tensor([1.0]), torch.tensor([0.0]), 4))
-    33
-    """
-    borders = torch.ceil(t_max.double() * (du.double().abs() + dv.double().abs())) + 4
-    return 2 * borders + levels + 1
-
-
 def march_maxmip(
-    pyr: MaxMipmap, rays: _Rays, *, compiled: bool = False, compact_every: int = 4
+    pyr: MaxMipmap, rays: Rays, *, compiled: bool = False, compact_every: int = 4
 ) -> tuple[torch.Tensor, int]:
     """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps.
 
@@ -344,7 +156,7 @@ def march_maxmip(
     rows_h, cols_w = pyr.size
     top = pyr.offsets.numel() - 1
     n = rays.ou.shape[0]
-    packed = _maxmip_rays(rays)
+    packed = pack_rays(rays)
     level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
     state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
@@ -354,7 +166,7 @@ def march_maxmip(
 
 def march_fixed(
     pyr: MaxMipmap,
-    rays: _Rays,
+    rays: Rays,
     *,
     step: float = 0.1,
     refine: int = _FIXED_REFINE,
@@ -367,7 +179,8 @@ def march_fixed(
     packed = torch.stack(tuple(rays))
     state = torch.stack((torch.zeros(n), torch.full((n,), math.inf)))
     # A step below float32's spacing of t would leave t where it is: never shorter than two
-    # ulps of the longest ray; then one step a `step`, and the parking step.
+    # ulps of the longest ray; then one step a `step` (the last parks the ray), two to spare
+    # for the rounding of the sums t + step.
     t_max = float(rays.t_max.max()) if n else 0.0
     step = max(step, 2 * float32_spacing(t_max))
     bound = math.ceil(t_max / step) + 2 + compact_every
@@ -414,9 +227,9 @@ def _shade_hits(field, hit_u, hit_v, in_shadow, omega_l, omega_v, brdf: Brdf):
     """Radiance (K, P, C) at hit points (K, P) from the texel field, for K direction pairs (K, 3)."""
     k, p = hit_u.shape
     data = bilinear(field, hit_u.reshape(-1), hit_v.reshape(-1)).reshape(k, p, -1)
-    normal = F.normalize(torch.cat((-data[..., :2], torch.ones_like(data[..., :1])), -1), dim=-1)
-    value = radiance(normal, data[..., 2:], omega_l[:, None], omega_v[:, None], brdf)
-    return value * (~in_shadow)[..., None]
+    # Texture space is the plane case (t, b, n = x, y, z): no frame, and no curvature stretch.
+    normal = slope_normal(data[..., 0], data[..., 1])
+    return radiance(normal, data[..., 2:], omega_l[:, None], omega_v[:, None], brdf, in_shadow)
 
 
 def _check_inputs(height, albedo, configs, light_intensity, boundary):
@@ -488,7 +301,7 @@ def render(
     margin = 0
     if boundary == "clamp":
         reach = float(height.max() - height.min()) * math.tan(float(configs[:, [0, 2]].max()))
-        margin = min(int(math.ceil(reach)) + 2, 2 * max(rows_h, cols_w))
+        margin = min(int(math.ceil(reach)) + _CLAMP_SPARE_TEXELS, _CLAMP_MAX_SIZES * max(rows_h, cols_w))
         height = _pad_for_clamp(height, margin)
         albedo = F.pad(albedo[None], (margin,) * 4, mode="replicate")[0]
         if slopes is not None:
@@ -535,13 +348,25 @@ def render(
     shadow_out = torch.zeros(n_cfg, pixels, dtype=torch.bool)
     per_chunk = max(1, chunk // pixels)
     max_steps = 0
-    chunks = range(0, n_cfg, per_chunk)
+    # Configurations of one view (ubo81: 81 lights a view) share its view rays: chunks follow
+    # the configurations grouped by view, each view is marched once, in the chunk that meets
+    # it first, and its hits are kept for the next chunk, where the same view goes on.
+    views, view_of = torch.unique(configs[:, 2:], dim=0, return_inverse=True)
+    order = torch.sort(view_of, stable=True).indices
+    some_config = torch.empty(len(views), dtype=torch.long).scatter_(0, view_of, torch.arange(n_cfg))
+    kept: dict[int, torch.Tensor] = {}
     bar = Progress(n_cfg, desc="render", unit="image", enabled=progress)
-    for first in chunks:
-        idx = torch.arange(first, min(first + per_chunk, n_cfg))
+    for first in range(0, n_cfg, per_chunk):
+        idx = order[first : first + per_chunk]
         wl, wv = omega_l[idx], omega_v[idx]
-        hit_u, hit_v, hit_z, steps = _view_hits(pyr, march, wv, cc, rr, z_top, z_bottom)
-        max_steps = max(max_steps, steps)
+        chunk_views = torch.unique_consecutive(view_of[idx]).tolist()
+        new = [v for v in chunk_views if v not in kept]
+        if new:
+            hit_u, hit_v, hit_z, steps = _view_hits(pyr, march, omega_v[some_config[new]], cc, rr, z_top, z_bottom)
+            max_steps = max(max_steps, steps)
+            kept.update(zip(new, torch.stack((hit_u, hit_v, hit_z), 1)))
+        kept = {v: kept[v] for v in chunk_views}
+        hit_u, hit_v, hit_z = torch.stack([kept[v] for v in view_of[idx].tolist()], 1).unbind(0)
         in_shadow = torch.zeros_like(hit_u, dtype=torch.bool)
         if shadows:
             in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top, bias)
@@ -616,8 +441,8 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
     tan_v = sin_v / omega_v[:, 2]
     oblique = sin_v > _VERTICAL
     # Horizontal travel toward -omega_v, in grid axes (u = x, v = -y).
-    du = _snap(torch.where(oblique, -omega_v[:, 0] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
-    dv = _snap(torch.where(oblique, omega_v[:, 1] / sin_v.clamp_min(1e-12), torch.zeros_like(sin_v)))
+    du = _snap(torch.where(oblique, -omega_v[:, 0] / sin_v.clamp_min(_MIN_SIN), torch.zeros_like(sin_v)))
+    dv = _snap(torch.where(oblique, omega_v[:, 1] / sin_v.clamp_min(_MIN_SIN), torch.zeros_like(sin_v)))
     start = z_top * tan_v
     ou = cc[None] - du[:, None] * start[:, None]
     ov = rr[None] - dv[:, None] * start[:, None]
@@ -628,7 +453,7 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
         sel = oblique.nonzero().squeeze(1)
         m = sel.numel()
         ex = lambda x: x[sel, None].expand(m, p).reshape(-1)  # noqa: E731 - per-direction to per-ray
-        rays = _Rays(
+        rays = Rays(
             ou[sel].reshape(-1),
             ov[sel].reshape(-1),
             torch.full((m * p,), z_top),
@@ -652,8 +477,8 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
     k, p = hit_u.shape
     sin_l = torch.hypot(omega_l[:, 0], omega_l[:, 1])
     tan_l = sin_l / omega_l[:, 2]
-    du = _snap(omega_l[:, 0] / sin_l.clamp_min(1e-12))
-    dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(1e-12))
+    du = _snap(omega_l[:, 0] / sin_l.clamp_min(_MIN_SIN))
+    dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(_MIN_SIN))
     oz = hit_z + bias
     t_max = (z_top - oz).clamp_min(0) * tan_l[:, None]
     in_shadow = torch.zeros(k, p, dtype=torch.bool)
@@ -662,7 +487,7 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
         return in_shadow, 0
     sel = candidate.reshape(-1).nonzero().squeeze(1)
     ex = lambda x: x[:, None].expand(k, p).reshape(-1)[sel]  # noqa: E731 - per-direction to per-ray
-    rays = _Rays(
+    rays = Rays(
         hit_u.reshape(-1)[sel],
         hit_v.reshape(-1)[sel],
         oz.reshape(-1)[sel],

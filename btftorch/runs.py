@@ -326,20 +326,24 @@ def _btfsynth_line(synth: dict) -> str:
     return f"btfsynth: {synth['method']}/{synth['shading']}{chosen}, {synth['configs']} images{score}; {took}"
 
 
+#: What the summary says each stage wrote: (stage, its folder in the run, what the folder
+#: holds; {configs} is the count of the btfsynth stage's images), in the order listed.
+_STAGE_FILES = (
+    ("dataset", ("samples",), "the samples; contact_sheet.png"),
+    ("hfs", ("hfs",), "height.exr, albedo.exr, normals.exr, normals.png, height.png"),
+    ("heightsynth", ("heightsynth",), "the grown height"),
+    ("btfsynth", ("btfsynth", "btf"), "{configs} EXR images, manifest.json"),
+    ("scene", ("scene",), "the scene's pictures"),
+)
+
+
 def _files(stages: dict, out: Path) -> list[str]:
-    files = []
-    if "dataset" in stages:
-        files.append(f"{out / 'samples'} (the samples; contact_sheet.png)")
-    if "hfs" in stages:
-        files.append(f"{out / 'hfs'} (height.exr, albedo.exr, normals.exr, normals.png, height.png)")
-    if "heightsynth" in stages:
-        files.append(f"{out / 'heightsynth'} (the grown height)")
-    if "btfsynth" in stages:
-        files.append(f"{out / 'btfsynth' / 'btf'} ({stages['btfsynth']['configs']} EXR images, manifest.json)")
-    if "scene" in stages:
-        files.append(f"{out / 'scene'} (the scene's pictures)")
-    files.append(str(out / "metrics.json"))
-    return files
+    files = [
+        f"{out.joinpath(*folder)} ({holds.format_map(stages[stage])})"
+        for stage, folder, holds in _STAGE_FILES
+        if stage in stages
+    ]
+    return [*files, str(out / "metrics.json")]
 
 
 def summary(metrics: dict, out: str | os.PathLike) -> list[str]:

@@ -120,7 +120,7 @@ class SampleSet:
 
 
 @dataclass
-class _Entry:
+class Entry:
     """One sample before its image is read: path relative to the folder, degrees, light
     intensity to record (manifest), or to divide the image by (DiLiGenT)."""
 
@@ -156,7 +156,7 @@ def _number(value, where: str) -> float:
     return float(value)
 
 
-def _manifest_entries(folder: Path) -> tuple[list[_Entry], str, str, dict]:
+def manifest_entries(folder: Path) -> tuple[list[Entry], str, str, dict]:
     """Entries, color space, space and meta of ``folder/manifest.json``."""
     path = folder / MANIFEST_NAME
     try:
@@ -203,11 +203,11 @@ def _manifest_entries(folder: Path) -> tuple[list[_Entry], str, str, dict]:
             light = tuple(_number(v, f"{where}.light_intensity") for v in light)
             if not all(math.isfinite(v) and v >= 0 for v in light):
                 raise BtfInputError(f"{where}: key 'light_intensity' must be finite and non-negative")
-        entries.append(_Entry(sample["file"], degrees, light))
+        entries.append(Entry(sample["file"], degrees, light))
     return entries, manifest["color_space"], manifest["space"], meta
 
 
-def _lp_entries(folder: Path, lp: Path, exclude: set[str]) -> list[_Entry]:
+def _lp_entries(folder: Path, lp: Path, exclude: set[str]) -> list[Entry]:
     """Entries of a fixed-view RTI capture: ``lp`` lists ``name lx ly lz`` after a count line."""
     lines = [ln.strip() for ln in lp.read_text(encoding="utf-8", errors="replace").splitlines() if ln.strip()]
     if not lines:
@@ -240,7 +240,7 @@ def _lp_entries(folder: Path, lp: Path, exclude: set[str]) -> list[_Entry]:
         raise BtfInputError(f"{lp}: image '{names[int(torch.argmax((norms == 0).int()))]}' has a zero light vector")
     theta, phi = angles(omega / norms[:, None])
     deg_t, deg_p = torch.rad2deg(theta).tolist(), torch.rad2deg(phi).tolist()
-    return [_Entry(n, (t, p, 0.0, 0.0)) for n, t, p in zip(names, deg_t, deg_p)]
+    return [Entry(n, (t, p, 0.0, 0.0)) for n, t, p in zip(names, deg_t, deg_p)]
 
 
 #: The DiLiGenT photometric-stereo layout (Shi et al.), as that benchmark publishes it: image
@@ -274,7 +274,7 @@ def _table(path: Path, columns: int, rows: int | None) -> list[list[float]]:
     return table
 
 
-def _diligent_entries(folder: Path) -> list[_Entry]:
+def _diligent_entries(folder: Path) -> list[Entry]:
     """Entries of a DiLiGenT folder: fixed view (theta_v = 0), each image to be divided by its
     light's RGB intensity (unit white light after reading, as CONVENTIONS' radiometry)."""
     names = [ln.strip() for ln in (folder / DILIGENT_NAMES).read_text(encoding="utf-8").splitlines() if ln.strip()]
@@ -295,12 +295,12 @@ def _diligent_entries(folder: Path) -> list[_Entry]:
         raise BtfInputError(f"{intensity_path}: light intensities must be positive")
     theta, phi = angles(omega / norms[:, None])
     return [
-        _Entry(n, (t, p, 0.0, 0.0), divide_by=None if i is None else tuple(i))
+        Entry(n, (t, p, 0.0, 0.0), divide_by=None if i is None else tuple(i))
         for n, t, p, i in zip(names, torch.rad2deg(theta).tolist(), torch.rad2deg(phi).tolist(), intensities)
     ]
 
 
-def _named_entries(folder: Path, exclude: set[str]) -> list[_Entry]:
+def named_entries(folder: Path, exclude: set[str]) -> list[Entry]:
     """Entries of angle-named files, recursively (``tv030_pv030/00008 tl000 ... pv030.jpg``)."""
     entries = []
     for rel in _image_files(folder, exclude):
@@ -313,11 +313,11 @@ def _named_entries(folder: Path, exclude: set[str]) -> list[_Entry]:
                 f"{folder / rel}: file name names no angles (tokens tl, pl, tv, pv) and the folder "
                 f"has no {MANIFEST_NAME} or .lp file"
             )
-        entries.append(_Entry(rel, tuple(parsed[k] for k in CONFIG_KEYS)))
+        entries.append(Entry(rel, tuple(parsed[k] for k in CONFIG_KEYS)))
     return entries
 
 
-def _read_mask(path: Path, size: tuple[int, int]) -> torch.Tensor:
+def read_mask(path: Path, size: tuple[int, int]) -> torch.Tensor:
     mask = (read_image(path, srgb=False) != 0).any(dim=0)
     if tuple(mask.shape) != size:
         raise BtfInputError(
@@ -329,7 +329,7 @@ def _read_mask(path: Path, size: tuple[int, int]) -> torch.Tensor:
     return mask
 
 
-def _clamp_to_horizon(entries: list[_Entry], folder: Path) -> list[str]:
+def _clamp_to_horizon(entries: list[Entry], folder: Path) -> list[str]:
     """Lights less than HORIZON_TOLERANCE_DEG below the horizon, set to HORIZON_THETA_DEG in
     place; returns a warning for each."""
     warnings = []
@@ -344,19 +344,19 @@ def _clamp_to_horizon(entries: list[_Entry], folder: Path) -> list[str]:
     return warnings
 
 
-def _direction_key(theta_deg: float, phi_deg: float) -> tuple[float, float, float]:
+def direction_key(theta_deg: float, phi_deg: float) -> tuple[float, float, float]:
     """A direction as a rounded unit vector: equal for angles that name one direction
     (phi modulo 360, any phi at the pole)."""
     t, p = math.radians(theta_deg), math.radians(phi_deg)
     return tuple(round(v, 6) for v in (math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)))
 
 
-def _refuse_duplicates(entries: list[_Entry], folder: Path) -> None:
+def refuse_duplicates(entries: list[Entry], folder: Path) -> None:
     """Two files of one configuration would be two different answers to one question."""
-    seen: dict[tuple, _Entry] = {}
+    seen: dict[tuple, Entry] = {}
     for entry in entries:
         tl, pl, tv, pv = entry.degrees
-        key = (_direction_key(tl, pl), _direction_key(tv, pv))
+        key = (direction_key(tl, pl), direction_key(tv, pv))
         if key in seen:
             first = seen[key]
             raise BtfInputError(
@@ -371,7 +371,7 @@ def _refuse_duplicates(entries: list[_Entry], folder: Path) -> None:
 class _Listing:
     """What a sample-set folder lists before any image is read."""
 
-    entries: list[_Entry]
+    entries: list[Entry]
     color_space: str | None
     space: str
     meta: dict
@@ -390,7 +390,7 @@ def _list_sampleset(folder: Path, mask: str | os.PathLike | None) -> _Listing:
     color_space, space, meta = None, "rectified", {}
     lps = sorted(folder.glob("*.lp"))
     if (folder / MANIFEST_NAME).is_file():
-        entries, color_space, space, meta = _manifest_entries(folder)
+        entries, color_space, space, meta = manifest_entries(folder)
     elif is_diligent(folder):
         entries, color_space = _diligent_entries(folder), "linear"
     elif len(lps) > 1:
@@ -398,7 +398,7 @@ def _list_sampleset(folder: Path, mask: str | os.PathLike | None) -> _Listing:
     elif lps:
         entries = sorted(_lp_entries(folder, lps[0], exclude), key=lambda e: e.file)
     else:
-        entries = _named_entries(folder, exclude)
+        entries = named_entries(folder, exclude)
     if not entries:
         raise BtfInputError(f"{folder}: no samples found (no images, {MANIFEST_NAME} or .lp file)")
     warnings = _clamp_to_horizon(entries, folder)
@@ -407,20 +407,23 @@ def _list_sampleset(folder: Path, mask: str | os.PathLike | None) -> _Listing:
             check_config_degrees(torch.tensor([entry.degrees], dtype=torch.float64), str(folder / entry.file))
         except ValueError as e:
             raise BtfInputError(str(e)) from None
-    _refuse_duplicates(entries, folder)
+    refuse_duplicates(entries, folder)
     return _Listing(entries, color_space, space, meta, mask_path, warnings)
 
 
 def sampleset_shape(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> tuple[int, int, int]:
     """(samples, H, W) of a sample-set folder, from its listing and the first image's header:
     the folder checked as read_sampleset checks it, without reading the pixels."""
-    from .formats import format_shape  # here, not at the top: formats builds on this module
-
-    shape = format_shape(folder)
-    if shape is not None:
-        return shape
     listing = _list_sampleset(Path(folder), mask)
     return (len(listing.entries), *image_size(Path(folder) / listing.entries[0].file))
+
+
+def manifest_samples(folder: str | os.PathLike) -> tuple[list[str], torch.Tensor]:
+    """(files, configs (N, 4) radians) that a sample-set folder lists, as :func:`read_sampleset`
+    reads them, without reading the images (a dense BTF need not fit in memory)."""
+    entries = _list_sampleset(Path(folder), None).entries
+    degrees = torch.tensor([e.degrees for e in entries], dtype=torch.float64)
+    return [e.file for e in entries], torch.deg2rad(degrees)
 
 
 def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None = None) -> SampleSet:
@@ -435,9 +438,8 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
        vectors (normalised here) give theta_l, phi_l.
     4. Otherwise angle-named image files, recursively (any token order, '_', ' ', '-').
 
-    The formats of the field go to their readers in :mod:`btftorch.formats`: a file ending
-    in ``.zip`` (a Bonn UBO2003 / ATRIUM archive) or ``.btf`` (a Bonn UBO2014 file), or a UTIA
-    BTF folder (recognised by its files, :func:`btftorch.formats.is_utia`).
+    The formats of the field (Bonn and UTIA files) are read by :func:`btftorch.formats.read_capture`,
+    which comes here for everything else.
 
     ``mask`` (a path) or ``folder/mask.png`` gives the valid pixels (nonzero = valid).
     Samples are in manifest order, otherwise sorted by relative path. PNG/JPEG/TIFF are
@@ -446,16 +448,7 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
     logged and listed in ``meta["read_warnings"]``.
     Returns a :class:`SampleSet`: images (N, C, H, W) float32, configs (N, 4) radians.
     """
-    from .formats import format_reader  # here, not at the top: formats builds on this module
-
     folder = Path(folder)
-    reader = format_reader(folder)
-    if reader is not None:
-        samples = reader(folder)
-        mask_path = Path(mask) if mask is not None else folder / MASK_NAME
-        if mask is not None or mask_path.is_file():
-            samples.mask = _read_mask(mask_path, tuple(samples.images.shape[-2:]))
-        return samples
     listing = _list_sampleset(folder, mask)
     entries, color_space, space, meta, mask_path = (
         listing.entries,
@@ -505,7 +498,7 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
     lights = None
     if any(e.light is not None for e in entries):
         lights = torch.tensor([e.light or (1.0, 1.0, 1.0) for e in entries], dtype=torch.float32)
-    valid = _read_mask(mask_path, tuple(images.shape[2:])) if mask is not None or mask_path.is_file() else None
+    valid = read_mask(mask_path, tuple(images.shape[2:])) if mask is not None or mask_path.is_file() else None
     return SampleSet(
         images=images,
         configs=torch.deg2rad(degrees),

@@ -5,13 +5,17 @@ table) can be pictured two ways:
 
 - **geometric** (:func:`btftorch.surfaces.render_geometric`): ray cast the displaced surface
   with its real mesostructure, shadows and BRDF; the reference picture;
-- **with the BTF** (:func:`render_btf`): ray cast only the smooth *reference surface* and
+- **with the BTF** (:func:`render_btf_scenes`): ray cast only the smooth *reference surface* and
   look every pixel's colour up in the BTF at its texel and its local (light, view)
   configuration. The BTF already holds the relief's shadows, occlusion and parallax.
 
 Driven by the scene: the configurations the picture needs are gathered from its pixels and
 quantised to a tolerance (:func:`quantize_configs`), and only those BTF images are made
-(:func:`btftorch.btfsynth.synthesize_btf`); the tolerance trades their number against the error.
+(:func:`btftorch.btfsynth_methods.synthesize_btf`); the tolerance trades their number against the error.
+
+The stage (:func:`run`) models no more than its pictures need: a BTF pays over many frames,
+casting the recovered material directly may be cheaper for one, so it prices both (a few
+BTF images timed, one shape cast) and takes the cheaper unless scene.path says which.
 
 Geometry. A rectified BTF image shows at texel (c, r) what the view ray through that point of
 the reference plane (the relief's mean height, CONVENTIONS.md) hits. The base surface of
@@ -23,6 +27,7 @@ reference surface's (u, v) scaled back by radius / (radius + offset)).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, replace
@@ -31,8 +36,9 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
-from . import btfsynth
+from . import btfsynth, btfsynth_methods
 from .config import BtfsynthConfig, SceneConfig
+from .configsets import UBO81_CONFIGS
 from .errors import BtfInputError
 from .heightfield import bilinear
 from .metrics import psnr, ssim
@@ -44,9 +50,13 @@ if TYPE_CHECKING:
     from .datasets import GroundTruth
     from .hfs_solver import HfsResult
 
+log = logging.getLogger(__name__)
+
 #: Largest theta (radians) looked up in the BTF: grazing views at silhouettes are clamped
 #: here (the renderer and the templates need theta < 90 degrees).
 MAX_THETA = math.radians(85.0)
+#: Snapped angles (radians) closer than this are one configuration: float64 noise of the grid.
+_SAME_RAD = 1e-9
 
 
 def quantize_configs(configs: torch.Tensor, tolerance: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,7 +82,7 @@ def quantize_configs(configs: torch.Tensor, tolerance: float) -> tuple[torch.Ten
         phi_q = torch.remainder(torch.round(phi / (2 * math.pi) * steps), steps) * (2 * math.pi / steps)
         snapped += [theta_q, torch.where(theta_q > 0, phi_q, torch.zeros_like(phi_q))]
     grid = torch.stack(snapped, 1)
-    key = torch.round(grid / 1e-9).long()
+    key = torch.round(grid / _SAME_RAD).long()
     _, inverse = torch.unique(key, dim=0, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), len(grid), dtype=torch.long).scatter_reduce(
         0, inverse, torch.arange(len(grid)), reduce="amin"
@@ -149,8 +159,8 @@ def lookup_btf(needed: SceneConfigs, btf: torch.Tensor) -> torch.Tensor:
 
 
 class BtfRender(NamedTuple):
-    """What :func:`render_btf` returns: the picture (C, H, W), the configurations made (U, 4)
-    radians, the seconds spent making them (synthesis) and looking them up (shading, the
+    """A picture :func:`render_btf_scenes` returns: the picture (C, H, W), the configurations it
+    needs (U, 4) radians, the seconds spent making them (synthesis) and looking them up (shading, the
     tracing included), and btfsynth's warnings."""
 
     images: torch.Tensor
@@ -160,39 +170,43 @@ class BtfRender(NamedTuple):
     warnings: list
 
 
-def render_btf(
-    kind: str,
+def needed_configs(
+    kinds: list[str],
     lod: LodHeight,
     camera: Camera,
     light_dir,
     *,
-    samples: torch.Tensor,
-    sample_configs: torch.Tensor,
     size: tuple[int, int],
     tolerance: float,
-    radius: float = 1.0,
-    **synthesis,
-) -> BtfRender:
-    """Picture of a `kind` surface carrying the relief of `lod` from a BTF made for it.
+    radius: float,
+) -> tuple[list[SceneConfigs], torch.Tensor]:
+    """What the pictures of `kind` surfaces (each in `kinds`) need of one BTF: each picture's
+    :class:`SceneConfigs` with its index moved onto the union of their configurations, and
+    that union (U, 4) radians (quantised again at `tolerance`)."""
+    needs = [
+        scene_configs(kind, lod, camera, light_dir, size=size, tolerance=tolerance, radius=radius) for kind in kinds
+    ]
+    every = torch.cat([need.configs for need in needs])
+    if not len(every):
+        return needs, every
+    union, inverse = quantize_configs(every, tolerance)
+    moved, start = [], 0
+    for need in needs:
+        own = inverse[start : start + len(need.configs)]
+        start += len(need.configs)
+        index = torch.where(need.index >= 0, own[need.index.clamp_min(0)], -1) if len(own) else need.index
+        moved.append(need._replace(index=index))
+    return moved, union
 
-    samples (N, C, Ht, Wt) at sample_configs (N, 4) radians: the material's captured images,
-    the table being its height (same texels). synthesis: keywords of
-    :func:`btftorch.btfsynth.synthesize_btf` (height, albedo, brdf, method, k, ...); only the
-    configurations the picture needs (at `tolerance` radians) are synthesized.
-    """
-    pictures, _ = render_btf_scenes(
-        [kind],
-        lod,
-        camera,
-        light_dir,
-        samples=samples,
-        sample_configs=sample_configs,
-        size=size,
-        tolerance=tolerance,
-        radius=radius,
-        **synthesis,
-    )
-    return pictures[0]
+
+def synthesize_union(
+    union: torch.Tensor, samples: torch.Tensor, sample_configs: torch.Tensor, **synthesis
+) -> tuple[torch.Tensor, list]:
+    """The BTF images (U, C, Ht, Wt) at the union (U, 4) radians, and btfsynth's warnings."""
+    if not len(union):
+        return torch.zeros(0, samples.shape[1], *samples.shape[-2:]), []
+    btf, _, warnings = btfsynth_methods.synthesize_btf(union, samples, sample_configs, **synthesis)
+    return btf, warnings
 
 
 def render_btf_scenes(
@@ -208,31 +222,25 @@ def render_btf_scenes(
     radius: float = 1.0,
     **synthesis,
 ) -> tuple[list[BtfRender], torch.Tensor]:
-    """:func:`render_btf` of several kinds of surface from one BTF, made for the union of the
-    configurations their pictures need; returns the pictures and that union (U, 4) radians."""
+    """Pictures of `kind` surfaces (each in `kinds`) carrying the relief of `lod`, from one BTF
+    made for the union of the configurations their pictures need; returns the pictures and
+    that union (U, 4) radians.
+
+    samples (N, C, Ht, Wt) at sample_configs (N, 4) radians: the material's captured images,
+    the table being its height (same texels). synthesis: keywords of
+    :func:`btftorch.btfsynth_methods.synthesize_btf` (height, albedo, brdf, method, k, ...);
+    only the configurations the pictures need (at `tolerance` radians) are synthesized.
+    """
     t0 = time.perf_counter()
-    needs = [
-        scene_configs(kind, lod, camera, light_dir, size=size, tolerance=tolerance, radius=radius) for kind in kinds
-    ]
-    every = torch.cat([need.configs for need in needs])
+    needs, union = needed_configs(kinds, lod, camera, light_dir, size=size, tolerance=tolerance, radius=radius)
     t_trace = (time.perf_counter() - t0) / len(kinds)
-    warnings: list = []
     t1 = time.perf_counter()
-    if len(every):
-        union, inverse = quantize_configs(every, tolerance)
-        btf, _, warnings = btfsynth.synthesize_btf(union, samples, sample_configs, **synthesis)
-    else:
-        union, inverse = every, torch.zeros(0, dtype=torch.long)
-        btf = torch.zeros(0, samples.shape[1], *samples.shape[-2:])
+    btf, warnings = synthesize_union(union, samples, sample_configs, **synthesis)
     t_synth = time.perf_counter() - t1
-    pictures, start = [], 0
+    pictures = []
     for need in needs:
-        # The picture's indices into its own configurations, moved onto the union's.
-        own = inverse[start : start + len(need.configs)]
-        start += len(need.configs)
-        index = torch.where(need.index >= 0, own[need.index.clamp_min(0)], -1) if len(own) else need.index
         t2 = time.perf_counter()
-        picture = lookup_btf(need._replace(index=index), btf)
+        picture = lookup_btf(need, btf)
         pictures.append(BtfRender(picture, need.configs, t_synth, t_trace + time.perf_counter() - t2, warnings))
     return pictures, union
 
@@ -241,14 +249,63 @@ def render_btf_scenes(
 
 #: The base surfaces the scene stage pictures, by the names of scene.shapes.
 QUADRICS = {"plane": plane, "sphere": sphere, "cylinder": cylinder}
+#: Seconds per texel of one BTF image by each btfsynth method, and of a picture's surface
+#: pixel cast or looked up: this 2-core machine's throughput (BENCHMARKS.md: btfsynth's time
+#: per image at 128 x 128, the scene stage's casts and look-ups). The path is chosen from
+#: these counts, not from timings taken on the spot, so the same config always takes the same
+#: path (and makes the same pictures) whatever the machine's load.
+SECONDS_PER_TEXEL = {
+    "blockcopy": 35e-6,
+    "nearest": 0.6e-6,
+    "blend": 1.0e-6,
+    "render": 8.5e-6,
+    "transfer": 7e-6,
+    "residual": 20e-6,
+}
+CAST_SECONDS_PER_PIXEL = 35e-6
+LOOKUP_SECONDS_PER_PIXEL = 2e-6
+
+
+class PathCosts(NamedTuple):
+    """What one picture of every shape costs by each path (seconds, before doing either).
+
+    btf_build: the union's configurations x the method's time per image (its texels x
+    SECONDS_PER_TEXEL). btf_frame: a frame from a built BTF, the look-up of every surface
+    pixel. cast: casting the recovered material at every surface pixel.
+    """
+
+    configs: int
+    per_image: float
+    btf_build: float
+    btf_frame: float
+    cast: float
+
+    @property
+    def btf(self) -> float:
+        return self.btf_build + self.btf_frame
+
+    def break_even_frames(self) -> float:
+        """Frames after which the BTF is cheaper: N = btf_build / (cast - btf_frame), where N
+        frames cost btf_build + N btf_frame by the BTF and N cast by casting; infinite where a
+        cast costs no more than a look-up."""
+        saving = self.cast - self.btf_frame
+        return self.btf_build / saving if saving > 0 else math.inf
+
+
+def choose_path(setting: str, costs: PathCosts) -> str:
+    """`setting` (btf | cast), or for auto the path that pictures one frame cheaper."""
+    if setting != "auto":
+        return str(setting)
+    return "cast" if costs.cast < costs.btf else "btf"
 
 
 @dataclass
 class SceneOutputs:
-    """What the scene stage made: per shape its geometric and BTF pictures (C, H, W); the
-    BTF's method and shading, and what metrics.json records of the stage."""
+    """What the scene stage made: per shape its geometric reference and its picture (C, H, W);
+    the path taken (btf | cast), the BTF's method, and what metrics.json records of the stage."""
 
     pictures: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    path: str
     method: str
     configs_union: int
     figures: dict
@@ -264,32 +321,66 @@ def run(
     truth: GroundTruth | None,
     choice: tuple[str, str] | None = None,
 ) -> SceneOutputs:
-    """Each scene shape pictured by ray casting its relief and with the BTF.
+    """Each scene shape pictured from the recovered material by the cheaper path, and scored
+    against the geometric reference: the ray cast of the true relief (synthetic data) or of
+    the recovered one.
 
-    The relief is the true height (synthetic data) or the recovered one; the BTF is made from
-    the samples and the recovery with btfsynth's options, by the btfsynth stage's `choice`
-    of (method, shading) where it ran (else btfsynth.method, blockcopy for auto).
+    Paths (scene.path): btf synthesizes a BTF for the union of the configurations the
+    pictures need from the samples and the recovery with btfsynth's options, by the btfsynth
+    stage's `choice` of (method, shading) where it ran (else btfsynth.method, blockcopy for
+    auto), and looks every picture up in it; cast ray casts the recovered height, albedo and
+    lobe directly (:func:`render_geometric`); auto prices both first (:class:`PathCosts`, from
+    the counts of configurations, texels and surface pixels) and takes the cheaper for one
+    frame. A BTF pays over many frames: after N = build / (cast - look-up) of them, infinite
+    (recorded as null) where a cast costs no more than a look-up.
     """
     relief = truth if truth is not None else recovered
     method, shading = choice or (bc.method, bc.shading)
     method = "blockcopy" if method == "auto" else method
+    shapes = [str(shape) for shape in sc.shapes]
     size, tolerance = tuple(sc.size), math.radians(sc.tolerance_deg)
-    lod = build_lod(relief.height, scale=sc.texels_per_unit, amplitude=1.0 / sc.texels_per_unit)
+    lods = {
+        "relief": build_lod(relief.height, scale=sc.texels_per_unit, amplitude=1.0 / sc.texels_per_unit),
+    }
+    # The cast path pictures the model; on captured data that is the reference relief itself.
+    lods["model"] = (
+        lods["relief"]
+        if relief is recovered
+        else build_lod(recovered.height, scale=sc.texels_per_unit, amplitude=1.0 / sc.texels_per_unit)
+    )
+    materials = {"relief": relief, "model": recovered}
     theta, phi = (math.radians(a) for a in sc.light)
     light = (math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta))
     camera = Camera(
         position=(0.0, 0.0, sc.distance), fov=math.radians(sc.fov_deg), orthographic=sc.orthographic, width=sc.width
     )
-    rendered, union = render_btf_scenes(
-        list(sc.shapes),
-        lod,
-        camera,
-        light,
-        samples=samples.images,
-        sample_configs=samples.configs,
-        size=size,
-        tolerance=tolerance,
-        radius=sc.radius,
+    casts: dict[tuple[str, str], tuple[torch.Tensor, float]] = {}
+
+    def cast(shape: str, which: str) -> tuple[torch.Tensor, float]:
+        """The picture of `shape` ray cast with the relief or the model, and its seconds; once each."""
+        key = (shape, "model" if lods[which] is lods["model"] else which)
+        if key not in casts:
+            t0 = time.perf_counter()
+            quadric = QUADRICS[shape]() if shape == "plane" else QUADRICS[shape](sc.radius)
+            geo = render_geometric(
+                quadric,
+                lods[which],
+                camera,
+                light,
+                albedo=materials[which].albedo,
+                brdf=materials[which].brdf,
+                size=size,
+            )
+            casts[key] = (geo.images, time.perf_counter() - t0)
+        return casts[key]
+
+    # Today's BTF path traces the reference surface of the reference relief: kept as it was.
+    t0 = time.perf_counter()
+    needs, union = needed_configs(
+        shapes, lods["relief"], camera, light, size=size, tolerance=tolerance, radius=sc.radius
+    )
+    t_trace = time.perf_counter() - t0
+    synthesis = dict(
         height=recovered.height,
         albedo=recovered.albedo,
         brdf=recovered.brdf,
@@ -297,32 +388,76 @@ def run(
         shading=shading,
         isotropic=isotropic,
         periodic=True,
-        progress=True,
         **btfsynth.synthesis_options(bc),
     )
+
+    pixels = sum(int(need.mask.sum()) for need in needs)
+    per_image = SECONDS_PER_TEXEL[method] * recovered.height.numel()
+    costs = PathCosts(
+        len(union),
+        per_image,
+        len(union) * per_image,
+        LOOKUP_SECONDS_PER_PIXEL * pixels,
+        CAST_SECONDS_PER_PIXEL * pixels,
+    )
+    path = choose_path(sc.path, costs)
+    frames = costs.break_even_frames()
+    log.info(
+        "scene: BTF %d configurations x %.2f s = %.1f s (+ %.2f s a frame) against casting %d x %.2f s = %.1f s: "
+        "%s%s; %s",
+        costs.configs,
+        per_image,
+        costs.btf_build,
+        costs.btf_frame,
+        len(shapes),
+        costs.cast / len(shapes),
+        costs.cast,
+        "casting" if path == "cast" else "building the BTF",
+        "" if sc.path == "auto" else f" (scene.path={sc.path})",
+        f"a BTF pays after {math.ceil(frames)} frames"
+        if math.isfinite(frames)
+        else "a BTF never pays (a cast costs no more than a look-up)",
+    )
+
+    t_synth, shown, warnings = 0.0, {}, []
+    if path == "btf":
+        t1 = time.perf_counter()
+        btf, warnings = synthesize_union(union, samples.images, samples.configs, progress=True, **synthesis)
+        t_synth = time.perf_counter() - t1
+        for shape, need in zip(shapes, needs):
+            t2 = time.perf_counter()
+            shown[shape] = (lookup_btf(need, btf), t_trace / len(shapes) + time.perf_counter() - t2)
+    else:
+        shown = {shape: cast(shape, "model") for shape in shapes}
     figures: dict = {
+        "path": path,
         "method": method,
         "shading": shading,
         "tolerance_deg": sc.tolerance_deg,
         "configs_union": len(union),
-        "configs_full_ubo81": 81 * 81,
-        "time_synthesis_s": rendered[0].time_synthesis_s,
-        "warnings": rendered[0].warnings,
+        "configs_full_ubo81": UBO81_CONFIGS,
+        "cost_btf_s": costs.btf,
+        "cost_cast_s": costs.cast,
+        "cost_btf_build_s": costs.btf_build,
+        "cost_btf_frame_s": costs.btf_frame,
+        "break_even_frames": frames if math.isfinite(frames) else None,
+        "time_synthesis_s": t_synth,
+        "warnings": warnings,
         "shapes": {},
     }
     pictures = {}
-    for shape, btf in zip(sc.shapes, rendered):
-        t0 = time.perf_counter()
-        quadric = QUADRICS[shape]() if shape == "plane" else QUADRICS[shape](sc.radius)
-        geo = render_geometric(quadric, lod, camera, light, albedo=relief.albedo, brdf=relief.brdf, size=size)
-        pictures[shape] = (geo.images, btf.images)
-        figures["shapes"][shape] = {
-            "configs_needed": len(btf.configs),
-            **score(btf.images, geo.images),
-            "time_geometric_s": time.perf_counter() - t0,
-            "time_btf_shading_s": btf.time_shading_s,
-        }
-    return SceneOutputs(pictures, method, len(union), figures)
+    for shape, need in zip(shapes, needs):
+        reference, t_reference = cast(shape, "relief")
+        picture, t_picture = shown[shape]
+        pictures[shape] = (reference, picture)
+        entry = {"configs_needed": len(need.configs)}
+        # On captured data the cast path's picture is its own reference: no score to give.
+        if not (path == "cast" and lods["relief"] is lods["model"]):
+            entry.update(score(picture, reference))
+        entry["time_geometric_s"] = t_reference
+        entry["time_btf_shading_s" if path == "btf" else "time_cast_s"] = t_picture
+        figures["shapes"][shape] = entry
+    return SceneOutputs(pictures, path, method, len(union), figures)
 
 
 def score(picture: torch.Tensor, geometric: torch.Tensor) -> dict:
@@ -332,11 +467,11 @@ def score(picture: torch.Tensor, geometric: torch.Tensor) -> dict:
 
 
 def write_outputs(folder: Path, outputs: SceneOutputs, sc: SceneConfig) -> None:
-    """scenes.png: each shape geometric, with the BTF, and their difference, side by side."""
-    panels = [(shape, geo, btf) for shape, (geo, btf) in outputs.pictures.items()]
-    scene_panels(
-        folder / "scenes.png",
-        panels,
-        title=f"geometric (ray cast relief) | BTF ({outputs.method}, {outputs.configs_union} configurations "
-        f"at {sc.tolerance_deg:g} deg) | |difference|",
+    """scenes.png: each shape's geometric reference, its picture, and their difference, side by side."""
+    panels = [(shape, reference, picture) for shape, (reference, picture) in outputs.pictures.items()]
+    shown = (
+        f"BTF ({outputs.method}, {outputs.configs_union} configurations at {sc.tolerance_deg:g} deg)"
+        if outputs.path == "btf"
+        else "cast of the recovered relief"
     )
+    scene_panels(folder / "scenes.png", panels, title=f"geometric (ray cast relief) | {shown} | |difference|")

@@ -24,6 +24,11 @@ HEIGHT_LABEL = "height (texels)"
 WEIGHT_LABEL = "weight (0-1)"
 RESIDUAL_LABEL = "|residual| (linear radiance)"
 DIFFERENCE_LABEL = "|difference| (linear radiance)"
+#: Resolution of every PNG: dots per inch of the figure sizes (inches) below.
+_DPI = 110
+#: Font size (points) of a figure's title; a truth | recovered | error comparison takes the larger.
+_TITLE_SIZE = 9
+_COMPARISON_TITLE_SIZE = 10
 
 
 def display(image: torch.Tensor) -> torch.Tensor:
@@ -101,7 +106,7 @@ def _sheet(
         ax.set_title(sheet_label(configs_deg[i]), fontsize=7)
         ax.axis("off")
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.suptitle(title, fontsize=_TITLE_SIZE)
     fig.supxlabel(SHEET_KEY, fontsize=7)
     return fig, panels
 
@@ -144,9 +149,7 @@ def height_panels(path: str | os.PathLike, maps: list, titles: list[str], *, tit
         ax.set_title(f"{t} ({m.shape[0]}x{m.shape[1]})", fontsize=8)
         ax.axis("off")
     fig.colorbar(shown, ax=list(axes.flat), label=HEIGHT_LABEL, shrink=0.8)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    return _save(fig, path)
+    return _save(fig, path, title=title)
 
 
 def scene_panels(path: str | os.PathLike, rows: list, *, title: str = "") -> Figure:
@@ -164,14 +167,15 @@ def scene_panels(path: str | os.PathLike, rows: list, *, title: str = "") -> Fig
         ax_diff.set_title(f"{name}: RMS |difference| over channels, max {float(difference.max()):.3g}", fontsize=9)
         for ax in (ax_geo, ax_btf, ax_diff):
             ax.axis("off")
+    return _save(fig, path, title=title)
+
+
+def _save(fig: Figure, path: str | os.PathLike, *, title: str = "", title_size: int = _TITLE_SIZE) -> Figure:
+    """`fig` (titled `title` where one is given) written to `path` as a PNG, and closed."""
     if title:
-        fig.suptitle(title, fontsize=9)
-    return _save(fig, path)
-
-
-def _save(fig: Figure, path: str | os.PathLike) -> Figure:
+        fig.suptitle(title, fontsize=title_size)
     with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=_DPI, format="png")
     plt.close(fig)
     return fig
 
@@ -219,11 +223,7 @@ def height_error_picture(
     shown = axes[2].imshow(error.numpy(), cmap="RdBu_r", vmin=-reach, vmax=reach, interpolation="nearest")
     fig.colorbar(shown, ax=axes[2], label="recovered - truth (texels)", shrink=0.8)
     axes[2].set_title(f"error: RMSE {float(error.square().nanmean().sqrt()):.3g} texels", fontsize=9)
-    for ax in axes:
-        ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return _save_error_panels(fig, axes, path, title)
 
 
 def _masked(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -261,8 +261,11 @@ def normals_picture(
     shown = axes[2].imshow(error.numpy(), cmap="magma", vmin=0, vmax=max(10.0, float(error.nanquantile(0.95))))
     fig.colorbar(shown, ax=axes[2], label="angular error (degrees)")
     axes[2].set_title(f"error: mean {float(error.nanmean()):.2f} deg", fontsize=9)
+    return _save_error_panels(fig, axes, path, title)
+
+
+def _save_error_panels(fig: Figure, axes, path: str | os.PathLike, title: str) -> Figure:
+    """Save a truth | recovered | error figure: its maps without axes, under a comparison's title."""
     for ax in axes:
         ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return _save(fig, path, title=title, title_size=_COMPARISON_TITLE_SIZE)

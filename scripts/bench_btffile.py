@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The compact BTF file (btftorch.formats.write_ubo2014_dfmf): size, error and access time.
+"""The compact BTF file (btftorch.dfmf.write_ubo2014_dfmf): size, error and access time.
 
 A BTF made by btftorch's renderer: the default stones material
 (btftorch.datasets.synthetic_truth, seed 0) over ubo81 lights x ubo81 views at --size, written
@@ -9,7 +9,7 @@ later run of the same size). For each of --components it is written as a Bonn DF
 
 * size_pct: the file's bytes over the bytes of the float32 folder (every file in it), percent;
 * psnr_db: PSNR of the decoded file against the folder over all images (peak 1, a white
-  Lambertian texel facing the light; formats.dfmf_error);
+  Lambertian texel facing the light; dfmf.dfmf_error);
 * write_s: wall time of btf_to_dfmf (reading the folder's EXRs included);
 * image_ms, texel_ms: median time of --reads random read_ubo2014_image (one light x view) and
   read_ubo2014_texel (every configuration of one texel) calls, each opening the file.
@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from _bench import ints, save_png, write_csv  # noqa: E402
 
-from btftorch import formats  # noqa: E402
+from btftorch import dfmf, ubo2014  # noqa: E402
 from btftorch.conventions import ubo81_degrees  # noqa: E402
 from btftorch.datasets import synthetic_truth  # noqa: E402
 from btftorch.geometry import all_pairs  # noqa: E402
@@ -90,9 +90,9 @@ def median_ms(read, path: Path, arguments: list[list[int]]) -> float:
 
 def measure(folder: Path, path: Path, size: int, components: int, reads: int) -> dict:
     t0 = time.perf_counter()
-    file_bytes = formats.btf_to_dfmf(folder, path, components=components)
+    file_bytes = dfmf.btf_to_dfmf(folder, path, components=components)
     write_s = time.perf_counter() - t0
-    error = formats.dfmf_error(folder, path)
+    error = dfmf.dfmf_error(folder, path)
     gen = torch.Generator().manual_seed(components)
     pairs = torch.randint(0, 81, (reads, 2), generator=gen).tolist()
     texels = torch.randint(0, size, (reads, 2), generator=gen).tolist()
@@ -104,8 +104,8 @@ def measure(folder: Path, path: Path, size: int, components: int, reads: int) ->
         "size_pct": 100 * error["size_ratio"],
         "psnr_db": error["psnr_db"],
         "write_s": write_s,
-        "image_ms": median_ms(formats.read_ubo2014_image, path, pairs),
-        "texel_ms": median_ms(formats.read_ubo2014_texel, path, texels),
+        "image_ms": median_ms(ubo2014.read_ubo2014_image, path, pairs),
+        "texel_ms": median_ms(ubo2014.read_ubo2014_texel, path, texels),
     }
 
 

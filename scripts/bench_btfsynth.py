@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark of BTF synthesis (btftorch/btfsynth.py): accuracy, speed and their trade-off.
+"""Benchmark of BTF synthesis (btftorch/btfsynth_methods.py, btftorch/btfsynth.py): accuracy, speed and their trade-off.
 
 Parts (--part, default all):
 - accuracy: reconstruct mode on synthetic families with ground truth. Per family: the truth
@@ -43,10 +43,15 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from _bench import DATA, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch import btfsynth, heightsynth, hfs, hfs_solver, photometric, references  # noqa: E402
+from btftorch import btfsynth, btfsynth_methods, heightsynth_sampler, hfs, hfs_solver, photometric, references  # noqa: E402
 from btftorch.blockcopy import to_gray  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
-from btftorch.datasets import random_configs, synthetic_truth, ubo81_configs  # noqa: E402
+from btftorch.configsets import (  # noqa: E402
+    holdout_split,  # noqa: E402
+    random_configs,
+    ubo81_configs,
+)
+from btftorch.datasets import synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.metrics import psnr, ssim, texture_metrics  # noqa: E402
 from btftorch.render import render  # noqa: E402
@@ -134,7 +139,7 @@ def predict(
     )
     t0 = time.perf_counter()
     if VARIANTS[label] is None:  # as the pipeline's method=auto: the height refitted without the held-out
-        keep, held = btfsynth.holdout_split(configs, 4)
+        keep, held = holdout_split(configs, 4)
         fit = hfs_solver.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
         trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
         (method, shading), _ = btfsynth.select_method(
@@ -143,7 +148,9 @@ def predict(
         chosen = f"{method}/{shading}"
     else:
         method, shading, chosen = VARIANTS[label]["method"], VARIANTS[label].get("shading", "template"), label
-    out, _, warnings = btfsynth.synthesize_btf(targets, samples, configs, method=method, shading=shading, **options)
+    out, _, warnings = btfsynth_methods.synthesize_btf(
+        targets, samples, configs, method=method, shading=shading, **options
+    )
     return out, (time.perf_counter() - t0) / len(targets), warnings, chosen
 
 
@@ -318,7 +325,7 @@ def part_speed(args) -> list[dict]:
         wanted = set(check.tolist())
         reset_peak_rss()
         t0 = time.perf_counter()
-        btfsynth.synthesize_btf(
+        btfsynth_methods.synthesize_btf(
             full,
             samples,
             cfg_in,
@@ -396,7 +403,7 @@ def part_synth(args) -> list[dict]:
     rows = []
     spec, _, cfg_in, samples, rec, _, _, _ = family_case("stones", args.size, args.inputs, 1, args.seed)
     t0 = time.perf_counter()
-    grown = heightsynth.synthesize_height(
+    grown = heightsynth_sampler.synthesize_height(
         rec.height, (args.synth_size, args.synth_size), extra=rec.albedo, seed=args.seed
     )
     grow_time = time.perf_counter() - t0

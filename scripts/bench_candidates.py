@@ -26,7 +26,7 @@ import time  # noqa: E402
 
 import torch  # noqa: E402
 
-from btftorch import blockcopy, btfsynth, datasets, render  # noqa: E402
+from btftorch import blockcopy, btfsynth_methods, configsets, datasets, render  # noqa: E402
 
 PARTS = (
     "render",
@@ -43,15 +43,15 @@ PARTS = (
 def profile() -> None:
     truth = datasets.synthetic_truth("bumps", (32, 32), seed=0)
     samples = datasets.render_samples(
-        truth, datasets.sample_configs("random", 6, seed=0, max_theta_l=75, max_theta_v=60)
+        truth, configsets.sample_configs("random", 6, seed=0, max_theta_l=75, max_theta_v=60)
     )
-    targets = torch.deg2rad(datasets.random_configs(57, seed=3)).double()
+    targets = torch.deg2rad(configsets.random_configs(57, seed=3)).double()
     options = dict(height=truth.height, albedo=truth.albedo, method="blockcopy", k=3, block_sizes=(8, 4))
-    btfsynth.synthesize_btf(targets[:4], samples.images, samples.configs, **options)  # warm-up
+    btfsynth_methods.synthesize_btf(targets[:4], samples.images, samples.configs, **options)  # warm-up
     profiler = cProfile.Profile()
     t0 = time.perf_counter()
     profiler.enable()
-    btfsynth.synthesize_btf(targets, samples.images, samples.configs, **options)
+    btfsynth_methods.synthesize_btf(targets, samples.images, samples.configs, **options)
     profiler.disable()
     total = time.perf_counter() - t0
     stats = pstats.Stats(profiler).stats

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark of height-map synthesis (btftorch/heightsynth.py): speed, memory and quality.
+"""Benchmark of height-map synthesis (btftorch/heightsynth_sampler.py): speed, memory and quality.
 
 The issue's figures, from 128 x 128 procedural exemplars (default amplitude, seed 0):
 
@@ -61,7 +61,8 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import ints, names, reset_peak_rss, save_png, status_kib, write_csv  # noqa: E402
 
-from btftorch.heightsynth import check_synthesis, default_levels, synthesize_height  # noqa: E402
+from btftorch.heightsynth import check_synthesis  # noqa: E402
+from btftorch.heightsynth_sampler import default_levels, synthesize_height  # noqa: E402
 from btftorch.metrics import (  # noqa: E402
     autocorrelation_distance,
     copy_offsets,

@@ -75,9 +75,10 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from _bench import ints, names, save_png, write_csv  # noqa: E402
 
-from btftorch import hfs, hfs_solver, photometric  # noqa: E402
+from btftorch import hfs, hfs_model, hfs_solver, photometric  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
-from btftorch.datasets import perturb_lights, random_configs, synthetic_truth  # noqa: E402
+from btftorch.configsets import perturb_lights, random_configs  # noqa: E402
+from btftorch.datasets import synthetic_truth  # noqa: E402
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height, psnr  # noqa: E402
 from btftorch.procedural import FAMILIES, add_noise  # noqa: E402
@@ -297,7 +298,7 @@ def run_accuracy(args, common: dict) -> tuple[list[dict], list[str]]:
                 target_met="" if target is None else ratio <= target,
                 baseline_at_floor=base["normal_mean_deg"] < args.error_floor,
                 iterations=len(res.energy),
-                outlier_fraction=(res.classes != hfs_solver.NORMAL).float().mean().item(),
+                outlier_fraction=(res.classes != hfs_model.NORMAL).float().mean().item(),
                 warnings=" | ".join(res.warnings),
             )
             rows += [base, ours]

@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from _bench import DATA, ints, names, save_png, write_bytes, write_csv  # noqa: E402
 
-from btftorch import btfsynth, datasets, hfs, relight  # noqa: E402
+from btftorch import btfsynth_methods, datasets, hfs, relight  # noqa: E402
 from btftorch.config import SolverConfig  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
 from btftorch.io import read_normal_map  # noqa: E402
@@ -316,7 +316,7 @@ def part_rti(args) -> list[dict]:
         row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method)
         mine.append(judged(row, 1.0))
         predicted, t_transfer = timed(
-            lambda: btfsynth.synthesize_btf(
+            lambda: btfsynth_methods.synthesize_btf(
                 s.configs[held],
                 s.images[chosen],
                 s.configs[chosen],
@@ -334,7 +334,7 @@ def part_rti(args) -> list[dict]:
         mine.append(judged(row, 1.0))
         per_image.append(per_image_rows(item, "transfer", predicted, captured, lights[held], lights[chosen]))
         predicted, t_blend = timed(
-            lambda: btfsynth.synthesize_btf(
+            lambda: btfsynth_methods.synthesize_btf(
                 s.configs[held], s.images[chosen], s.configs[chosen], method="blend", periodic=False, rotate=False
             )[0]
         )

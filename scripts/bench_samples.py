@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import torch  # noqa: E402
 from _bench import names, save_png, write_bytes, write_csv  # noqa: E402
 
-from btftorch.datasets import ubo81_configs  # noqa: E402
+from btftorch.configsets import ubo81_configs  # noqa: E402
 
 ENTRIES = [f"oracle_{f}_{v}" for v in ("diffuse", "glossy") for f in ("stones", "bumps", "weave", "cracks")]
 #: (method, shading) as the btfsynth stage is asked for it.

@@ -7,7 +7,9 @@ Scenes: a sphere, a cylinder and a plane (perspective camera, distant light) at 
 --texels-per-unit texels per world unit, relief at true scale. The reference picture is
 surfaces.render_geometric of the TRUE relief and albedo; the BTF path traces the reference
 surface, gathers the configurations the picture needs at each --tolerances (degrees),
-synthesizes them from the samples (btfsynth, --methods) and looks them up.
+synthesizes them from the samples (btfsynth, --methods) and looks them up. Method "cast" is
+the scene stage's direct path: the recovered height, albedo and lobe ray cast (no BTF; one row
+per shape, tolerance 0, its time in time_btf_shading_s).
 
 Figures: configurations needed per tolerance (against 81 x 81 = 6561), PSNR and SSIM of the
 BTF picture against the geometric one (pixels on the surface), the time of the geometric
@@ -39,7 +41,8 @@ from _bench import floats, names, save_png, write_csv  # noqa: E402
 
 from btftorch import hfs_solver, scene, surfaces  # noqa: E402
 from btftorch.brdf import Brdf  # noqa: E402
-from btftorch.datasets import random_configs, synthetic_truth  # noqa: E402
+from btftorch.configsets import UBO81_CONFIGS, random_configs  # noqa: E402
+from btftorch.datasets import synthetic_truth  # noqa: E402
 from btftorch.metrics import psnr, ssim  # noqa: E402
 from btftorch.render import render  # noqa: E402
 from btftorch.runs import cpu_name  # noqa: E402
@@ -66,7 +69,7 @@ QUADRICS = {"plane": lambda r: surfaces.plane(), "sphere": surfaces.sphere, "cyl
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--shapes", default="sphere,cylinder,plane")
-    p.add_argument("--methods", default="render,blockcopy")
+    p.add_argument("--methods", default="render,blockcopy,cast")
     p.add_argument("--tolerances", default="20,10,5,2.5")
     p.add_argument("--blockcopy-tolerance", type=float, default=10.0, help="blockcopy runs at this one only")
     p.add_argument("--size", type=int, default=256)
@@ -86,6 +89,7 @@ def main() -> None:
     samples = render(truth.height, truth.albedo, cfg_in.float(), brdf=brdf).images
     rec = hfs_solver.solve(samples, cfg_in.float())
     lod = surfaces.build_lod(truth.height, scale=args.texels_per_unit, amplitude=1 / args.texels_per_unit)
+    rec_lod = surfaces.build_lod(rec.height, scale=args.texels_per_unit, amplitude=1 / args.texels_per_unit)
     camera = surfaces.Camera(position=(0.0, 0.0, 5.0), fov=math.radians(30))
     light = (
         math.sin(math.radians(50)) * math.cos(math.radians(30)),
@@ -94,6 +98,8 @@ def main() -> None:
     )
     size = (args.size, args.size)
     rows, panels = [], []
+    # scenes.png shows the BTF beside the geometric picture: the last BTF method's
+    btf_methods = [m for m in names(args.methods) if m != "cast"] or ["cast"]
     for shape in names(args.shapes):
         t0 = time.perf_counter()
         geo = surfaces.render_geometric(
@@ -101,23 +107,12 @@ def main() -> None:
         )
         t_geo = time.perf_counter() - t0
         for method in names(args.methods):
-            tolerances = floats(args.tolerances) if method == "render" else [args.blockcopy_tolerance]
+            tolerances = {"render": floats(args.tolerances), "cast": [0.0]}.get(method, [args.blockcopy_tolerance])
             for tol in tolerances:
-                out = scene.render_btf(
-                    shape,
-                    lod,
-                    camera,
-                    light,
-                    samples=samples,
-                    sample_configs=cfg_in,
-                    size=size,
-                    tolerance=math.radians(tol),
-                    height=rec.height,
-                    albedo=rec.albedo,
-                    brdf=rec.brdf,
-                    method=method,
-                    k=3,
-                )
+                if method == "cast":
+                    out = cast(QUADRICS[shape](1.0), rec_lod, camera, light, rec, size)
+                else:
+                    out = btf_picture(shape, lod, camera, light, samples, cfg_in, size, tol, rec, method)
                 m = geo.mask
                 a, b = out.images.clamp(0, 1), geo.images.clamp(0, 1)
                 row = dict(
@@ -125,7 +120,7 @@ def main() -> None:
                     method=method,
                     tolerance_deg=tol,
                     configs_needed=len(out.configs),
-                    configs_full=81 * 81,
+                    configs_full=UBO81_CONFIGS,
                     psnr_db=psnr(a[:, m][None], b[:, m][None]),
                     ssim=ssim(a[None], b[None]),
                     time_geometric_s=t_geo,
@@ -142,7 +137,7 @@ def main() -> None:
                     f"synthesis {out.time_synthesis_s:.1f} s + shading {out.time_shading_s:.2f} s",
                     flush=True,
                 )
-                if method == names(args.methods)[-1] and tol == tolerances[-1]:
+                if method == btf_methods[-1] and tol == tolerances[-1]:
                     panels.append((f"{shape} ({method}, {tol:g} deg)", geo.images, out.images))
     out_dir = Path(args.out)
     write_csv(out_dir / "bench_scene.csv", FIELDS, rows)
@@ -154,6 +149,32 @@ def main() -> None:
         f"{torch.get_num_threads()} threads, torch {torch.__version__}",
     )
     print(f"wrote {out_dir}/bench_scene.csv, bench_scene.png, scenes.png")
+
+
+def btf_picture(shape, lod, camera, light, samples, cfg_in, size, tol, rec, method) -> scene.BtfRender:
+    pictures, _ = scene.render_btf_scenes(
+        [shape],
+        lod,
+        camera,
+        light,
+        samples=samples,
+        sample_configs=cfg_in,
+        size=size,
+        tolerance=math.radians(tol),
+        height=rec.height,
+        albedo=rec.albedo,
+        brdf=rec.brdf,
+        method=method,
+        k=3,
+    )
+    return pictures[0]
+
+
+def cast(quadric, rec_lod, camera, light, rec, size) -> scene.BtfRender:
+    """The recovered material ray cast, in a BtfRender's fields (no configurations, no synthesis)."""
+    t0 = time.perf_counter()
+    geo = surfaces.render_geometric(quadric, rec_lod, camera, light, albedo=rec.albedo, brdf=rec.brdf, size=size)
+    return scene.BtfRender(geo.images, torch.zeros(0, 4), 0.0, time.perf_counter() - t0, [])
 
 
 def chart(out: Path, rows: list[dict], info: str) -> None:
@@ -171,7 +192,7 @@ def chart(out: Path, rows: list[dict], info: str) -> None:
             [r["tolerance_deg"] for r in pts], [r["configs_needed"] for r in pts], "o-", color=f"C{i}", label=shape
         )
         axes[1].plot([r["tolerance_deg"] for r in pts], [r["psnr_db"] for r in pts], "o-", color=f"C{i}", label=shape)
-    axes[0].axhline(81 * 81, color="gray", ls="--", label="ubo81 x ubo81")
+    axes[0].axhline(UBO81_CONFIGS, color="gray", ls="--", label="ubo81 x ubo81")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("configurations needed")
     axes[1].set_ylabel("PSNR against the geometric picture (dB)")

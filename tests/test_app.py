@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
@@ -17,6 +16,7 @@ from btftorch import app, btfsynth, config, datasets, hfs, pipeline
 from btftorch.brdf import Brdf
 from btftorch.geometry import config_directions
 from btftorch.io import read_albedo, read_exr, read_height, write_height
+from btftorch.regress import compose as _compose
 from btftorch.render import render
 from btftorch.samplesets import SampleSet, merge_samplesets, read_sampleset, write_sampleset
 
@@ -26,11 +26,6 @@ TINY = ["dataset.size=[32,32]", "dataset.samples.count=5", "configs=ubo81:729"]
 @pytest.fixture(scope="module", autouse=True)
 def _registered():
     app.register_configs()
-
-
-def _compose(overrides=()):
-    with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def test_default_config_is_the_embedded_synthetic_material():

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from btftorch import btfsynth, config, datasets, references
+from btftorch import btfsynth, btfsynth_methods, config, configsets, datasets, references
+from btftorch.blockcopy import to_gray
 from btftorch.errors import BtfInputError
 from btftorch.geometry import mirror_configs, rotate_configs
 from btftorch.metrics import psnr
@@ -94,17 +95,17 @@ def test_bad_requests_are_clear_errors(stones):
     images = torch.zeros(2, 3, 48, 48)
     configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
     with pytest.raises(BtfInputError, match="btfsynth.configs"):
-        btfsynth.synthesize_btf(torch.zeros(0, 4), images, configs, height=stones)
+        btfsynth_methods.synthesize_btf(torch.zeros(0, 4), images, configs, height=stones)
     with pytest.raises(BtfInputError, match="same size"):
-        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones[:40])
+        btfsynth_methods.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones[:40])
     with pytest.raises(BtfInputError, match="btfsynth.method"):
-        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, method="magic")
+        btfsynth_methods.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, method="magic")
 
 
 def test_sparse_samples_still_give_output_and_warn(stones):
     configs = deg([20, 0, 0, 0], [25, 90, 0, 0])
     images = render(stones, torch.ones(3, 48, 48), configs.float()).images
-    out, _, warnings = btfsynth.synthesize_btf(
+    out, _, warnings = btfsynth_methods.synthesize_btf(
         deg([80, 0, 0, 0]), images, configs, height=stones, method="nearest", max_distance=0.3
     )
     assert out.shape == (1, 3, 48, 48) and torch.isfinite(out).all()
@@ -115,7 +116,7 @@ def test_blockcopy_reproduces_a_sample_at_its_own_configuration(stones):
     configs = deg([30, 0, 0, 0], [60, 45, 0, 0], [45, 200, 0, 0])
     albedo = torch.full((3, 48, 48), 0.5)
     images = render(stones, albedo, configs.float()).images
-    out, refs, _ = btfsynth.synthesize_btf(configs[1:2], images, configs, height=stones, k=2)
+    out, refs, _ = btfsynth_methods.synthesize_btf(configs[1:2], images, configs, height=stones, k=2)
     assert refs.weight[0, 0] == 1
     torch.testing.assert_close(out[0], images[1])
 
@@ -129,10 +130,10 @@ def test_blockcopy_beats_the_nearest_sample_on_a_held_out_light(stones):
     target = deg([62, 130, 0, 0])
     truth = render(stones, albedo, target.float()).images
     # Blocks scaled to the 48 x 48 test image (the defaults suit 128 and larger).
-    copied, _, _ = btfsynth.synthesize_btf(
+    copied, _, _ = btfsynth_methods.synthesize_btf(
         target, images, configs, height=stones, k=1, isotropic=False, block_sizes=(4, 2, 1)
     )
-    nearest, _, _ = btfsynth.synthesize_btf(target, images, configs, method="nearest", isotropic=False)
+    nearest, _, _ = btfsynth_methods.synthesize_btf(target, images, configs, method="nearest", isotropic=False)
     assert psnr(copied, truth) > psnr(nearest, truth) + 3
 
 
@@ -140,11 +141,15 @@ def test_bad_modes_and_rotation_of_anisotropic_samples_are_clear_errors(stones):
     images = torch.zeros(2, 3, 48, 48)
     configs = deg([30, 0, 0, 0], [60, 0, 0, 0])
     with pytest.raises(BtfInputError, match="anisotropic"):
-        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, rotate=True)
+        btfsynth_methods.synthesize_btf(
+            deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, rotate=True
+        )
     with pytest.raises(BtfInputError, match="anisotropic"):
-        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, economy=True)
+        btfsynth_methods.synthesize_btf(
+            deg([40, 0, 0, 0]), images, configs, height=stones, isotropic=False, economy=True
+        )
     with pytest.raises(BtfInputError, match="new one"):
-        btfsynth.synthesize_btf(deg([40, 0, 0, 0]), images, configs, method="blend", mode="synthesize")
+        btfsynth_methods.synthesize_btf(deg([40, 0, 0, 0]), images, configs, method="blend", mode="synthesize")
 
 
 def _bump(n=32):
@@ -162,10 +167,10 @@ def test_isotropic_economy_rotates_one_image_per_class_exactly_on_a_symmetric_su
         [35, 90, 0, 0],
     )
     assert len(references.canonical_configs(targets)[0]) == 2
-    direct, _, _ = btfsynth.synthesize_btf(
+    direct, _, _ = btfsynth_methods.synthesize_btf(
         targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1
     )
-    economy, _, _ = btfsynth.synthesize_btf(
+    economy, _, _ = btfsynth_methods.synthesize_btf(
         targets, albedo[None], deg([0, 0, 0, 0]), height=height, albedo=albedo, method="render", k=1, economy=True
     )
     torch.testing.assert_close(economy, direct, atol=2e-4, rtol=0)
@@ -176,11 +181,11 @@ def test_written_batches_equal_the_returned_images(stones):
     albedo = torch.full((3, 48, 48), 0.5)
     images = render(stones, albedo, configs.float()).images
     targets = deg([40, 10, 0, 0], [55, 100, 10, 30], [20, 300, 30, 200])
-    kept, _, _ = btfsynth.synthesize_btf(
+    kept, _, _ = btfsynth_methods.synthesize_btf(
         targets, images, configs, height=stones, albedo=albedo, block_sizes=(8, 4), batch=2
     )
     written = torch.zeros_like(kept)
-    out, _, _ = btfsynth.synthesize_btf(
+    out, _, _ = btfsynth_methods.synthesize_btf(
         targets,
         images,
         configs,
@@ -197,8 +202,8 @@ def test_written_batches_equal_the_returned_images(stones):
 def test_template_shading_gives_the_template_gray_and_keeps_the_copy_colour():
     copied = torch.rand(3, 8, 8, generator=torch.Generator().manual_seed(0)) + 0.1
     template = torch.rand(1, 8, 8, generator=torch.Generator().manual_seed(1))
-    out = btfsynth.shade_by_template(copied, template)
-    torch.testing.assert_close(btfsynth.to_gray(out), template)
+    out = btfsynth_methods.shade_by_template(copied, template)
+    torch.testing.assert_close(to_gray(out), template)
     torch.testing.assert_close(out / out.sum(0), copied / copied.sum(0))
 
 
@@ -208,7 +213,7 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
         torch.tensor([[t, p, 0.0, 0.0] for t in (20, 45, 65) for p in (0, 120, 240)], dtype=torch.float64)
     )
     images = render(stones, albedo, configs.float()).images
-    keep, held = datasets.holdout_split(configs, 3)
+    keep, held = configsets.holdout_split(configs, 3)
     options = dict(k=2, isotropic=False, block_sizes=(8, 4))
     right, scores = btfsynth.select_method(
         images[keep], configs[keep], images[held], configs[held], height=stones, albedo=albedo, **options
@@ -220,14 +225,14 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
         torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)], dtype=torch.float64)
     )
     images = render(stones, albedo, dense.float()).images
-    keep, held = datasets.holdout_split(dense, 3)
+    keep, held = configsets.holdout_split(dense, 3)
     wrong, scores = btfsynth.select_method(
         images[keep], dense[keep], images[held], dense[held], height=torch.zeros(48, 48), albedo=albedo, **options
     )
     assert wrong[1] == "reference" or wrong[0] == "blend"
     assert scores["render/template"] < max(scores.values()) - 3
     with pytest.raises(BtfInputError, match="holdout"):
-        datasets.holdout_split(dense, 0)
+        configsets.holdout_split(dense, 0)
 
 
 #: The btfsynth settings the stage itself reads (which images, which method, how to choose and
@@ -253,7 +258,7 @@ def test_every_btfsynth_setting_reaches_synthesize():
     options = btfsynth.synthesis_options(bc)
     settings = {f.name for f in dataclasses.fields(config.BtfsynthConfig)}
     assert set(options) == settings - STAGE_SETTINGS  # a new setting is passed on, or named a stage's
-    assert set(options) <= set(inspect.signature(btfsynth.synthesize_btf).parameters)
+    assert set(options) <= set(inspect.signature(btfsynth_methods.synthesize_btf).parameters)
     assert options == {
         "k": 5,
         "rotate": False,
@@ -271,3 +276,33 @@ def test_targets_are_the_shard_of_the_wanted_configurations():
     parts = [btfsynth.targets(config.BtfsynthConfig(shard=i, num_shards=3), "ubo81:400")[0] for i in range(3)]
     assert spec == "ubo81:400" and sum(map(len, parts)) == len(whole)
     assert torch.equal(parts[1], whole[1::3])
+
+
+def test_the_score_read_from_the_truth_folder_is_the_score_in_memory(tmp_path, monkeypatch):
+    from btftorch.io import write_exr  # noqa: PLC0415
+    from btftorch.metrics import ssim_map  # noqa: PLC0415
+    from btftorch.samplesets import sample_names  # noqa: PLC0415
+
+    g = torch.Generator().manual_seed(0)
+    configs = torch.deg2rad(torch.tensor([[10.0 * i, 5.0 * i, 20.0, 30.0] for i in range(7)], dtype=torch.float64))
+    truth, made = torch.rand(2, 7, 3, 16, 16, generator=g) * 1.2
+    shadow = torch.rand(7, 16, 16, generator=g) < 0.3
+    names = sample_names(configs, "exr")
+    for folder, images in (("btf", made), ("truth", truth)):
+        for name, image in zip(names, images):
+            write_exr(tmp_path / folder / name, image)
+    outputs = btfsynth.BtfsynthOutputs(names, configs, "reconstruct", "render", "template", {}, (3, 16, 16), {})
+    monkeypatch.setattr(btfsynth, "SCORE_CHUNK", 3)  # chunks of 3, the last short
+    got = btfsynth.score(tmp_path / "btf", outputs, datasets.TruthBtf(tmp_path / "truth", names, configs), shadow)
+    a, b = made.clamp(0, 1), truth.clamp(0, 1)
+    error, similarity = (a - b).double().square(), ssim_map(a, b).double()
+    dark = shadow[:, None].expand_as(error)
+    want = {
+        "psnr_db": 10 * math.log10(1 / float(error.mean())),
+        "ssim": float(similarity.mean()),
+        "shadow_share": float(dark.double().mean()),
+        "psnr_shadow_db": 10 * math.log10(1 / float(error[dark].mean())),
+        "ssim_shadow": float(similarity[dark].mean()),
+    }
+    assert got.keys() == want.keys()
+    assert all(got[k] == pytest.approx(want[k], rel=1e-9) for k in want)

@@ -11,13 +11,13 @@ import sys
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
 
 from btftorch import app, checks, config, hfs_options, io, pipeline, runs, samplesets
+from btftorch.configsets import parse_configs
 from btftorch.conventions import MANIFEST_FORMAT
-from btftorch.datasets import parse_configs
 from btftorch.errors import BtfInputError
+from btftorch.regress import compose as _compose
 
 SOLVER = ["solver.max_iter=5", "configs=ubo81:729"]
 TINY = ["dataset.size=[32,32]", "dataset.samples.count=8", *SOLVER]
@@ -26,11 +26,6 @@ TINY = ["dataset.size=[32,32]", "dataset.samples.count=8", *SOLVER]
 @pytest.fixture(scope="module", autouse=True)
 def _registered():
     app.register_configs()
-
-
-def _compose(overrides=()):
-    with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def _config(*overrides):
@@ -97,9 +92,8 @@ def test_choices_reach_the_library_as_their_strings():
 def test_the_schema_module_loads_without_torch():
     code = "import sys, btftorch.config; assert 'torch' not in sys.modules, 'torch loaded'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
-    assert [f.name for f in dataclasses.fields(config.SolverConfig)][:17] == [
-        f.name for f in dataclasses.fields(hfs_options.HfsOptions)
-    ]
+    options = [f.name for f in dataclasses.fields(hfs_options.HfsOptions)]
+    assert [f.name for f in dataclasses.fields(config.SolverConfig)][: len(options)] == options
 
 
 # ----------------------------------------------------------------------------- settings

@@ -6,17 +6,12 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from btftorch import app
+from btftorch import app, datasets
 from btftorch.checks import check_config
-from btftorch.datasets import (
-    heightmap_truth,
-    parse_configs,
-    render_samples,
-    sample_configs,
-    synthetic_truth,
-)
+from btftorch.configsets import parse_configs, sample_configs
+from btftorch.datasets import heightmap_truth, render_samples, synthetic_truth, write_truth_btf
 from btftorch.errors import BtfInputError
-from btftorch.io import write_height
+from btftorch.io import read_exr, write_exr, write_height
 from btftorch.render import render
 
 
@@ -120,3 +115,50 @@ def test_a_16_bit_png_height_map_is_scaled_to_texels(tmp_path):
         cfg = app.to_config(compose(config_name="config", overrides=overrides))
     with pytest.raises(BtfInputError, match="dataset.height_scale"):
         check_config(cfg)
+
+
+def _truth_and_configs():
+    truth = synthetic_truth("stones", (12, 10), seed=0)
+    # ubo81 configurations of three views, the views out of order.
+    configs = torch.deg2rad(
+        parse_configs("ubo81")[torch.cat((torch.arange(400, 410), torch.arange(0, 7), torch.arange(81, 86)))]
+    )
+    return truth, configs[torch.randperm(len(configs), generator=torch.Generator().manual_seed(0))]
+
+
+def test_the_streamed_truth_is_the_render_image_by_image(tmp_path):
+    truth, configs = _truth_and_configs()
+    made = render(truth.height, truth.albedo, configs, brdf=truth.brdf)
+    # Chunks of 4 configurations: several, and views split across them.
+    btf, shadow = write_truth_btf(tmp_path, truth, configs, chunk_pixels=4 * 120)
+    assert len(btf) == len(configs) and torch.equal(btf.configs, configs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(btf.names)  # no manifest: the caller's
+    for i in range(len(configs)):
+        assert torch.equal(read_exr(tmp_path / btf.names[i]), made.images[i])
+    assert torch.equal(btf.read([3, 1]), made.images[[3, 1]])
+    assert torch.equal(shadow, made.shadow)
+
+
+def test_a_killed_truth_write_resumes_to_the_same_files(tmp_path, monkeypatch):
+    truth, configs = _truth_and_configs()
+    whole, whole_shadow = write_truth_btf(tmp_path / "whole", truth, configs, chunk_pixels=4 * 120)
+    killed, written = tmp_path / "killed", []
+
+    def dies_in_the_third_chunk(path, image):
+        if len(written) == 9:
+            raise KeyboardInterrupt  # the kill, part way through the third chunk of 4
+        write_exr(path, image)
+        written.append(path)
+
+    monkeypatch.setattr(datasets, "write_exr", dies_in_the_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        write_truth_btf(killed, truth, configs, chunk_pixels=4 * 120)
+    monkeypatch.undo()
+    first = {p.name: p.stat().st_mtime_ns for p in killed.iterdir()}
+    assert len(first) == 9
+    btf, shadow = write_truth_btf(killed, truth, configs, chunk_pixels=4 * 120, resume=True)
+    assert sorted(p.name for p in killed.iterdir()) == sorted(whole.names) == sorted(btf.names)
+    assert all((killed / name).stat().st_mtime_ns == t for name, t in first.items())  # kept, not made again
+    for name in whole.names:
+        assert torch.equal(read_exr(killed / name), read_exr(tmp_path / "whole" / name))
+    assert torch.equal(shadow, whole_shadow)

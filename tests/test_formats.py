@@ -15,7 +15,7 @@ import OpenEXR
 import pytest
 import torch
 
-from btftorch import formats
+from btftorch import dfmf, formats, ubo2014
 from btftorch.errors import BtfInputError
 from btftorch.io import read_height, write_image
 from btftorch.samplesets import SampleSet, read_sampleset, write_sampleset
@@ -73,8 +73,8 @@ def test_ubo2003_zip_picks_configurations_in_order(ubo_zip: Path) -> None:
         formats.read_ubo2003_zip(ubo_zip, configs=[[45, 0, 0, 0]])
 
 
-def test_read_sampleset_dispatches_zip(ubo_zip: Path) -> None:
-    assert torch.equal(read_sampleset(ubo_zip).images, formats.read_ubo2003_zip(ubo_zip).images)
+def test_read_capture_dispatches_zip(ubo_zip: Path) -> None:
+    assert torch.equal(formats.read_capture(ubo_zip).images, formats.read_ubo2003_zip(ubo_zip).images)
 
 
 def test_ubo2003_zip_refuses_bad_archives(tmp_path: Path) -> None:
@@ -88,7 +88,7 @@ def test_ubo2003_zip_refuses_bad_archives(tmp_path: Path) -> None:
     with pytest.raises(BtfInputError, match="garbage.zip"):
         formats.read_ubo2003_zip(garbage)
     with pytest.raises(BtfInputError, match="missing.zip.*does not exist"):
-        read_sampleset(tmp_path / "missing.zip")
+        formats.read_capture(tmp_path / "missing.zip")
 
 
 # ----------------------------------------------------------------------------- UTIA
@@ -119,7 +119,7 @@ def utia_folder(tmp_path: Path) -> Path:
 
 def test_utia_reads_srgb_png_and_xyz_exr(utia_folder: Path) -> None:
     assert formats.is_utia(utia_folder)
-    samples = read_sampleset(utia_folder)  # dispatched: XYZ EXRs are not linear RGB
+    samples = formats.read_capture(utia_folder)  # dispatched: XYZ EXRs are not linear RGB
     assert samples.meta["format"] == "utia"
     by_config = {tuple(round(a) for a in c.tolist()): img for c, img in zip(samples.configs_degrees(), samples.images)}
     assert by_config[(0, 0, 0, 0)].mean(dim=(1, 2)).tolist() == pytest.approx([0.25] * 3, abs=0.005)
@@ -204,7 +204,7 @@ def _dfmf(tmp_path: Path, *, cosine: bool, color_model: int = 0) -> tuple[Path, 
 
 def test_dfmf_reconstructs_u_times_sxv(tmp_path: Path) -> None:
     path, per_lv = _dfmf(tmp_path, cosine=True)
-    samples = read_sampleset(path)
+    samples = formats.read_capture(path)
     assert samples.meta["variant"] == "DFMF"
     torch.testing.assert_close(samples.images, _expected(per_lv), rtol=1e-5, atol=1e-6)
     expected_configs = [(*LIGHTS[lv % 2], *VIEWS[lv // 2]) for lv in range(N_LV)]
@@ -214,18 +214,18 @@ def test_dfmf_reconstructs_u_times_sxv(tmp_path: Path) -> None:
 def test_dfmf_multiplies_the_cosine_in_and_picks_lights_and_views(tmp_path: Path) -> None:
     path, per_lv = _dfmf(tmp_path, cosine=False)
     torch.testing.assert_close(
-        formats.read_ubo2014_btf(path).images, _expected(per_lv, cosine_in_data=False), rtol=1e-5, atol=1e-6
+        ubo2014.read_ubo2014_btf(path).images, _expected(per_lv, cosine_in_data=False), rtol=1e-5, atol=1e-6
     )
-    one = formats.read_ubo2014_btf(path, lights=[1], views=[1])
+    one = ubo2014.read_ubo2014_btf(path, lights=[1], views=[1])
     torch.testing.assert_close(one.images[0], _expected(per_lv, cosine_in_data=False)[3], rtol=1e-5, atol=1e-6)
-    assert formats.read_ubo2014_header(path)["views"][1].tolist() == pytest.approx([45, 180])
+    assert ubo2014.read_ubo2014_header(path)["views"][1].tolist() == pytest.approx([45, 180])
 
 
 def test_dfmf_yuv_colour_model(tmp_path: Path) -> None:
     path, per_lv = _dfmf(tmp_path, cosine=True, color_model=1)
     yuv_to_rgb = np.array([[1, 0, 1.13983], [1, -0.39465, -0.5806], [1, 2.03211, 0]])
     rgb = np.einsum("rc,ncp->nrp", yuv_to_rgb, per_lv)
-    torch.testing.assert_close(formats.read_ubo2014_btf(path).images, _expected(rgb), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ubo2014.read_ubo2014_btf(path).images, _expected(rgb), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("signature", [b"!FMF12FCER", b"!FMF06FC"])
@@ -233,7 +233,7 @@ def test_fmf_reconstructs_either_orientation(tmp_path: Path, signature: bytes) -
     extended = signature == b"!FMF12FCER"
     if extended:  # abrdfs stacked: rows channel + C * (light + nL * view); log data (drr 1)
         u, sxv = _rand(C * N_LV, K, seed=1), _rand(N_PX, K, seed=2)
-        per_lv = np.exp((u @ sxv.T).reshape(N_LV, C, N_PX)) - formats.DRR_EPS
+        per_lv = np.exp((u @ sxv.T).reshape(N_LV, C, N_PX)) - ubo2014.DRR_EPS
         head = bytes([1]) + _u32(1)
     else:  # images stacked: rows channel + C * pixel, columns light + nL * view
         u, sxv = _rand(C * N_PX, K, seed=3), _rand(N_LV, K, seed=4)
@@ -241,7 +241,7 @@ def test_fmf_reconstructs_either_orientation(tmp_path: Path, signature: bytes) -
         head = b""
     path = tmp_path / "sample_fmf.btf"
     path.write_bytes(_common(signature) + head + _u32(K) + _factors(u, sxv, "<f4"))
-    torch.testing.assert_close(formats.read_ubo2014_btf(path).images, _expected(per_lv), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ubo2014.read_ubo2014_btf(path).images, _expected(per_lv), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("legacy", [False, True])
@@ -259,7 +259,7 @@ def test_pvf_reconstructs_per_view_pca(tmp_path: Path, legacy: bool) -> None:
         head = _common(b"!PVF06FCR") + _u32(K, len(VIEWS))
     path = tmp_path / "sample_pvf.btf"
     path.write_bytes(head + slots)
-    samples = formats.read_ubo2014_btf(path)
+    samples = ubo2014.read_ubo2014_btf(path)
     # The legacy layout has no meta data: no cosine flag, so the cosine is multiplied in.
     torch.testing.assert_close(samples.images, _expected(per_lv, cosine_in_data=not legacy), rtol=1e-5, atol=1e-5)
 
@@ -269,19 +269,19 @@ def test_ubo2014_refuses_bad_files(tmp_path: Path) -> None:
     truncated = tmp_path / "truncated.btf"
     truncated.write_bytes(path.read_bytes()[:-7])
     with pytest.raises(BtfInputError, match="truncated.btf.*ends early"):
-        formats.read_ubo2014_btf(truncated)
+        ubo2014.read_ubo2014_btf(truncated)
     foreign = tmp_path / "foreign.btf"
     foreign.write_bytes(b"\x7fELF and so on")
     with pytest.raises(BtfInputError, match="foreign.btf.*unknown signature"):
-        read_sampleset(foreign)
+        formats.read_capture(foreign)
     bdi = tmp_path / "bdi.btf"
     bdi.write_bytes(b"!BDIF06R2!" + bytes(64))
     with pytest.raises(BtfInputError, match="bdi.btf.*BDI variant is not supported"):
-        formats.read_ubo2014_btf(bdi)
+        ubo2014.read_ubo2014_btf(bdi)
     with pytest.raises(BtfInputError, match="missing.btf.*does not exist"):
-        formats.read_ubo2014_btf(tmp_path / "missing.btf")
+        ubo2014.read_ubo2014_btf(tmp_path / "missing.btf")
     with pytest.raises(BtfInputError, match="2 light directions"):
-        formats.read_ubo2014_btf(path, lights=[2])
+        ubo2014.read_ubo2014_btf(path, lights=[2])
 
 
 # ----------------------------------------------------------------------------- UBO2003 writer
@@ -388,16 +388,16 @@ def test_dfmf_writer_is_exact_at_the_rank_and_read_by_the_reader(btf_folder: Pat
     """Components = the rank and float32 factors: the existing reader gives the images back to
     float32 rounding, with the folder's configurations, lights fastest."""
     path = tmp_path / "exact.btf"
-    size = formats.btf_to_dfmf(btf_folder, path, components=GRID_RANK, dtype="float32")
+    size = dfmf.btf_to_dfmf(btf_folder, path, components=GRID_RANK, dtype="float32")
     assert size == path.stat().st_size
-    samples = formats.read_ubo2014_btf(path)
+    samples = ubo2014.read_ubo2014_btf(path)
     truth = _low_rank_btf()
     assert samples.meta["variant"] == "DFMF" and samples.meta["cosine_flag"]
     torch.testing.assert_close(samples.images, truth.images, rtol=0, atol=2e-6)
     torch.testing.assert_close(samples.configs, truth.configs, rtol=0, atol=1e-6)
-    header = formats.read_ubo2014_header(path)
+    header = ubo2014.read_ubo2014_header(path)
     assert (header["width"], header["height"], header["channels"]) == (GRID_SIZE, GRID_SIZE, C)
-    assert formats.dfmf_error(btf_folder, path)["psnr_db"] > 110
+    assert dfmf.dfmf_error(btf_folder, path)["psnr_db"] > 110
 
 
 def test_dfmf_writer_truncates_noise_within_the_stated_error(tmp_path: Path) -> None:
@@ -406,8 +406,8 @@ def test_dfmf_writer_truncates_noise_within_the_stated_error(tmp_path: Path) -> 
     folder = tmp_path / "noisy"
     write_sampleset(folder, _low_rank_btf(noise=1e-3))
     path = tmp_path / "noisy.btf"
-    formats.btf_to_dfmf(folder, path, components=GRID_RANK)
-    figures = formats.dfmf_error(folder, path)
+    dfmf.btf_to_dfmf(folder, path, components=GRID_RANK)
+    figures = dfmf.dfmf_error(folder, path)
     assert 55 < figures["psnr_db"] < 70
     folder_bytes = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
     assert figures["size_ratio"] == pytest.approx(path.stat().st_size / folder_bytes)
@@ -427,34 +427,34 @@ def test_dfmf_writer_streams_one_view_at_a_time(tmp_path: Path) -> None:
 
     lights, views = (torch.deg2rad(torch.tensor(d, dtype=torch.float64)) for d in (GRID_LIGHTS, GRID_VIEWS))
     path = tmp_path / "two.btf"
-    formats.write_ubo2014_dfmf(
+    dfmf.write_ubo2014_dfmf(
         path, images_of_view, lights, views, components=2, height=GRID_SIZE, width=GRID_SIZE, dtype="float64"
     )
     assert asked == list(range(len(GRID_VIEWS)))
     matrix = truth.images.double().flatten(2).transpose(0, 1)  # (C, light x view, pixel)
     u, s, vh = torch.linalg.svd(matrix, full_matrices=False)
     best = float(((u[..., :2] * s[:, None, :2]) @ vh[:, :2] - matrix).pow(2).sum())
-    got = float((formats.read_ubo2014_btf(path).images.double() - truth.images.double()).pow(2).sum())
+    got = float((ubo2014.read_ubo2014_btf(path).images.double() - truth.images.double()).pow(2).sum())
     assert best <= got * (1 + 1e-9) and got < 1.05 * best
 
 
 def test_dfmf_random_access_equals_the_full_decode(btf_folder: Path, tmp_path: Path) -> None:
     path = tmp_path / "access.btf"
-    formats.btf_to_dfmf(btf_folder, path, components=2)
-    full = formats.read_ubo2014_btf(path).images.reshape(len(GRID_VIEWS), len(GRID_LIGHTS), C, GRID_SIZE, GRID_SIZE)
-    torch.testing.assert_close(formats.read_ubo2014_image(path, 4, 2), full[2, 4], rtol=1e-6, atol=1e-7)
-    torch.testing.assert_close(formats.read_ubo2014_texel(path, 5, 11), full[:, :, :, 5, 11], rtol=1e-6, atol=1e-7)
+    dfmf.btf_to_dfmf(btf_folder, path, components=2)
+    full = ubo2014.read_ubo2014_btf(path).images.reshape(len(GRID_VIEWS), len(GRID_LIGHTS), C, GRID_SIZE, GRID_SIZE)
+    torch.testing.assert_close(ubo2014.read_ubo2014_image(path, 4, 2), full[2, 4], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(ubo2014.read_ubo2014_texel(path, 5, 11), full[:, :, :, 5, 11], rtol=1e-6, atol=1e-7)
     with pytest.raises(BtfInputError, match="access.btf.*16 rows: index 16"):
-        formats.read_ubo2014_texel(path, 16, 0)
+        ubo2014.read_ubo2014_texel(path, 16, 0)
 
 
 def test_dfmf_random_access_reads_bonn_files(tmp_path: Path) -> None:
     """A hand-written DFMF (YUV colour model, cosine not in the data): the same numbers as the
     full decode, so colour model and cosine are applied alike."""
     path, _ = _dfmf(tmp_path, cosine=False, color_model=1)
-    full = formats.read_ubo2014_btf(path).images.reshape(len(VIEWS), len(LIGHTS), C, H, W)
-    torch.testing.assert_close(formats.read_ubo2014_image(path, 1, 0), full[0, 1], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(formats.read_ubo2014_texel(path, 1, 2), full[:, :, :, 1, 2], rtol=1e-5, atol=1e-6)
+    full = ubo2014.read_ubo2014_btf(path).images.reshape(len(VIEWS), len(LIGHTS), C, H, W)
+    torch.testing.assert_close(ubo2014.read_ubo2014_image(path, 1, 0), full[0, 1], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ubo2014.read_ubo2014_texel(path, 1, 2), full[:, :, :, 1, 2], rtol=1e-5, atol=1e-6)
 
 
 def test_btf_to_dfmf_refuses_a_btf_off_the_grid(tmp_path: Path) -> None:
@@ -462,5 +462,5 @@ def test_btf_to_dfmf_refuses_a_btf_off_the_grid(tmp_path: Path) -> None:
     folder = tmp_path / "holey"
     write_sampleset(folder, samples.subset(torch.arange(1, len(samples))))  # one configuration missing
     with pytest.raises(BtfInputError, match="holey.*not a full light x view grid"):
-        formats.btf_to_dfmf(folder, tmp_path / "holey.btf", components=2)
+        dfmf.btf_to_dfmf(folder, tmp_path / "holey.btf", components=2)
     assert not (tmp_path / "holey.btf").exists()

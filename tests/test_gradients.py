@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from btftorch import hfs_solver
+from btftorch import hfs_model
 from btftorch.geometry import config_directions
 
 
@@ -45,10 +45,10 @@ def _problem(seed: int, views_deg: float):
 @pytest.mark.parametrize("glossy", [False, True])
 def test_the_energy_gradient_matches_finite_differences(views_deg, glossy):
     z, images, e, lights, views, weights, prior, smooth_w, hits = _problem(1, views_deg)
-    lobe = hfs_solver.Lobe(0.3, 0.25, views) if glossy else None
+    lobe = hfs_model.Lobe(0.3, 0.25, views) if glossy else None
 
     def energy(height):
-        data, smooth, _ = hfs_solver.energy_terms(
+        data, smooth, _ = hfs_model.energy_terms(
             height, images, e, lights, weights, prior, 1e-3, smooth_w, 0.01, hits, lobe
         )
         return data + smooth
@@ -65,7 +65,7 @@ def test_the_smoothness_term_alone_has_its_analytic_gradient():
     weights = torch.zeros(1, 8, 8, dtype=torch.float64)  # no data term
     images = torch.zeros(1, 1, 8, 8, dtype=torch.float64)
     lights = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
-    data, smooth, _ = hfs_solver.energy_terms(
+    data, smooth, _ = hfs_model.energy_terms(
         z,
         images,
         torch.ones(1, 1, dtype=torch.float64),

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from btftorch import heightsynth as HS
+from btftorch import heightsynth_sampler as sampler
 from btftorch.errors import BtfInputError
 from btftorch.metrics import copy_offsets, copy_regions, nearest_patches
 from btftorch.procedural import make_height
@@ -22,7 +23,7 @@ def stones():
 
 @pytest.fixture(scope="module")
 def fast(stones):
-    return HS.synthesize_height(stones, OUT_SIZE, seed=0)
+    return sampler.synthesize_height(stones, OUT_SIZE, seed=0)
 
 
 def _seam_ratio(h: torch.Tensor) -> float:
@@ -36,9 +37,9 @@ def _seam_ratio(h: torch.Tensor) -> float:
 # ----------------------------------------------------------------------------- values
 
 
-@pytest.mark.parametrize("method", HS.METHODS)
+@pytest.mark.parametrize("method", sampler.METHODS)
 def test_values_are_copied_from_the_source(stones, method):
-    res = HS.synthesize_height(stones, (40, 48), method=method, seed=3)
+    res = sampler.synthesize_height(stones, (40, 48), method=method, seed=3)
     assert res.height.dtype == torch.float32 and res.source.dtype == torch.int64
     assert tuple(res.height.shape) == (40, 48) and tuple(res.source.shape) == (2, 40, 48)
     assert bool((res.source[0] >= 0).all() and (res.source[0] < EX_SIZE).all())
@@ -49,9 +50,9 @@ def test_values_are_copied_from_the_source(stones, method):
 
 
 def test_seed_determines_the_output(stones, fast):
-    again = HS.synthesize_height(stones, OUT_SIZE, seed=0)
+    again = sampler.synthesize_height(stones, OUT_SIZE, seed=0)
     assert torch.equal(again.source, fast.source) and torch.equal(again.height, fast.height)
-    other = HS.synthesize_height(stones, OUT_SIZE, seed=1)
+    other = sampler.synthesize_height(stones, OUT_SIZE, seed=1)
     assert (other.source != fast.source).any(0).double().mean() > 0.5
 
 
@@ -62,7 +63,7 @@ def test_no_verbatim_copy(stones, fast):
 
 
 def test_fast_is_as_coherent_as_exhaustive(stones, fast):
-    ref = HS.synthesize_height(stones, OUT_SIZE, method="exhaustive", seed=0)
+    ref = sampler.synthesize_height(stones, OUT_SIZE, method="exhaustive", seed=0)
     coh_fast = float(nearest_patches(fast.height, stones).output_dist.mean())
     coh_ref = float(nearest_patches(ref.height, stones).output_dist.mean())
     assert coh_fast <= 1.25 * coh_ref
@@ -78,10 +79,10 @@ def test_epsilon_rule(search):
     a = torch.zeros(4000, 2)
     gen = torch.Generator().manual_seed(0)
     if search == "all":
-        got = HS._search_all(a, ex, ex.square().sum(1), 0.1, gen)
+        got = sampler._search_all(a, ex, ex.square().sum(1), 0.1, gen)
     else:
         cand = torch.tensor([3, 2, 1, 0]).expand(4000, 4)
-        got = HS._search_candidates(a, ex, cand, torch.ones(4000, 4, dtype=torch.bool), 0.1, gen)
+        got = sampler._search_candidates(a, ex, cand, torch.ones(4000, 4, dtype=torch.bool), 0.1, gen)
     count = torch.bincount(got, minlength=4)
     assert count[2] == 0 and count[3] == 0
     assert abs(int(count[0]) - 2000) < 200
@@ -92,9 +93,9 @@ def test_coherence_sets_find_exact_repeats():
     # outside the exclusion radius, which the propagation search must find
     tile = make_height("bumps", 16, seed=0)
     ex = tile.repeat(2, 2)
-    offs, weights = HS._window(5, 5 / 3, 1)
-    vec, _ = HS._exemplar_vectors(ex[None], offs, 1, weights, None)
-    sets = HS._coherence_sets(vec, 3, (32, 32), 2, None, torch.Generator().manual_seed(0), 1 << 20)
+    offs, weights = sampler._window(5, 5 / 3, 1)
+    vec, _ = sampler._exemplar_vectors(ex[None], offs, 1, weights, None)
+    sets = sampler._coherence_sets(vec, 3, (32, 32), 2, None, torch.Generator().manual_seed(0), 1 << 20)
     assert torch.equal(sets[:, 0], torch.arange(32 * 32))
     d = (vec[sets[:, 1]] - vec).square().sum(1)
     assert (d < 1e-10).double().mean() > 0.95
@@ -110,20 +111,20 @@ def test_coherence_sets_find_exact_repeats():
 def test_periodic_output_tiles(stones, fast):
     assert 0.5 < _seam_ratio(fast.height) < 1.5
     # the control: the same synthesis without wrapping has unrelated opposite edges
-    loose = HS.synthesize_height(stones, OUT_SIZE, periodic=False, seed=0)
+    loose = sampler.synthesize_height(stones, OUT_SIZE, periodic=False, seed=0)
     assert _seam_ratio(loose.height) > 2.0
     assert torch.equal(loose.height, stones[loose.source[0], loose.source[1]])
 
 
 @pytest.mark.parametrize("size, periodic", [((37, 53), True), ((37, 53), False), ((1, 7), True), ((5, 1), False)])
 def test_any_size(stones, size, periodic):
-    res = HS.synthesize_height(stones, size, periodic=periodic, seed=2)
+    res = sampler.synthesize_height(stones, size, periodic=periodic, seed=2)
     assert tuple(res.height.shape) == size and tuple(res.source.shape) == (2, *size)
     assert torch.equal(res.height, stones[res.source[0], res.source[1]])
 
 
 def test_odd_size_tiles(stones):
-    res = HS.synthesize_height(stones, (37, 53), seed=4)
+    res = sampler.synthesize_height(stones, (37, 53), seed=4)
     assert 0.5 < _seam_ratio(res.height) < 1.5
 
 
@@ -132,7 +133,7 @@ def test_odd_size_tiles(stones):
 
 def test_extra_channels_copied_from_the_same_source(stones):
     extra = torch.stack((stones.square(), torch.sin(3 * stones), torch.ones_like(stones)))
-    res = HS.synthesize_height(stones, (40, 56), extra=extra, seed=5)
+    res = sampler.synthesize_height(stones, (40, 56), extra=extra, seed=5)
     assert tuple(res.extra.shape) == (3, 40, 56) and res.extra.dtype == torch.float32
     assert torch.equal(res.extra, extra[:, res.source[0], res.source[1]])
     # the joint copy keeps the exemplar's texel-wise relation of height and channels
@@ -146,8 +147,8 @@ def test_extra_weight_steers_the_match():
     gen = torch.Generator().manual_seed(0)
     height = 1e-3 * torch.randn(48, 48, generator=gen)
     extra = make_height("stones", 48, seed=2)[None]
-    weighted = HS.synthesize_height(height, 64, extra=extra, extra_weight=10.0, seed=0)
-    ignored = HS.synthesize_height(height, 64, extra=extra, extra_weight=0.0, seed=0)
+    weighted = sampler.synthesize_height(height, 64, extra=extra, extra_weight=10.0, seed=0)
+    ignored = sampler.synthesize_height(height, 64, extra=extra, extra_weight=0.0, seed=0)
     coh_w = float(nearest_patches(weighted.extra, extra).output_dist.mean())
     coh_0 = float(nearest_patches(ignored.extra, extra).output_dist.mean())
     assert coh_w < 0.5 * coh_0
@@ -220,4 +221,4 @@ def test_bad_input(kwargs, key):
     args = dict(exemplar=torch.randn(32, 32, generator=torch.Generator().manual_seed(0)), size=16)
     args.update(kwargs)
     with pytest.raises(BtfInputError, match=key):
-        HS.synthesize_height(args.pop("exemplar"), args.pop("size"), **args)
+        sampler.synthesize_height(args.pop("exemplar"), args.pop("size"), **args)

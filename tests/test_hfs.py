@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from btftorch import hfs, hfs_solver, integration, photometric
+from btftorch import hfs, hfs_model, hfs_solver, integration, photometric
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.geometry import config_directions
@@ -74,13 +74,13 @@ def test_classification_marks_the_cast_shadow_of_a_box():
     grazing = configs((60, 0), (30, 90), (30, 200), (40, 300))
     images = render(height, albedo, grazing).images
     lights = photometric.light_matrix(grazing)
-    classes, weights = hfs_solver.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
+    classes, weights = hfs_model.classify(images, torch.ones(4, 1), lights, height, albedo, hfs.HfsOptions(), grazing)
     cast = render(height, albedo, grazing).shadow
     assert cast[0].sum() > 20
-    assert (classes[cast] == hfs_solver.SHADOW).all()
+    assert (classes[cast] == hfs_model.SHADOW).all()
     assert (weights[cast] == hfs.HfsOptions().shadow_weight).all()
     lit_flat = ~cast[0] & (height == 0) & (torch.arange(48)[None] < 12)
-    assert (classes[0][lit_flat] == hfs_solver.NORMAL).all()
+    assert (classes[0][lit_flat] == hfs_model.NORMAL).all()
 
 
 def test_too_few_or_coplanar_lights_fail_clearly():
@@ -120,11 +120,11 @@ def test_fit_lobe_recovers_the_renderers_glossy_lobe_and_refuses_one_on_lambert(
     lights, views = photometric.light_matrix(EIGHT), config_directions(EIGHT.double())[1].float()
     everything = torch.ones(8, 32, 32)
     glossy = render(height, albedo, EIGHT, brdf=Brdf(specular=0.3, roughness=0.25), shadows=False).images
-    lobe = hfs_solver.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)
+    lobe = hfs_model.fit_lobe(glossy, torch.ones(8, 3), lights, views, height, everything)
     assert lobe.roughness == pytest.approx(0.25, rel=0.15)
     assert lobe.specular == pytest.approx(0.3, rel=0.1)
     matte = render(height, albedo, EIGHT, shadows=False).images
-    assert hfs_solver.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
+    assert hfs_model.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
 
 
 def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
@@ -140,3 +140,97 @@ def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
         else:
             assert res.brdf.specular == 0
     assert errors["fit"] < 0.7 * errors["off"]
+
+
+# ----------------------------------------------------------------------------- real sizes (issue 20)
+
+
+def test_fine_levels_apply_only_above_the_threshold():
+    assert hfs_solver._fine_levels(1024, 1024, hfs.HfsOptions()) == 0  # off by default
+    opts = hfs.HfsOptions(fine_schedule_above_texels=256)
+    assert [hfs_solver._fine_levels(n, n, opts) for n in (128, 256, 512, 1024)] == [0, 0, 2, 3]
+    assert hfs_solver._fine_levels(512, 384, opts) == 2  # down to 128 x 96
+    assert hfs_solver._fine_levels(514, 514, opts) == 1  # 257 does not halve
+    assert hfs_solver._fine_levels(1024, 1024, hfs.HfsOptions(fine_schedule_above_texels=0)) == 0
+    assert (
+        hfs_solver._fine_levels(1024, 1024, hfs.HfsOptions(fine_schedule_above_texels=256, full_schedule_texels=256))
+        == 2
+    )
+
+
+@pytest.mark.parametrize("glossy", [False, True])
+def test_closed_form_gradient_of_the_data_term_matches_autograd(glossy):
+    torch.manual_seed(0)
+    k, n = 6, 12
+    cfg = torch.stack([torch.rand(k), torch.rand(k) * 6.28, torch.rand(k) * 0.8, torch.rand(k) * 6.28], 1)
+    lights = photometric.light_matrix(cfg).double()
+    lobe = hfs_model.Lobe(0.3, 0.25, config_directions(cfg.double())[1]) if glossy else None
+    images, e = torch.rand(k, 3, n, n, dtype=torch.float64), torch.rand(k, 3, dtype=torch.float64) + 0.5
+    weights, prior = torch.rand(k, n, n, dtype=torch.float64), torch.rand(3, n, n, dtype=torch.float64)
+    z0 = torch.randn(n, n, dtype=torch.float64)
+    hits = hfs_solver._hit_grid(z0.float(), cfg).double()
+    out = []
+    for closed in (False, True):
+        z = z0.clone().requires_grad_(True)
+        data, smooth, albedo = hfs_model.energy_terms(
+            z, images, e, lights, weights, prior, 0.05, torch.ones(n, n), 0.01, hits, lobe, closed=closed
+        )
+        (data + smooth).backward()
+        out.append((data.detach(), z.grad, albedo))
+    for a, b in zip(*out):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+
+
+def _large(size=64, specular=0.0):
+    height = sinusoid(size, size, amplitude=1.5, period=size // 2)
+    brdf = Brdf(specular=specular, roughness=0.25)
+    return height, render(height, torch.full((3, size, size), 0.4), EIGHT, brdf=brdf).images
+
+
+def test_small_images_are_solved_as_before():
+    height, images = _large(32)
+    opts = hfs.HfsOptions(max_iter=5, fine_schedule_above_texels=32, full_schedule_texels=16)
+    new = hfs_solver.solve(images, EIGHT, opts=opts)
+    old = hfs_solver.solve(images, EIGHT, opts=hfs.HfsOptions(max_iter=5, fine_schedule_above_texels=0))
+    assert torch.equal(new.height, old.height)
+    assert {row["level"] for row in new.energy} == {0}
+
+
+def test_the_short_schedule_reaches_the_finer_levels_and_keeps_the_accuracy():
+    height, images = _large(64)
+    opts = hfs.HfsOptions(max_iter=10, fine_schedule_above_texels=32, full_schedule_texels=32, fine_max_iter=4)
+    res = hfs_solver.solve(images, EIGHT, opts=opts)
+    fine = [row for row in res.energy if row["level"] == 0]
+    assert {row["level"] for row in res.energy} == {0, 1}
+    assert 0 < len(fine) <= 4 and {row["stage"] for row in fine} == {0}
+    # The short schedule smooths with the full schedule's last lambda.
+    assert fine[0]["lambda"] == pytest.approx(opts.smoothness * opts.smoothness_decay**2)
+    assert res.height.shape == (64, 64) and res.residual.shape == (8, 64, 64)
+    err = normal_error_stats(normals_from_height(res.height), normals_from_height(height))["normal_mean_deg"]
+    assert err < 1.0
+
+
+@pytest.mark.parametrize("specular", [0.0, 0.3])
+def test_the_coarse_level_keeps_the_start_a_full_size_decision_keeps(specular, caplog):
+    """Lambert: the baseline, no second solve; a glossy lobe: the flat start, at 64 as at 32."""
+    _, images = _large(64, specular)
+    kept = {}
+    for above in (0, 32):
+        caplog.clear()
+        with caplog.at_level("INFO", logger="btftorch.hfs_solver"):
+            opts = hfs.HfsOptions(max_iter=10, fine_schedule_above_texels=above, full_schedule_texels=32)
+            hfs_solver.solve(images, EIGHT, opts=opts)
+        decided = [
+            r.getMessage().replace(",", "").split() for r in caplog.records if "from a flat start" in r.getMessage()
+        ]
+        kept[above] = (
+            "baseline" if not decided else ("flat" if float(decided[0][-1]) < float(decided[0][5]) else "baseline")
+        )
+    assert kept[0] == kept[32] == ("flat" if specular else "baseline")
+
+
+def test_the_size_options_reach_the_solver_from_the_config():
+    from btftorch.config import SolverConfig
+
+    opts = hfs.solver_options(SolverConfig(fine_max_iter=7, fine_schedule_above_texels=0, full_schedule_texels=64))
+    assert (opts.fine_max_iter, opts.fine_schedule_above_texels, opts.full_schedule_texels) == (7, 0, 64)

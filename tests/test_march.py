@@ -17,6 +17,8 @@ import torch
 
 from btftorch import heightfield as H
 from btftorch import march as M
+from btftorch import maxlod as ML
+from btftorch import maxmip as MM
 from btftorch import render as R
 from btftorch import surfaces as S
 from btftorch.errors import BtfInputError
@@ -38,19 +40,19 @@ def _pit(relief: float, shape=(16, 16)) -> torch.Tensor:
 
 def test_a_hit_ray_past_2048_texels_stays_done():
     height = _pit(326.0)
-    pyr = R.build_max_mipmap(height)
+    pyr = MM.build_max_mipmap(height)
     # The recorded ray: from the pit floor toward a light at 73.7 deg, 2227 texels long.
-    rays = R._Rays(*(torch.tensor([x]) for x in (4.0, 2.0, -325.6577, -0.8722167, 0.4891196, 0.2928146, 2226.9526)))
+    rays = MM.Rays(*(torch.tensor([x]) for x in (4.0, 2.0, -325.6577, -0.8722167, 0.4891196, 0.2928146, 2226.9526)))
     t, steps = R.march_maxmip(pyr, rays)
     assert torch.isfinite(t).all() and t.item() < 1.0  # blocked by the pit's wall
-    assert steps <= int(R.march_steps_bound(rays.t_max, rays.du, rays.dv, pyr.offsets.numel() - 1)) + 4
+    assert steps <= int(MM.march_steps_bound(rays.t_max, rays.du, rays.dv, pyr.offsets.numel() - 1)) + 4
     # A done ray is left alone by every later step, at any length.
-    packed = R._maxmip_rays(rays)
+    packed = MM.pack_rays(rays)
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, *pyr.size, pyr.offsets.numel() - 1)
     for t_max in (10.0, 2226.9526, 3e7):
         packed[6] = t_max
         parked = torch.tensor([[2 * t_max + 1], [0.0], [0.5]])
-        assert torch.equal(R._maxmip_step(packed, parked, *consts), parked)
+        assert torch.equal(MM.maxmip_step(packed, parked, *consts), parked)
     # The whole render of that map under low lights ends (it hung before).
     result = R.render(height, torch.ones(1, *height.shape), cfg([73.7, 150.7, 0, 0], [85, 10, 0, 0]))
     assert result.shadow[:, 2, 4].all()
@@ -158,7 +160,7 @@ def test_the_surface_caster_ends_within_its_bound_at_grazing_light(shape, method
     result = S.render_geometric(quadric, lod, camera, light, size=(12, 12), method=method, step=0.1)
     assert result.mask.any()
     length = 4 * sum(table.shape) / lod.scale  # the longest ray: an open shell's cap
-    assert S.march_iterations_bound(length, 0.1 / lod.scale, 20) < 10**5
+    assert ML.march_iterations_bound(length, 0.1 / lod.scale, 20) < 10**5
 
 
 # ----------------------------------------------------------------------------- the shared core
@@ -214,3 +216,19 @@ def test_the_driver_returns_every_final_state_and_refuses_to_run_past_its_bound(
 def test_one_shadow_bias_rule_for_both_marchers():
     assert M.shadow_bias() == M.SHADOW_BIAS_TEXELS  # an exact hit (the max-mipmap marcher)
     assert M.shadow_bias(0.05 / 2**8) == M.SHADOW_BIAS_TEXELS + 0.05 / 2**8  # a bisected one
+
+
+def test_one_fixed_step_and_one_slope_normal_for_both_marchers():
+    # Rays at t = 0, 0.5, 0.9 and a parked one, ends at 1, step 0.25; inside beyond t = 0.7.
+    t = torch.tensor([0.0, 0.5, 0.9, 2.0])
+    active = torch.tensor([True, True, True, False])
+    t1, hit, at_end = M.fixed_step(lambda s: s > 0.7, t, torch.ones(4), 0.25, active)
+    assert t1.tolist() == [0.25, 0.75, 1.0, 1.0]
+    assert hit.tolist() == [False, True, True, False] and at_end.tolist() == [False, False, True, True]
+    # The texture-space normal is the plane case of the framed one (t, b, n = x, y, z).
+    g = torch.Generator().manual_seed(4)
+    h_u, h_v = torch.randn(50, generator=g), torch.randn(50, generator=g)
+    axes = torch.eye(3).unsqueeze(1).expand(3, 50, 3)
+    framed = H.slope_normal(h_u, h_v, tuple(axes))
+    assert torch.equal(H.slope_normal(h_u, h_v), framed)
+    torch.testing.assert_close(framed.norm(dim=-1), torch.ones(50))

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
 
-from btftorch import app, datasets, hfs, hfs_solver, io, pipeline, samplesets
+from btftorch import app, datasets, hfs, hfs_model, hfs_solver, io, pipeline, samplesets
 from btftorch.config import SolverConfig
 from btftorch.errors import BtfInputError
 from btftorch.heightfield import height_slopes
 from btftorch.metrics import angular_error, masked_psnr, normals_from_height
+from btftorch.regress import compose as _compose
 from btftorch.render import render
 from btftorch.samplesets import SampleSet
 
@@ -23,11 +23,6 @@ from btftorch.samplesets import SampleSet
 @pytest.fixture(scope="module", autouse=True)
 def _registered():
     app.register_configs()
-
-
-def _compose(overrides=()):
-    with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def _fixed_view(lights_deg) -> torch.Tensor:
@@ -95,8 +90,8 @@ def test_one_sided_slopes_at_a_free_border_are_exact_on_a_plane():
 def test_the_smoothness_of_a_free_plane_is_zero_and_of_a_wrapped_one_is_not():
     rows, cols = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
     plane = 0.3 * cols + 0.1 * rows
-    assert hfs_solver._second_differences(plane, periodic=False).abs().max() < 1e-6
-    assert hfs_solver._second_differences(plane, periodic=True).abs().max() > 1
+    assert hfs_model._second_differences(plane, periodic=False).abs().max() < 1e-6
+    assert hfs_model._second_differences(plane, periodic=True).abs().max() > 1
 
 
 def test_height_from_shading_with_a_free_boundary_recovers_a_tilted_plane():

@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 
 import pytest
-from hydra import compose, initialize_config_module
 
 from btftorch import app, oracle, pipeline
 from btftorch.errors import BtfInputError
 from btftorch.io import read_albedo, read_height
 from btftorch.metrics import psnr
+from btftorch.regress import compose as _compose
 from btftorch.render import render
 from btftorch.samplesets import read_sampleset
 
@@ -29,11 +29,6 @@ TINY = [
 @pytest.fixture(scope="module", autouse=True)
 def _registered():
     app.register_configs()
-
-
-def _compose(overrides=()):
-    with initialize_config_module(version_base="1.3", config_module="btftorch.conf"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def test_without_mitsuba_an_oracle_entry_is_a_recorded_skip(tmp_path, monkeypatch):

@@ -12,7 +12,7 @@ import yaml
 from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 
-from btftorch import app, config, pipeline, regress, report
+from btftorch import app, config, pipeline, regress, regress_figures, report, report_jobs
 from btftorch.io import write_height
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,11 +66,11 @@ def _current(**changes):
 
 
 def _verdicts(reference, current, **kw):
-    return {r["figure"]: r["verdict"] for r in regress.compare(reference, current, **kw)}
+    return {r["figure"]: r["verdict"] for r in regress_figures.compare(reference, current, **kw)}
 
 
 def test_identical_figures_pass_and_each_figure_carries_its_rule():
-    ref = regress.make_reference(_current(), None, reason="test")
+    ref = regress_figures.make_reference(_current(), None, reason="test")
     stored = ref["jobs"]["job"]["figures"]
     assert "hfs.warnings" not in stored  # ignored
     assert (
@@ -81,11 +81,11 @@ def test_identical_figures_pass_and_each_figure_carries_its_rule():
     assert stored["hfs.accuracy.normal_mean_deg"]["direction"] == "lower"
     assert stored["btfsynth.configs"]["direction"] == "same"
     assert ref["history"][-1]["reason"] == "test" and ref["updated"]
-    assert not regress.failed(regress.compare(ref, _current()))
+    assert not regress_figures.failed(regress_figures.compare(ref, _current()))
 
 
 def test_direction_matters_and_tolerances_hold():
-    ref = regress.make_reference(_current(), None, reason="test")
+    ref = regress_figures.make_reference(_current(), None, reason="test")
     psnr, err, t = "btfsynth.accuracy.psnr_db", "hfs.accuracy.normal_mean_deg", "time_total_s"
     # within tolerance: 0.4 dB lower, 0.5 deg worse (allowed 0.25 + 10% of 3), 60% slower (50% + 2 s)
     v = _verdicts(ref, _current(figures={psnr: 19.6, err: 3.5, t: 16.0}))
@@ -94,31 +94,31 @@ def test_direction_matters_and_tolerances_hold():
     v = _verdicts(ref, _current(figures={psnr: 19.4, err: 3.6, t: 17.5}))
     assert v[psnr] == v[err] == "regressed" and v[t] == "slower"
     # beyond it, the good way: improvements, not failures
-    rows = regress.compare(ref, _current(figures={psnr: 21.0, err: 2.0, t: 4.0}))
+    rows = regress_figures.compare(ref, _current(figures={psnr: 21.0, err: 2.0, t: 4.0}))
     assert {r["figure"]: r["verdict"] for r in rows}[psnr] == "improved"
     assert {r["figure"]: r["verdict"] for r in rows}[err] == "improved"
-    assert not regress.failed(rows)
+    assert not regress_figures.failed(rows)
 
 
 def test_a_perturbed_stored_figure_or_setting_fails():
-    ref = regress.make_reference(_current(), None, reason="test")
+    ref = regress_figures.make_reference(_current(), None, reason="test")
     perturbed = json.loads(json.dumps(ref))
     perturbed["jobs"]["job"]["figures"]["btfsynth.accuracy.psnr_db"]["value"] = 21.0  # stored 1 dB higher
     assert _verdicts(perturbed, _current())["btfsynth.accuracy.psnr_db"] == "regressed"
-    changed = regress.compare(ref, _current(settings={"solver.max_iter": 6}))
-    assert [r["verdict"] for r in regress.failed(changed)] == ["setting"]
+    changed = regress_figures.compare(ref, _current(settings={"solver.max_iter": 6}))
+    assert [r["verdict"] for r in regress_figures.failed(changed)] == ["setting"]
     assert _verdicts(ref, _current(figures={"btfsynth.configs": 10}))["btfsynth.configs"] == "regressed"
     assert _verdicts(ref, _current(figures={"status": "failed"}))["status"] == "failed"
     gone = _current()
     del gone["jobs"]["job"]["figures"]["btfsynth.accuracy.ssim"]
     assert _verdicts(ref, gone)["btfsynth.accuracy.ssim"] == "missing"
     # information only: the method auto chose may change without failing
-    rows = regress.compare(ref, _current(figures={"btfsynth.method": "render"}))
-    assert {r["figure"]: r["verdict"] for r in rows}["btfsynth.method"] == "moved" and not regress.failed(rows)
+    rows = regress_figures.compare(ref, _current(figures={"btfsynth.method": "render"}))
+    assert {r["figure"]: r["verdict"] for r in rows}["btfsynth.method"] == "moved" and not regress_figures.failed(rows)
 
 
 def test_times_from_another_machine_are_not_held_against_it():
-    ref = regress.make_reference(_current(), None, reason="test")
+    ref = regress_figures.make_reference(_current(), None, reason="test")
     other = _current(machine={"cpu_count": 16}, figures={"time_total_s": 100.0})
     assert _verdicts(ref, other)["time_total_s"] == "not compared"
     assert _verdicts(ref, other, strict_times=True)["time_total_s"] == "slower"
@@ -128,8 +128,9 @@ def test_times_from_another_machine_are_not_held_against_it():
     assert _verdicts(ref, _current(figures={"time_total_s": 21.0}))["time_total_s"] == "slower"
     assert _verdicts(ref, _current(figures={"time_total_s": 35.0}, calibration=0.4))["time_total_s"] == "slower"
     # slower is reported, and fails only when asked (--fail-on-times)
-    rows = regress.compare(ref, _current(figures={"time_total_s": 35.0}))
-    assert not regress.failed(rows) and [r["figure"] for r in regress.failed(rows, times_fail=True)] == ["time_total_s"]
+    rows = regress_figures.compare(ref, _current(figures={"time_total_s": 35.0}))
+    assert not regress_figures.failed(rows)
+    assert [r["figure"] for r in regress_figures.failed(rows, times_fail=True)] == ["time_total_s"]
 
 
 def _as_current(reference: dict) -> dict:
@@ -164,7 +165,7 @@ def test_the_gate_fails_on_an_accuracy_figure_and_only_reports_times(tmp_path, c
     job, figure = "stones_glossy_fast", "btfsynth.accuracy.psnr_db"
     perturbed = json.loads(json.dumps(stored))
     entry = perturbed["jobs"][job]["figures"][figure]
-    entry["value"] += regress.allowed(entry) + 0.1  # the run now reads as a drop past the tolerance
+    entry["value"] += regress_figures.allowed(entry) + 0.1  # the run now reads as a drop past the tolerance
     code, out = gate(perturbed)
     assert code == 1 and f"{job} {figure}" in out.split("REGRESSION")[1]
     # a time ten times over its reference: printed as slower, a failure only with --fail-on-times
@@ -177,9 +178,9 @@ def test_the_gate_fails_on_an_accuracy_figure_and_only_reports_times(tmp_path, c
 
 
 def test_update_keeps_hand_edited_tolerances_and_records_the_reason(tmp_path, capsys):
-    ref = regress.make_reference(_current(), None, reason="first")
+    ref = regress_figures.make_reference(_current(), None, reason="first")
     ref["jobs"]["job"]["figures"]["btfsynth.accuracy.psnr_db"]["abs"] = 2.0  # edited by hand
-    new = regress.make_reference(_current(figures={"btfsynth.accuracy.psnr_db": 18.5}), ref, reason="second")
+    new = regress_figures.make_reference(_current(figures={"btfsynth.accuracy.psnr_db": 18.5}), ref, reason="second")
     stored = new["jobs"]["job"]["figures"]["btfsynth.accuracy.psnr_db"]
     assert stored["value"] == 18.5 and stored["abs"] == 2.0 and "2 dB" in stored["rule"]
     assert [h["reason"] for h in new["history"]] == ["first", "second"]
@@ -190,7 +191,7 @@ def test_update_keeps_hand_edited_tolerances_and_records_the_reason(tmp_path, ca
     run.mkdir()
     (run / "current.json").write_text(json.dumps(_current(figures={"btfsynth.accuracy.psnr_db": 17.0})))
     path = tmp_path / "ref.json"
-    path.write_text(json.dumps(regress.make_reference(_current(), None, reason="r")))
+    path.write_text(json.dumps(regress_figures.make_reference(_current(), None, reason="r")))
     same = tmp_path / "same"
     same.mkdir()
     (same / "current.json").write_text(json.dumps(_current(figures={"btfsynth.accuracy.psnr_db": 19.8})))
@@ -407,8 +408,8 @@ def test_report_says_when_there_is_no_stability_csv(tmp_path):
 
 
 def test_pareto_front_keeps_only_undominated_points():
-    assert report.pareto_front([(1, 10), (2, 12), (3, 11), (4, 15), (2, 9)]) == [0, 1, 3]
-    assert report.pareto_front([]) == []
+    assert report_jobs.pareto_front([(1, 10), (2, 12), (3, 11), (4, 15), (2, 9)]) == [0, 1, 3]
+    assert report_jobs.pareto_front([]) == []
 
 
 # --------------------------------------------------------------------------- presets and suite
@@ -418,7 +419,7 @@ def _preset_claims(name):
     """The keys a preset file sets, flattened (its defaults list aside)."""
     data = yaml.safe_load((CONF / "preset" / f"{name}.yaml").read_text()) or {}
     data.pop("defaults", None)
-    claims = regress.flatten(data)
+    claims = regress_figures.flatten(data)
     size = yaml.safe_load((CONF / "preset_dataset" / f"{name}_synthetic.yaml").read_text())["size"]
     return claims, size
 
@@ -490,10 +491,10 @@ def test_each_stability_sweep_varies_one_charted_factor_that_composes():
         params = dict(yaml.safe_load(path.read_text())["hydra"]["sweeper"]["params"])
         assert params.pop("suite") in SUITE and params.pop("preset") in PRESETS
         ((key, values),) = params.items()
-        assert key in report.STABILITY_KEYS, path.name
+        assert key in report_jobs.STABILITY_KEYS, path.name
         factors.add(key)
         values = str(values).split(",")
         assert len(values) >= 4
         (cfg,) = _compose_all([[f"{key}={values[-1]}"]])
         assert float(OmegaConf.select(cfg, key)) == float(values[-1])
-    assert factors == set(report.STABILITY_KEYS)  # every factor the report charts has its sweep
+    assert factors == set(report_jobs.STABILITY_KEYS)  # every factor the report charts has its sweep

@@ -15,8 +15,9 @@ import torch
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.heightfield import refine_bicubic
+from btftorch.maxmip import build_max_mipmap
 from btftorch.procedural import bumps
-from btftorch.render import build_max_mipmap, render
+from btftorch.render import render
 
 
 def cfg(*rows):
@@ -628,3 +629,33 @@ def test_bicubic_flat_plane_is_exact_and_marchers_agree():
 def test_unknown_interpolation_is_refused():
     with pytest.raises(ValueError, match="interpolation"):
         render(torch.zeros(8, 8), torch.ones(1, 8, 8), cfg([30, 0, 0, 0]), interpolation="nearest")
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"boundary": "clamp"},
+        {"shadows": False},
+        {"interpolation": "bicubic"},
+        {"chunk": 3 * 18 * 16},
+        {"brdf": Brdf(specular=0.15, roughness=0.3), "boundary": "clamp", "chunk": 1},
+    ],
+)
+def test_configurations_sharing_a_view_render_as_they_do_one_by_one(options):
+    # Views repeated in mixed order: the render marches each view once and shares its hits.
+    g = torch.Generator().manual_seed(3)
+    height = bumps((18, 16), seed=2, amplitude=2.0)
+    albedo = torch.rand(3, 18, 16, generator=g)
+    views = torch.deg2rad(torch.tensor([[35.0, 40.0], [0.0, 0.0], [60.0, 200.0], [50.0, 90.0]]))
+    lights = torch.deg2rad(torch.tensor([[20.0, 10.0], [70.0, 300.0], [0.0, 0.0], [55.0, 180.0]]))
+    view, light = torch.randint(0, 4, (13,), generator=g), torch.randint(0, 4, (13,), generator=g)
+    configs = torch.cat((lights[light], views[view]), 1)
+    assert len(set(view.tolist())) == 4 and not torch.equal(view, view.sort().values)
+    together = render(height, albedo, configs, **options)
+    # Each configuration beside one of a view of its own and the largest angles (boundary
+    # "clamp" pads the map by the reach of the steepest ray of a call): no view is shared.
+    anchor = torch.deg2rad(torch.tensor([[70.0, 1.0, 60.0, 7.0]]))
+    alone = [render(height, albedo, torch.cat((anchor, configs[i : i + 1])), **options) for i in range(len(configs))]
+    for field in ("images", "hit", "shadow"):
+        assert torch.equal(getattr(together, field), torch.cat([getattr(a, field)[1:] for a in alone]))

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from btftorch import btfsynth, datasets
+from btftorch import btfsynth, btfsynth_methods, datasets
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.metrics import psnr
@@ -32,7 +32,7 @@ SAMPLES = _configs(
 
 
 def _transfer(truth, samples_images, targets, *, brdf=None, method="transfer"):
-    return btfsynth.synthesize_btf(
+    return btfsynth_methods.synthesize_btf(
         targets,
         samples_images,
         SAMPLES,
@@ -84,11 +84,11 @@ def test_the_transfer_needs_the_captured_surface():
     truth = _material()
     images = render(truth.height, truth.albedo, SAMPLES.float()).images
     with pytest.raises(BtfInputError, match="cannot make a new one"):
-        btfsynth.synthesize_btf(
+        btfsynth_methods.synthesize_btf(
             SAMPLES[:1], images, SAMPLES, height=truth.height, albedo=truth.albedo, method="transfer", mode="synthesize"
         )
     with pytest.raises(BtfInputError, match="needs the recovered albedo"):
-        btfsynth.synthesize_btf(SAMPLES[:1], images, SAMPLES, height=truth.height, method="transfer")
+        btfsynth_methods.synthesize_btf(SAMPLES[:1], images, SAMPLES, height=truth.height, method="transfer")
 
 
 def test_auto_scores_the_transfer_among_its_candidates():

@@ -7,3 +7,13 @@ method: hfs
 init: baseline
 # fit: a global GGX lobe joins the model (written to metrics.json as brdf); off: Lambert only
 specular: fit
+# Real sizes (issue 20): images with a side above fine_schedule_above_texels (0: none) get
+# the full schedule (start choice included) on their pyramid level of at most
+# full_schedule_texels a side; each finer level starts from the baseline start there plus the
+# upsampled correction and runs fine_stages x fine_max_iter L-BFGS iterations (lobe kept,
+# cast shadows upsampled, hits marched once). Off by default (0): at 512 x 512 it takes 8x less
+# CPU but doubles the normal error (BENCHMARKS.md, issue 20); 256 turns it on above 256 x 256.
+fine_schedule_above_texels: 0
+full_schedule_texels: 128
+fine_stages: 1
+fine_max_iter: 20

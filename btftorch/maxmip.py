@@ -1,0 +1,220 @@
+"""The maximum-mipmap traversal of a heightfield in texture space (Tevs et al. 2008).
+
+The pyramid (:func:`build_max_mipmap`), the ray batch (:class:`Rays`), one traversal step
+over a batch (:func:`maxmip_step`, driven by :mod:`btftorch.render` through
+:func:`btftorch.march.drive`) and its proven step bound (:func:`march_steps_bound`). Level 0
+holds, per bilinear cell, the max of its four corners; level k the max of 2 x 2 cells of
+level k - 1 (ceil pooling: a map that is not 2^n wide behaves as padded with -inf). A ray
+that stays above a cell's max over the interval it spends in the cell skips the cell and
+climbs one level; otherwise it descends, and at level 0 the first intersection with the
+bilinear patch is solved exactly (a quadratic in t).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from .heightfield import neighbourhoods, wrap
+
+#: Tolerance of the traversal, along the ray (texels of t): a ray this close to a cell
+#: border, ahead of it, is taken to be in the next cell, and hits this far past a cell's
+#: exit count in the cell. It grows with the float32 rounding of the ray's position (see
+#: maxmip_step's push ahead), so that every step crosses a border however far the ray has gone.
+_ADVANCE = 1e-4
+#: ... plus this share of the magnitudes in o + t d: 16 float32 ulps, a margin over the few
+#: ulps that computing a position and its exit distance can lose.
+_ROUNDING = 2.0**-19
+
+
+class MaxMipmap(NamedTuple):
+    """Max pyramid of a (periodic) height map, every level flattened into one tensor.
+
+    flat: all levels, level 0 first, row-major. offsets, widths, rows: (levels,) int64.
+    corners: (4, H * W) heights of each bilinear cell's corners (h00, h01, h10, h11),
+    :func:`btftorch.heightfield.neighbourhoods`.
+    size: (H, W) of the wrapped domain (cells == texels).
+    """
+
+    flat: torch.Tensor
+    offsets: torch.Tensor
+    widths: torch.Tensor
+    rows: torch.Tensor
+    corners: torch.Tensor
+    size: tuple[int, int]
+
+
+def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
+    """Max pyramid of a periodic (H, W) height map, down to one cell holding the global max."""
+    h = height.to(torch.float32)
+    corners = neighbourhoods(h, 2)
+    level = corners.amax(dim=0).reshape(h.shape)
+    levels = [level]
+    while max(level.shape) > 1:
+        level = F.max_pool2d(level[None, None], 2, stride=2, ceil_mode=True)[0, 0]
+        levels.append(level)
+    sizes = torch.tensor([lv.numel() for lv in levels])
+    offsets = torch.cumsum(sizes, 0) - sizes
+    return MaxMipmap(
+        flat=torch.cat([lv.reshape(-1) for lv in levels]),
+        offsets=offsets,
+        widths=torch.tensor([lv.shape[1] for lv in levels]),
+        rows=torch.tensor([lv.shape[0] for lv in levels]),
+        corners=corners,
+        size=(h.shape[0], h.shape[1]),
+    )
+
+
+class Rays(NamedTuple):
+    """A batch of R rays: origin (ou, ov, oz), direction (du, dv, dz), length t_max; all (R,)."""
+
+    ou: torch.Tensor
+    ov: torch.Tensor
+    oz: torch.Tensor
+    du: torch.Tensor
+    dv: torch.Tensor
+    dz: torch.Tensor
+    t_max: torch.Tensor
+
+
+def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
+    """First s in [0, span + reach] where the bilinear patch rises to the ray; inf where none.
+
+    Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
+    a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
+    """
+    h00, h01, h10, h11 = corners.unbind(0)
+    e1 = h01 - h00
+    e2 = h10 - h00
+    e3 = h00 - h01 - h10 + h11
+    a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
+    b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
+    c_coef = e3 * du * dv
+    inf = torch.full_like(a0, math.inf)
+    disc = b_coef * b_coef - 4 * c_coef * a_coef
+    sq = torch.sqrt(disc.clamp_min(0))
+    # Stable quadratic roots: q = -(B + sign(B) sqrt(disc)) / 2, roots q / C and A / q.
+    q = -0.5 * (b_coef + torch.where(b_coef >= 0, sq, -sq))
+    r1 = torch.where(c_coef != 0, q / c_coef, inf)
+    r2 = torch.where(q != 0, a_coef / q, inf)
+    # Roots up to `reach` past the exit count here: a hit exactly on a border (rounding puts
+    # it either side) must not be missed.
+    end = span + reach
+    r1 = torch.where((disc >= 0) & (r1 >= 0) & (r1 <= end), r1, inf)
+    r2 = torch.where((disc >= 0) & (r2 >= 0) & (r2 <= end), r2, inf)
+    root = torch.minimum(r1, r2)
+    return torch.where(a_coef >= 0, torch.zeros_like(a0), root)
+
+
+def _cell(x: torch.Tensor, d: torch.Tensor, size: torch.Tensor, period: int):
+    """Wrapped coordinate and index of the cell (of `size` texels) a ray moving by d enters at x.
+
+    A point on a cell border belongs to the cell ahead of the ray, so the distance to the exit
+    is never zero and a ray never stalls on a border.
+    """
+    xw = wrap(x, period)
+    backward = d < 0
+    xw = torch.where(backward & (xw == 0), torch.full_like(xw, period), xw)
+    index = torch.where(backward, torch.ceil(xw / size) - 1, torch.floor(xw / size))
+    return xw, index
+
+
+def _nudges(o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-ray constants (base, per unit of cell size) of how far ahead (signed, texels) a
+    coordinate o + t d is pushed to find its cell: eps d along the ray (added per step), plus
+    the coordinate's own rounding, _ROUNDING (|o| + cell size), so that an axis the ray hardly
+    moves along (e.g. running on a column's border) is pushed by next to nothing."""
+    sign = torch.sign(d) * _ROUNDING
+    return sign * o.abs(), sign
+
+
+def pack_rays(rays: Rays) -> torch.Tensor:
+    """The per-ray constants (13, R) that :func:`maxmip_step` reads."""
+    (base_u, per_u), (base_v, per_v) = _nudges(rays.ou, rays.du), _nudges(rays.ov, rays.dv)
+    return torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs(), base_u, base_v, per_u, per_v))
+
+
+def maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
+    """One traversal step of every ray; returns the new state.
+
+    rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
+    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit.
+    A ray is done once t > t_max (it is then :func:`parked` and left alone).
+    Written without data-dependent shapes so that torch.compile fuses it into one loop.
+
+    Progress: the cell is found from the position pushed ahead (ahead_u, ahead_v) by more
+    than float32 rounding can move it, the exit distance from the true position, so every
+    exit lies ahead by more than t's own spacing and a ray moved to its exit is in the next cell at the next
+    step: each advance crosses a cell border (see march_steps_bound).
+    """
+    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv, base_u, base_v, per_u, per_v = rays.unbind(0)
+    t, level_f, t_hit = state.unbind(0)
+    active = t <= t_max
+    level = level_f.to(torch.int64)
+    size = torch.exp2(level_f)
+    eps = _ADVANCE + _ROUNDING * t
+    ahead_u = du * eps + base_u + per_u * size
+    ahead_v = dv * eps + base_v + per_v * size
+    u, cu = _cell(ou + t * du + ahead_u, du, size, cols_w)
+    v, cv = _cell(ov + t * dv + ahead_v, dv, size, rows_h)
+    u, v = u - ahead_u, v - ahead_v  # the true position, in the frame of the cell found
+    # inv_du is +inf for a ray that never crosses a u border.
+    exit_u = torch.where(du > 0, torch.clamp_max(cu * size + size, cols_w) - u, u - cu * size)
+    exit_v = torch.where(dv > 0, torch.clamp_max(cv * size + size, rows_h) - v, v - cv * size)
+    exit_u = torch.where(du == 0, inv_du, exit_u * inv_du)
+    exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
+    t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
+    z_t = oz + dz * t
+    # The lowest point of the ray in the cell, reaching eps past the exit like the root
+    # search, so a hit exactly on the border is not lost to rounding.
+    z_low = torch.where(dz < 0, oz + dz * (t_exit + eps), z_t)
+    width = widths[level]
+    cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
+    cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
+    cell_max = flat[offsets[level] + cv_i * width + cu_i]
+    may_hit = (z_low <= cell_max) & active
+    finest = may_hit & (level == 0)
+    cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
+    s = _first_root(torch.index_select(corners, 1, cell0), u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
+    found = finest & torch.isfinite(s)
+    t_hit = torch.where(found, t + s, t_hit)
+    advance = active & (~may_hit | (finest & ~found))
+    # Climb one level only when the border crossed is also a border of the parent cell
+    # (Tevs et al.); a sibling cell inside the same parent is tested at the same level.
+    across_u = exit_u <= exit_v
+    border = torch.where(across_u, torch.where(du > 0, cu + 1, cu), torch.where(dv > 0, cv + 1, cv))
+    leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
+    climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
+    level_f = torch.where(may_hit & (level > 0), level_f - 1, torch.where(advance, climbed, level_f))
+    done = found | (advance & (t_exit >= t_max))
+    t = torch.where(done, parked(t_max), torch.where(advance, t_exit, t))
+    return torch.stack((t, level_f, t_hit))
+
+
+def parked(t_max: torch.Tensor) -> torch.Tensor:
+    """Where a done ray (a hit, or the end reached) is parked: past t_max, which is how the
+    texture-space marchers, whose state has no status row, tell a done ray. 2 t_max + 1 stays
+    past t_max in float32 at any length, where t_max + a little would round back onto it."""
+    return 2 * t_max + 1
+
+
+def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, levels: int) -> torch.Tensor:
+    """The most max-mipmap traversal steps a ray can take (per ray, float64): the bound the
+    marcher is held to.
+
+    A ray of horizontal length t_max and direction (du, dv) crosses at most
+    t_max (|du| + |dv|) + 4 texel borders (the period's edge is one of them, and the
+    tolerance may count one more at each end); every advance crosses at least one border
+    and no border twice, every descent (one level a step) comes from the start level or
+    follows a climb (one level, on an advance), and a hit ends the ray: at most
+    2 borders + levels + 1 steps. The horizontal length is the relief times tan(theta), so
+    a periodic map with a huge relief legitimately crosses many tiles.
+
+    >>> int(march_steps_bound(torch.tensor([10.0]), torch.tensor([1.0]), torch.tensor([0.0]), 4))
+    33
+    """
+    borders = torch.ceil(t_max.double() * (du.double().abs() + dv.double().abs())) + 4
+    return 2 * borders + levels + 1
