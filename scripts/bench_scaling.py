@@ -248,7 +248,7 @@ def _chart(rows: list[dict], path: Path, x_key: str, x_label: str, exponents: di
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle("growth: time ~ x^a, fitted per stage (log-log least squares)")
+    fig.suptitle("growth: time ~ pixels^a (pixels = side^2; configurations in configs.png), fitted per stage")
     fig.tight_layout()
     save_png(fig, path)
 
