@@ -25,7 +25,7 @@ from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig,
 from .configsets import holdout_split, perturb_lights, sample_configs
 from .errors import BtfInputError
 from .formats import read_capture
-from .geometry import config_directions, spread_subset
+from .geometry import config_directions, group_by_view, spread_subset
 from .io import (
     atomic_write,
     read_albedo,
@@ -161,12 +161,6 @@ class TruthBtf:
         return torch.stack([read_exr(self.folder / self.names[i]) for i in index])
 
 
-def _view_order(configs: torch.Tensor) -> torch.Tensor:
-    """Positions of configs (N, 4) grouped by view, in their order within a view: chunks of
-    whole views, whose lights :func:`btftorch.render.render` marches the view's rays once for."""
-    return torch.sort(torch.unique(configs[:, 2:], dim=0, return_inverse=True)[1], stable=True).indices
-
-
 def cast_shadow(
     height: torch.Tensor,
     configs: torch.Tensor,
@@ -178,7 +172,7 @@ def cast_shadow(
     """Where a height map (H, W) lies in cast shadow (N, H, W) bool at configs (N, 4) radians,
     by :func:`btftorch.render.render`'s test, a chunk of configurations at a time."""
     shadow = torch.zeros(len(configs), *height.shape, dtype=torch.bool)
-    order, per_chunk = _view_order(configs), max(1, chunk_pixels // height.numel())
+    order, per_chunk = group_by_view(configs)[1], max(1, chunk_pixels // height.numel())
     white = torch.ones(1, *height.shape)
     for first in range(0, len(configs), per_chunk):
         idx = order[first : first + per_chunk]
@@ -203,7 +197,7 @@ def write_truth_btf(
     names = sample_names(configs, "exr")
     present = torch.tensor([resume and (folder / n).is_file() for n in names], dtype=torch.bool)
     shadow = torch.zeros(len(names), *truth.height.shape, dtype=torch.bool)
-    order, per_chunk = _view_order(configs), max(1, chunk_pixels // truth.height.numel())
+    order, per_chunk = group_by_view(configs)[1], max(1, chunk_pixels // truth.height.numel())
     bar = Progress(len(names), desc="ground truth", unit="image", enabled=True)
     for first in range(0, len(names), per_chunk):
         idx = order[first : first + per_chunk]

@@ -36,6 +36,18 @@ def all_pairs(lights: torch.Tensor, views: torch.Tensor) -> torch.Tensor:
     return torch.cat((per_light, per_view), dim=1)
 
 
+def group_by_view(configs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(view index (N,), order (N,)) of configs (N, 4): each configuration's view among the
+    distinct (theta_v, phi_v), and the positions grouped by view, in their order within a view
+    (chunks of whole views share the view's rays).
+
+    >>> group_by_view(torch.tensor([[0.1, 0.0, 0.5, 1.0], [0.2, 0.0, 0.0, 0.0], [0.3, 0.0, 0.5, 1.0]]))
+    (tensor([1, 0, 1]), tensor([1, 0, 2]))
+    """
+    view_of = torch.unique(configs[:, 2:], dim=0, return_inverse=True)[1]
+    return view_of, torch.sort(view_of, stable=True).indices
+
+
 def rotate_configs(configs: torch.Tensor, r: torch.Tensor | float) -> torch.Tensor:
     """Configurations rotated by r (radians, broadcast over rows) about the normal."""
     out = configs.clone()

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from .brdf import Brdf, radiance
 from .conventions import BOUNDARIES
 from .errors import BtfInputError
-from .geometry import config_directions
+from .geometry import config_directions, group_by_view
 from .heightfield import bilinear, bilinear_corners, height_slopes, refine_bicubic, slope_normal
 from .march import bisect, drive, fixed_step, float32_spacing, shadow_bias
 from .maxmip import MaxMipmap, Rays, build_max_mipmap, march_steps_bound, maxmip_step, pack_rays, parked
@@ -351,9 +351,10 @@ def render(
     # Configurations of one view (ubo81: 81 lights a view) share its view rays: chunks follow
     # the configurations grouped by view, each view is marched once, in the chunk that meets
     # it first, and its hits are kept for the next chunk, where the same view goes on.
-    views, view_of = torch.unique(configs[:, 2:], dim=0, return_inverse=True)
-    order = torch.sort(view_of, stable=True).indices
-    some_config = torch.empty(len(views), dtype=torch.long).scatter_(0, view_of, torch.arange(n_cfg))
+    view_of, order = group_by_view(configs)
+    some_config = torch.empty(int(view_of.max()) + 1 if n_cfg else 0, dtype=torch.long).scatter_(
+        0, view_of, torch.arange(n_cfg)
+    )
     kept: dict[int, torch.Tensor] = {}
     bar = Progress(n_cfg, desc="render", unit="image", enabled=progress)
     for first in range(0, n_cfg, per_chunk):
