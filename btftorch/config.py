@@ -44,6 +44,11 @@ class TruthRenderer(Choice):
     mitsuba = "mitsuba"
 
 
+class MitsubaVariant(Choice):
+    scalar_rgb = "scalar_rgb"
+    llvm_ad_rgb = "llvm_ad_rgb"
+
+
 class Family(Choice):
     bumps = "bumps"
     stones = "stones"
@@ -186,7 +191,9 @@ class RenderedDataset:
     renderer: who renders the samples and the ground truth: ours (btftorch.render, the model
     the method fits) or mitsuba (btftorch.oracle: Mitsuba 3 path tracing, an independent
     truth; brdf.specular > 0 becomes its roughplastic, which needs a uniform albedo), with
-    `spp` samples a pixel and `interreflection` (else direct light and shadows only).
+    `spp` samples a pixel and `interreflection` (else direct light and shadows only), in
+    Mitsuba's `mitsuba_variant` (scalar_rgb: reproducible on every machine; llvm_ad_rgb:
+    several times faster, needs libLLVM >= 19, draws other noise from the same seed).
     """
 
     seed: int = 0
@@ -198,6 +205,7 @@ class RenderedDataset:
     renderer: TruthRenderer = TruthRenderer.ours
     spp: int = 64
     interreflection: bool = True
+    mitsuba_variant: MitsubaVariant = MitsubaVariant.scalar_rgb
 
 
 @dataclass

@@ -64,11 +64,12 @@ DatasetConfig = SyntheticDataset | HeightmapDataset | FolderDataset
 @dataclass(frozen=True)
 class Oracle:
     """An independent renderer of the truth (:mod:`btftorch.oracle`, Mitsuba 3): samples a
-    pixel, interreflection (else direct light and shadows), the random seed."""
+    pixel, interreflection (else direct light and shadows), the random seed, Mitsuba's variant."""
 
     spp: int = 64
     interreflection: bool = True
     seed: int = 0
+    variant: str = "scalar_rgb"
 
 
 @dataclass
@@ -117,6 +118,7 @@ def truth_images(
         bsdf="roughplastic" if truth.brdf.specular > 0 else "diffuse",
         roughness=truth.brdf.roughness,
         periodic=truth.boundary == "periodic",
+        variant=truth.oracle.variant,
         progress=progress,
     )
     return images, ours().shadow if shadow else None
@@ -388,9 +390,13 @@ def missing_renderer(ds: DatasetConfig) -> str | None:
     """Why this machine cannot render the dataset's truth (Mitsuba absent), or None."""
     if getattr(ds, "renderer", "ours") != "mitsuba":
         return None
-    from .oracle import available  # noqa: PLC0415 - optional
+    from .oracle import LLVM_VARIANT, available, llvm_available  # noqa: PLC0415 - optional
 
-    return None if available() else "dataset.renderer=mitsuba: mitsuba is not installed (pip install btftorch[oracle])"
+    if not available():
+        return "dataset.renderer=mitsuba: mitsuba is not installed (pip install btftorch[oracle])"
+    if str(ds.mitsuba_variant) == LLVM_VARIANT and not llvm_available():
+        return f"dataset.mitsuba_variant={LLVM_VARIANT}: Mitsuba's llvm variant needs libLLVM >= 19 (libllvm19)"
+    return None
 
 
 def build_dataset(
@@ -417,7 +423,9 @@ def build_dataset(
     else:  # heightmap (checks.check_config knows no other kind)
         truth = heightmap_truth(ds.height, ds.albedo, brdf=brdf, boundary=ds.boundary, height_scale=ds.height_scale)
     if ds.renderer == "mitsuba":
-        truth.oracle = Oracle(spp=ds.spp, interreflection=ds.interreflection, seed=ds.seed)
+        truth.oracle = Oracle(
+            spp=ds.spp, interreflection=ds.interreflection, seed=ds.seed, variant=str(ds.mitsuba_variant)
+        )
     s = ds.samples
     sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l, max_theta_v=s.max_theta_v)
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))

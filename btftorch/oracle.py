@@ -1,7 +1,11 @@
 """An independent ground-truth renderer: Mitsuba 3 rendering a height map as btftorch renders it.
 
-Optional: needs ``pip install btftorch[oracle]`` (mitsuba). Only the ``scalar_rgb`` variant is
-used (the llvm variants abort the process on machines with an old libLLVM).
+Optional: needs ``pip install btftorch[oracle]`` (mitsuba). Two variants: ``scalar_rgb`` (the
+default: it needs nothing else, and a seed gives the same image on every machine) and
+``llvm_ad_rgb`` (several times faster; needs libLLVM >= 19, e.g. Debian's ``libllvm19``; with an
+older libLLVM it aborts the process, so :func:`llvm_available` probes it in a subprocess). The
+two variants draw their samples differently: with interreflection or box pixels the same seed
+gives different noise, so a truth is reproducible within one variant.
 
 Conventions (CONVENTIONS.md, as in :func:`btftorch.render.render`):
 
@@ -31,7 +35,10 @@ only (max_depth = 2) that image is deterministic.
 
 from __future__ import annotations
 
+import functools
 import math
+import subprocess
+import sys
 
 import numpy as np
 import torch
@@ -41,8 +48,12 @@ from .geometry import config_directions
 from .heightfield import height_slopes
 from .progress import Progress
 
-#: The one Mitsuba variant used (the llvm ones crash here).
+#: The default variant (reproducible everywhere, needs no libLLVM) and the fast one.
 VARIANT = "scalar_rgb"
+LLVM_VARIANT = "llvm_ad_rgb"
+VARIANTS = (VARIANT, LLVM_VARIANT)
+#: Seconds the llvm probe may take (importing mitsuba and rendering 4 pixels).
+LLVM_PROBE_SECONDS = 120
 #: Irradiance of the directional light (W/m^2 in Mitsuba's units): pi gives L = albedo cos(theta).
 IRRADIANCE = math.pi
 #: Ray offset from the texel centre in pixel="centre" mode (texels, along +column and +row):
@@ -71,15 +82,40 @@ def available() -> bool:
         return False
 
 
-def _mitsuba():
-    """The mitsuba module with VARIANT set, or BtfInputError."""
+@functools.cache
+def llvm_available() -> bool:
+    """True when Mitsuba's llvm variant renders here: probed once per process in a subprocess,
+    because with libLLVM older than 19 it aborts the process instead of raising."""
+    probe = (
+        "import mitsuba as mi; mi.set_variant('llvm_ad_rgb'); "
+        "s = mi.load_dict({'type': 'scene', 'integrator': {'type': 'path'}, 'sensor': {'type': 'orthographic', "
+        "'film': {'type': 'hdrfilm', 'width': 2, 'height': 2}}}); mi.render(s, spp=1)"
+    )
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, timeout=LLVM_PROBE_SECONDS, check=False
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+def _mitsuba(variant: str = VARIANT):
+    """The mitsuba module with `variant` set, or BtfInputError."""
+    if variant not in VARIANTS:
+        raise BtfInputError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    if variant == LLVM_VARIANT and not llvm_available():
+        raise BtfInputError(
+            f"variant={LLVM_VARIANT!r}: Mitsuba's llvm variant does not run here (it needs libLLVM >= 19, "
+            "e.g. apt-get install libllvm19); use variant='scalar_rgb'"
+        )
     try:
         import mitsuba as mi
 
-        mi.set_variant(VARIANT)
+        mi.set_variant(variant)
     except Exception as exc:  # noqa: BLE001
         raise BtfInputError(
-            f"the Mitsuba oracle needs mitsuba with the {VARIANT} variant "
+            f"the Mitsuba oracle needs mitsuba with the {variant} variant "
             f"(pip install 'btftorch[oracle]'): {type(exc).__name__}: {exc}"
         ) from None
     return mi
@@ -216,6 +252,7 @@ def render_mitsuba(
     roughness: float = 0.3,
     periodic: bool = True,
     pixel: str = "box",
+    variant: str = VARIANT,
     progress: bool = False,
 ) -> torch.Tensor:
     """Rectified images (N, C, H, W) float32 of a height map rendered by Mitsuba 3 (path tracer).
@@ -226,10 +263,12 @@ def render_mitsuba(
     reflectance). periodic: tile K x K
     (:func:`tile_repeats`), else clamp the edges. pixel: "box" (spp jittered samples over the
     texel footprint) or "centre" (one ray through the texel centre, max_depth = 2 only).
+    variant: "scalar_rgb" or "llvm_ad_rgb" (module docstring). The scene is built once; each
+    configuration moves its sensor and light (no rebuild of the mesh's acceleration structure).
     progress: a bar on a terminal and lines in the log (:class:`btftorch.progress.Progress`).
     """
     _check(height, albedo, configs, bsdf, pixel, max_depth, spp)
-    mi = _mitsuba()
+    mi = _mitsuba(variant)
     rows_h, cols_w = height.shape
     scale = 1.0 / max(rows_h, cols_w)  # unit tile size
     margins = _margins(height, configs, periodic)
@@ -242,31 +281,39 @@ def render_mitsuba(
         spp = 1
     else:
         sampler = {"type": "independent", "sample_count": spp, "seed": seed}
+
+    def sensor(k: int) -> dict:
+        to_world = sensor_to_world((rows_h, cols_w), omega_v[k], scale, z_top, offset)
+        film = {"type": "hdrfilm", "width": cols_w, "height": rows_h, "rfilter": {"type": "box"}, "pixel_format": "rgb"}
+        return {
+            "type": "orthographic",
+            "to_world": mi.ScalarTransform4f(to_world.tolist()),
+            "film": film,
+            "sampler": sampler,
+        }
+
+    def light(k: int) -> dict:
+        return {"type": "directional", "direction": (-omega_l[k]).tolist(), "irradiance": IRRADIANCE}
+
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": max_depth},
+            "sensor": sensor(0),
+            "light": light(0),
+            "heightfield": mesh,
+        }
+    )
+    params = mi.traverse(scene)
     images = []
     bar = Progress(configs.shape[0], desc="mitsuba", unit="image", enabled=progress)
     for k in range(configs.shape[0]):
-        scene = mi.load_dict(
-            {
-                "type": "scene",
-                "integrator": {"type": "path", "max_depth": max_depth},
-                "sensor": {
-                    "type": "orthographic",
-                    "to_world": mi.ScalarTransform4f(
-                        sensor_to_world((rows_h, cols_w), omega_v[k], scale, z_top, offset).tolist()
-                    ),
-                    "film": {
-                        "type": "hdrfilm",
-                        "width": cols_w,
-                        "height": rows_h,
-                        "rfilter": {"type": "box"},
-                        "pixel_format": "rgb",
-                    },
-                    "sampler": sampler,
-                },
-                "light": {"type": "directional", "direction": (-omega_l[k]).tolist(), "irradiance": IRRADIANCE},
-                "heightfield": mesh,
-            }
-        )
+        if k:
+            # Mitsuba's own constructors make the transforms, so a moved sensor or light is
+            # exactly the one a new scene would have.
+            params["sensor.to_world"] = mi.traverse(mi.load_dict(sensor(k)))["to_world"]
+            params["light.to_world"] = mi.traverse(mi.load_dict(light(k)))["to_world"]
+            params.update()
         img = np.array(mi.render(scene, spp=spp, seed=seed), dtype=np.float32)  # (H, W, 3)
         images.append(torch.from_numpy(img).permute(2, 0, 1)[: albedo.shape[0]])
         bar.update()

@@ -10,7 +10,7 @@ import torch  # noqa: E402
 
 from btftorch.errors import BtfInputError  # noqa: E402
 from btftorch.metrics import psnr  # noqa: E402
-from btftorch.oracle import available, render_mitsuba, sensor_to_world, tile_repeats  # noqa: E402
+from btftorch.oracle import available, llvm_available, render_mitsuba, sensor_to_world, tile_repeats  # noqa: E402
 from btftorch.procedural import make_height  # noqa: E402
 from btftorch.render import render  # noqa: E402
 
@@ -99,3 +99,34 @@ def test_absent_mitsuba_is_reported(monkeypatch):
     assert available() is False
     with pytest.raises(BtfInputError, match="mitsuba"):
         render_mitsuba(torch.zeros(4, 4), torch.ones(1, 4, 4), _cfg([0, 0, 0, 0]))
+
+
+def test_moved_sensor_and_light_equal_a_new_scene():
+    # The scene is built once and each configuration moves its sensor and light: the second
+    # configuration's image equals that configuration rendered alone (a scene of its own).
+    h = make_height("stones", (24, 24), seed=0).float()
+    rho = torch.full((1, 24, 24), 0.5)
+    cfg = _cfg([60, 45, 30, 0], [50, 200, 45, 30])
+    both = render_mitsuba(h, rho, cfg, pixel="centre")
+    alone = render_mitsuba(h, rho, cfg[1:], pixel="centre")
+    assert torch.allclose(both[1], alone[0], atol=1e-6)
+    assert not torch.allclose(both[0], both[1], atol=1e-3)
+
+
+def test_unknown_variant_is_an_input_error():
+    with pytest.raises(BtfInputError, match="variant"):
+        render_mitsuba(torch.zeros(4, 4), torch.ones(1, 4, 4), _cfg([0, 0, 0, 0]), variant="cuda_ad_rgb")
+
+
+@pytest.mark.skipif(
+    not llvm_available(), reason="Mitsuba's llvm variant needs libLLVM >= 19 (apt-get install libllvm19)"
+)
+def test_llvm_variant_agrees_with_scalar():
+    # One deterministic ray per texel centre, direct light: the two variants differ by float
+    # rounding only.
+    h = make_height("bumps", (32, 32), seed=0).float()
+    rho = torch.full((1, 32, 32), 0.5)
+    cfg = _cfg([0, 0, 0, 0], [60, 45, 0, 0], [60, 200, 45, 30])
+    scalar = render_mitsuba(h, rho, cfg, pixel="centre")
+    llvm = render_mitsuba(h, rho, cfg, pixel="centre", variant="llvm_ad_rgb")
+    assert psnr(scalar, llvm) > 90

@@ -51,7 +51,7 @@ def test_the_samples_and_the_truth_come_from_mitsuba(tmp_path):
     metrics = pipeline.run(cfg, tmp_path / "run")
     assert "skipped" not in metrics and metrics["stages"]["hfs"]["accuracy"]["normal_mean_deg"] < 10
     material = json.loads((tmp_path / "run" / "ground_truth" / "material.json").read_text())
-    assert material["renderer"] == {"mitsuba": {"spp": 4, "interreflection": False, "seed": 0}}
+    assert material["renderer"] == {"mitsuba": {"spp": 4, "interreflection": False, "seed": 0, "variant": "scalar_rgb"}}
     samples = read_sampleset(tmp_path / "run" / "samples")
     height = read_height(tmp_path / "run" / "ground_truth" / "height.exr")
     albedo = read_albedo(tmp_path / "run" / "ground_truth" / "albedo.exr")
