@@ -33,8 +33,8 @@ from .brdf import Brdf
 from .errors import BtfInputError
 from .progress import Progress
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
-from .render import render
-from .transfer import coverage_of, residual, transfer, transfer_weights
+from .render import SHADOW_METHODS, ShadowFields, render
+from .transfer import coverage_of, residual, samples, transfer, transfer_weights
 
 __all__ = ["METHODS", "MODES", "SHADINGS", "shade_by_template", "synthesize_btf"]
 
@@ -90,6 +90,7 @@ def synthesize_btf(
     batch: int = 8,
     write: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
     progress: bool = False,
+    shadow_method: str = "auto",
 ) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
@@ -119,6 +120,9 @@ def synthesize_btf(
     write: called as write(indices (b,), images (b, C, H, W)) for every batch as it is made;
     the images are then not kept (the returned tensor is empty): memory stays bounded for
     large BTFs (under the economy by the canonical images, which the rotations read).
+    shadow_method: the renders' of the targets (:func:`btftorch.render.render`): under
+    "auto" a light gets its shadow field when the job's targets use it often enough (ubo81:
+    81 times), and the fields are kept for the whole job.
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -128,6 +132,8 @@ def synthesize_btf(
         raise BtfInputError(f"btfsynth.mode must be one of {', '.join(MODES)}, got '{mode}'")
     if shading not in SHADINGS:
         raise BtfInputError(f"btfsynth.shading must be one of {', '.join(SHADINGS)}, got '{shading}'")
+    if shadow_method not in SHADOW_METHODS:
+        raise BtfInputError(f"shadow_method must be one of {', '.join(SHADOW_METHODS)}, got '{shadow_method}'")
     rotate = isotropic if rotate is None else rotate
     if (rotate or economy) and not isotropic:
         raise BtfInputError(
@@ -185,6 +191,7 @@ def synthesize_btf(
         shading=shading,
         batch=batch,
         size=size,
+        shadow_method=shadow_method,
     )
     bar = Progress(len(targets), desc="btfsynth", unit="image", enabled=progress)
     keep = write is None or economy
@@ -229,6 +236,7 @@ def _batches(
     shading,
     batch,
     size,
+    shadow_method,
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
@@ -237,13 +245,19 @@ def _batches(
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
     template_albedo = torch.ones(1, *size) if albedo is None or method != "blockcopy" else to_gray(albedo.clamp_min(0))
-    model = None
-    if method in ("transfer", "residual"):  # the model at every sample, once
+    known = None
+    if method in ("transfer", "residual"):  # the model at every sample and what is read of it, once
         model = render(height, albedo, sample_configs.to(torch.float32), brdf=brdf, normals=normals, boundary=boundary)
+        known = samples(images, model, sample_configs)
+        del model
+    # The targets' lights recur across batches (every view of ubo81 has the same 81): their
+    # shadow fields are kept for the job, counted over all of its targets.
+    fields = None if height is None else ShadowFields(height, planned=targets32, boundary=boundary)
+    shadowing = {"shadow_method": shadow_method, "shadow_fields": fields}
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)))
         if method in ("render", "transfer", "residual"):
-            made = render(height, albedo, targets32[index], brdf=brdf, normals=normals, boundary=boundary)
+            made = render(height, albedo, targets32[index], brdf=brdf, normals=normals, boundary=boundary, **shadowing)
             if method == "render":
                 yield index, made.images
             elif method == "residual":
@@ -251,9 +265,7 @@ def _batches(
                 order = refs.index[index].argsort(dim=1)
                 yield (
                     index,
-                    residual(
-                        made, refs.distance[index].gather(1, order), images, model, sample_configs, periodic=periodic
-                    ),
+                    residual(made, refs.distance[index].gather(1, order), known, periodic=periodic),
                 )
             else:
                 coverage = coverage_of(refs.distance[index, 0], max_distance)
@@ -268,9 +280,7 @@ def _batches(
                         refs.index[index, : distance.shape[1] - 1],
                         transfer_weights(distance),
                         coverage,
-                        images,
-                        model,
-                        sample_configs,
+                        known,
                         periodic=periodic,
                     ),
                 )
@@ -285,6 +295,7 @@ def _batches(
                 brdf=brdf,
                 normals=normals,
                 boundary=boundary,
+                **shadowing,
             ).images
             templates = both[:, :1]
             glossy = both[:, 1:] if shading == "template" and brdf.specular > 0 else None

@@ -12,13 +12,23 @@ bilinear patch is solved exactly (a quadratic in t).
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
+from .errors import BtfInputError
 from .heightfield import neighbourhoods, wrap
+
+log = logging.getLogger(__name__)
+
+#: A march of more steps than this per ray is refused before it starts (a relief whose rays
+#: cross millions of cells: a height map given in the wrong unit); above _WARN_STEPS it
+#: is warned about.
+MAX_STEPS = 1_000_000
+_WARN_STEPS = 100_000
 
 #: Tolerance of the traversal, along the ray (texels of t): a ray this close to a cell
 #: border, ahead of it, is taken to be in the next cell, and hits this far past a cell's
@@ -137,22 +147,12 @@ def pack_rays(rays: Rays) -> torch.Tensor:
     return torch.stack((*rays, 1 / rays.du.abs(), 1 / rays.dv.abs(), base_u, base_v, per_u, per_v))
 
 
-def maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
-    """One traversal step of every ray; returns the new state.
-
-    rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
-    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit.
-    A ray is done once t > t_max (it is then :func:`parked` and left alone).
-    Written without data-dependent shapes so that torch.compile fuses it into one loop.
-
-    Progress: the cell is found from the position pushed ahead (ahead_u, ahead_v) by more
-    than float32 rounding can move it, the exit distance from the true position, so every
-    exit lies ahead by more than t's own spacing and a ray moved to its exit is in the next cell at the next
-    step: each advance crosses a cell border (see march_steps_bound).
-    """
-    ou, ov, oz, du, dv, dz, t_max, inv_du, inv_dv, base_u, base_v, per_u, per_v = rays.unbind(0)
-    t, level_f, t_hit = state.unbind(0)
-    active = t <= t_max
+def _enter(rays, t, level_f, flat, offsets, widths, rows, rows_h: int, cols_w: int):
+    """The cell a ray at t is in at its level: what both traversals (:func:`maxmip_step`,
+    :func:`lift_step`) read of it. Returns the position in the level-0 cell (a0, b0), the exit
+    distances along u and v, the cell's coordinates (cu, cv) at the level, its size, the
+    tolerance eps, the cell's max and its level-0 index."""
+    ou, ov, _, du, dv, _, _, inv_du, inv_dv, base_u, base_v, per_u, per_v = rays.unbind(0)
     level = level_f.to(torch.int64)
     size = torch.exp2(level_f)
     eps = _ADVANCE + _ROUNDING * t
@@ -166,32 +166,110 @@ def maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, 
     exit_v = torch.where(dv > 0, torch.clamp_max(cv * size + size, rows_h) - v, v - cv * size)
     exit_u = torch.where(du == 0, inv_du, exit_u * inv_du)
     exit_v = torch.where(dv == 0, inv_dv, exit_v * inv_dv)
+    width = widths[level]
+    cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
+    cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
+    cell_max = flat[offsets[level] + cv_i * width + cu_i]
+    cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
+    return u - cu, v - cv, exit_u, exit_v, cu, cv, size, eps, cell_max, cell0
+
+
+def _next_level(level_f, descend, advance, exit_u, exit_v, du, dv, cu, cv, size, rows_h: int, cols_w: int, top: int):
+    """The level after a step: one down on a descent; on an advance one up when the border
+    crossed is also a border of the parent cell (Tevs et al.); a sibling cell inside the same
+    parent is tested at the same level."""
+    across_u = exit_u <= exit_v
+    border = torch.where(across_u, torch.where(du > 0, cu + 1, cu), torch.where(dv > 0, cv + 1, cv))
+    leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
+    climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
+    return torch.where(descend, level_f - 1, torch.where(advance, climbed, level_f))
+
+
+def maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
+    """One traversal step of every ray; returns the new state.
+
+    rays (13, R): ou, ov, oz, du, dv, dz, t_max, 1 / |du|, 1 / |dv|, then the nudges of u and
+    v (:func:`_nudges`: base u, base v, per size u, per size v). state (3, R): t, level, t_hit.
+    A ray is done once t > t_max (it is then :func:`parked` and left alone).
+    Written without data-dependent shapes so that torch.compile fuses it into one loop.
+
+    Progress: the cell is found from the position pushed ahead (ahead_u, ahead_v) by more
+    than float32 rounding can move it, the exit distance from the true position, so every
+    exit lies ahead by more than t's own spacing and a ray moved to its exit is in the next cell at the next
+    step: each advance crosses a cell border (see march_steps_bound).
+    """
+    oz, du, dv, dz, t_max = rays[2], rays[3], rays[4], rays[5], rays[6]
+    t, level_f, t_hit = state.unbind(0)
+    active = t <= t_max
+    a0, b0, exit_u, exit_v, cu, cv, size, eps, cell_max, cell0 = _enter(
+        rays, t, level_f, flat, offsets, widths, rows, rows_h, cols_w
+    )
     t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), t_max)
     z_t = oz + dz * t
     # The lowest point of the ray in the cell, reaching eps past the exit like the root
     # search, so a hit exactly on the border is not lost to rounding.
     z_low = torch.where(dz < 0, oz + dz * (t_exit + eps), z_t)
-    width = widths[level]
-    cu_i = cu.to(torch.int64).clamp(min=0).minimum(width - 1)
-    cv_i = cv.to(torch.int64).clamp(min=0).minimum(rows[level] - 1)
-    cell_max = flat[offsets[level] + cv_i * width + cu_i]
     may_hit = (z_low <= cell_max) & active
-    finest = may_hit & (level == 0)
-    cell0 = cv_i.clamp_max(rows_h - 1) * cols_w + cu_i.clamp_max(cols_w - 1)
-    s = _first_root(torch.index_select(corners, 1, cell0), u - cu, v - cv, du, dv, z_t, dz, t_exit - t, eps)
+    finest = may_hit & (level_f == 0)
+    s = _first_root(torch.index_select(corners, 1, cell0), a0, b0, du, dv, z_t, dz, t_exit - t, eps)
     found = finest & torch.isfinite(s)
     t_hit = torch.where(found, t + s, t_hit)
     advance = active & (~may_hit | (finest & ~found))
-    # Climb one level only when the border crossed is also a border of the parent cell
-    # (Tevs et al.); a sibling cell inside the same parent is tested at the same level.
-    across_u = exit_u <= exit_v
-    border = torch.where(across_u, torch.where(du > 0, cu + 1, cu), torch.where(dv > 0, cv + 1, cv))
-    leaves_parent = (torch.remainder(border, 2) == 0) | (border * size >= torch.where(across_u, cols_w, rows_h))
-    climbed = torch.where(leaves_parent, (level_f + 1).clamp_max(top), level_f)
-    level_f = torch.where(may_hit & (level > 0), level_f - 1, torch.where(advance, climbed, level_f))
+    level_f = _next_level(
+        level_f, may_hit & (level_f > 0), advance, exit_u, exit_v, du, dv, cu, cv, size, rows_h, cols_w, top
+    )
     done = found | (advance & (t_exit >= t_max))
     t = torch.where(done, parked(t_max), torch.where(advance, t_exit, t))
     return torch.stack((t, level_f, t_hit))
+
+
+def _highest_above(corners, a0, b0, du, dv, z0, dz, span):
+    """max over s in [0, span] of the bilinear patch minus the ray (the f(s) = C s^2 + B s + A
+    of :func:`_first_root`): at the ends, or at the vertex when f is concave there."""
+    h00, h01, h10, h11 = corners.unbind(0)
+    e1 = h01 - h00
+    e2 = h10 - h00
+    e3 = h00 - h01 - h10 + h11
+    a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
+    b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
+    c_coef = e3 * du * dv
+    ends = torch.maximum(a_coef, a_coef + span * (b_coef + span * c_coef))
+    vertex = -b_coef / (2 * c_coef).clamp_max(-1e-30)
+    inside = (c_coef < 0) & (vertex > 0) & (vertex < span)
+    return torch.where(inside, torch.maximum(ends, a_coef - b_coef * b_coef / (4 * c_coef).clamp_max(-1e-30)), ends)
+
+
+def lift_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, cols_w: int, top: int):
+    """One step of the lift traversal (the shadow field of :mod:`btftorch.render`): how far
+    a rising ray must be raised to clear the surface, max over t of h(o + t d) - (oz + t dz).
+
+    rays (13, R) as :func:`maxmip_step` (dz > 0, t_max the unraised ray's reach to the top);
+    state (3, R): t, level, lift. The ray is the unraised one plus lift, so its reach is
+    t_max - lift / dz; cells entirely below the raised ray are skipped (their surface minus
+    the ray is below the lift found so far, which only grows), and at level 0 the patch's
+    highest point above the ray, exactly, raises it. Every level-0 cell is resolved in one
+    step, so the traversal takes no more steps than :func:`maxmip_step` on the same ray.
+    """
+    oz, du, dv, dz, t_max = rays[2], rays[3], rays[4], rays[5], rays[6]
+    t, level_f, lift = state.unbind(0)
+    reach = t_max - lift / dz
+    active = t <= reach
+    a0, b0, exit_u, exit_v, cu, cv, size, eps, cell_max, cell0 = _enter(
+        rays, t, level_f, flat, offsets, widths, rows, rows_h, cols_w
+    )
+    t_exit = torch.minimum(t + torch.minimum(exit_u, exit_v), reach)
+    z_t = oz + lift + dz * t
+    may_hit = (z_t <= cell_max) & active
+    finest = may_hit & (level_f == 0)
+    above = _highest_above(torch.index_select(corners, 1, cell0), a0, b0, du, dv, z_t, dz, t_exit - t)
+    lift = torch.where(finest, lift + above.clamp_min(0), lift)
+    advance = active & (~may_hit | finest)
+    level_f = _next_level(
+        level_f, may_hit & (level_f > 0), advance, exit_u, exit_v, du, dv, cu, cv, size, rows_h, cols_w, top
+    )
+    done = advance & (t_exit >= t_max - lift / dz)
+    t = torch.where(done, parked(t_max), torch.where(advance, t_exit, t))
+    return torch.stack((t, level_f, lift))
 
 
 def parked(t_max: torch.Tensor) -> torch.Tensor:
@@ -218,3 +296,45 @@ def march_steps_bound(t_max: torch.Tensor, du: torch.Tensor, dv: torch.Tensor, l
     """
     borders = torch.ceil(t_max.double() * (du.double().abs() + dv.double().abs())) + 4
     return 2 * borders + levels + 1
+
+
+def march_cost(
+    relief: float, configs: torch.Tensor, *, shadows: bool = True, levels: int = 0, step: float | None = None
+) -> tuple[int, float]:
+    """(most steps a ray may take, its horizontal travel in texels) to render a height map of
+    `relief` texels (max - min) under configs (N, 4) radians: view rays travel relief x
+    tan(theta_v), shadow rays relief x tan(theta_l). step None: the max-mipmap marcher
+    (:func:`march_steps_bound`), else the fixed-step marcher of that step.
+
+    >>> steps, travel = march_cost(2.0, torch.tensor([[0.0, 0.0, math.pi / 4, 0.0]]), levels=3)
+    >>> steps, round(travel, 6)
+    (18, 2.0)
+    """
+    thetas = configs[:, [0, 2]] if shadows else configs[:, 2:3]
+    travel = relief * math.tan(float(thetas.max())) if len(configs) else 0.0
+    if step is not None:
+        return math.ceil(travel / step) + 2, travel
+    diagonal = torch.tensor([math.sqrt(0.5)], dtype=torch.float64)
+    return int(march_steps_bound(torch.tensor([travel]), diagonal, diagonal, levels)), travel
+
+
+def check_march_cost(
+    relief: float, configs: torch.Tensor, *, shadows: bool, levels: int, step: float | None, texel: float = 1.0
+) -> None:
+    """Refuse a render whose rays would take more than MAX_STEPS steps each (warn above
+    _WARN_STEPS): the relief, in texels, is then far beyond what the map's size makes
+    plausible, most often a height map in another unit. texel: grid texels per map texel."""
+    steps, travel = march_cost(relief, configs, shadows=shadows, levels=levels, step=step)
+    if steps <= _WARN_STEPS:
+        return
+    theta = math.degrees(float((configs[:, [0, 2]] if shadows else configs[:, 2:3]).max()))
+    what = (
+        f"height: a relief of {relief * texel:.4g} texels seen or lit at up to {theta:.1f} deg makes rays "
+        f"travel up to {travel * texel:.4g} texels, {steps} marching steps each"
+    )
+    if steps > MAX_STEPS:
+        raise BtfInputError(
+            f"{what} (more than {MAX_STEPS}): heights are in texels (1 = one texel width); "
+            "scale the height map or lower theta"
+        )
+    log.warning("%s: the render will be slow", what)

@@ -15,13 +15,15 @@ Acceleration. The maximum mipmap (Tevs et al. 2008; the paper's level-of-detail 
 ray has to cover. A plain fixed-step marcher over the same surface is kept as the
 reference. Both run on the core they share with the surface caster (:mod:`btftorch.march`:
 batch driver, fixed step, bisection, shadow bias; :mod:`btftorch.heightfield`: samplers,
-slopes and their normals; :func:`btftorch.brdf.radiance`: shading).
+slopes and their normals; :func:`btftorch.brdf.radiance`: shading). Cast shadows do not depend
+on the view: a light's :func:`shadow_field`, kept across calls by :class:`ShadowFields`, serves them all.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections import Counter
 from typing import NamedTuple
 
 import torch
@@ -31,18 +33,25 @@ from .brdf import Brdf, radiance
 from .conventions import BOUNDARIES
 from .errors import BtfInputError
 from .geometry import config_directions, group_by_view
-from .heightfield import bilinear, bilinear_corners, height_slopes, refine_bicubic, slope_normal
+from .heightfield import bilinear, bilinear_corners, height_slopes, neighbourhoods, refine_bicubic, slope_normal
 from .march import bisect, drive, fixed_step, float32_spacing, shadow_bias
-from .maxmip import MaxMipmap, Rays, build_max_mipmap, march_steps_bound, maxmip_step, pack_rays, parked
+from .maxmip import (  # noqa: F401 - MAX_STEPS and march_cost are read from here
+    MAX_STEPS,
+    MaxMipmap,
+    Rays,
+    build_max_mipmap,
+    check_march_cost,
+    lift_step,
+    march_cost,
+    march_steps_bound,
+    maxmip_step,
+    pack_rays,
+    parked,
+)
 from .progress import Progress
 
 log = logging.getLogger(__name__)
 
-#: A march of more steps than this per ray is refused before it starts (a relief whose rays
-#: cross millions of cells: a height map given in the wrong unit); above _WARN_STEPS it
-#: is warned about.
-MAX_STEPS = 1_000_000
-_WARN_STEPS = 100_000
 #: Refinement of the grid for interpolation="bicubic".
 BICUBIC_SCALE = 4
 #: A normal map's z is capped below at this when it becomes slopes (a grazing normal).
@@ -65,6 +74,24 @@ _MIN_SIN = 1e-12
 #: the padded map's memory (25 times the map's) for a huge relief.
 _CLAMP_SPARE_TEXELS = 2
 _CLAMP_MAX_SIZES = 2
+#: render(shadow_method=...): "march" (a shadow ray per pixel and configuration, exact),
+#: "field" (a shadow field per light, :class:`ShadowFields`), "auto" (the field for the lights
+#: whose configurations are counted to pay for it: FIELD_BREAK_EVEN).
+SHADOW_METHODS = ("auto", "march", "field")
+#: Shadow-field nodes per map texel along each axis: 2 makes a field 3 times dearer and is no
+#: closer to the march, the undecided cells being marched (scripts/bench_fields.py).
+FIELD_SUPERSAMPLE = 1
+#: "auto" gives a light its field when it is used by at least FIELD_BREAK_EVEN x supersample^2
+#: configurations: a field (one lift ray per node) costs about one shadow march, and each use
+#: still marches its undecided cells and looks the rest up, about half a march (256 x 256
+#: stones, scripts/bench_fields.py).
+FIELD_BREAK_EVEN = 3.0
+#: Bytes of fields a :class:`ShadowFields` keeps: under "auto" the lights past it (the least
+#: used first) are marched; under "field" they are computed where needed and not kept.
+FIELD_MAX_BYTES = 1 << 30
+#: A cell is undecided (marched) when a shadowed node lies within this many texels of it: a
+#: crease of the bilinear surface just past a cell casts a shadow no corner's ray meets.
+_FIELD_RING_TEXELS = 1
 
 
 class RenderResult(NamedTuple):
@@ -114,7 +141,7 @@ def _kernel(name: str, compiled: bool):
     Calls with a size-1 dimension run eagerly: torch.compile specialises sizes 0 and 1, so
     they would cost a second compile (tens of seconds) for a trivial batch.
     """
-    fn = {"maxmip": maxmip_step, "fixed": _fixed_step, "bisect": _bisect, "shade": _shade_hits}[name]
+    fn = {"maxmip": maxmip_step, "lift": lift_step, "fixed": _fixed_step, "bisect": _bisect, "shade": _shade_hits}[name]
     if not compiled:
         return fn
     if name not in _COMPILED:
@@ -148,20 +175,23 @@ def _run(
 
 
 def march_maxmip(
-    pyr: MaxMipmap, rays: Rays, *, compiled: bool = False, compact_every: int = 4
+    pyr: MaxMipmap, rays: Rays, *, compiled: bool = False, compact_every: int = 4, lift: bool = False
 ) -> tuple[torch.Tensor, int]:
     """First-hit distance t (R,) of each ray (inf where it reaches t_max unhit), and steps.
 
-    Every ray ends within :func:`march_steps_bound` steps (checked: past it is a bug)."""
+    lift: instead, how far (texels, >= 0) each rising ray must be raised to clear the surface
+    (:func:`btftorch.maxmip.lift_step`). Every ray ends within :func:`march_steps_bound`
+    steps (checked: past it is a bug)."""
     rows_h, cols_w = pyr.size
     top = pyr.offsets.numel() - 1
     n = rays.ou.shape[0]
     packed = pack_rays(rays)
     level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
-    state = torch.stack((torch.zeros(n), level, torch.full((n,), math.inf)))
+    state = torch.stack((torch.zeros(n), level, torch.zeros(n) if lift else torch.full((n,), math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
     bound = int(march_steps_bound(rays.t_max, rays.du, rays.dv, top).max()) + compact_every if n else 0
-    return _run(_kernel("maxmip", compiled), packed, state, consts, compact_every=compact_every, max_steps=bound)
+    step = _kernel("lift" if lift else "maxmip", compiled)
+    return _run(step, packed, state, consts, compact_every=compact_every, max_steps=bound)
 
 
 def march_fixed(
@@ -266,6 +296,8 @@ def render(
     chunk: int = DEFAULT_CHUNK,
     progress: bool = False,
     normals: torch.Tensor | None = None,
+    shadow_method: str = "march",
+    shadow_fields: ShadowFields | None = None,
 ) -> RenderResult:
     """Rectified images of a height map under N (light, view) configurations.
 
@@ -280,6 +312,13 @@ def render(
     chunk: pixels rendered together (bounds memory). progress: a bar on a terminal and lines in the log.
     normals (3, H, W) unit, or None: a normal map that shades in place of the height's own
     normals (the height still decides visibility and cast shadows).
+    shadow_method: "march" (a shadow ray per pixel and configuration, exact), "field" (the
+    hit's cell in its light's :func:`shadow_field`: shadowed where its four nodes are, lit
+    where no node within _FIELD_RING_TEXELS is, marched in between; unlike the march only
+    where a shadow thinner than a texel slips between nodes), "auto" (the field for the
+    lights that recur enough, :meth:`ShadowFields.chosen`: counted, never timed).
+    shadow_fields: the fields kept across calls (:class:`ShadowFields` of this height map);
+    None: made for this call alone.
     Returns a :class:`RenderResult`; images (N, C, H, W).
 
     >>> h = torch.zeros(8, 8); rho = torch.full((1, 8, 8), 0.5)
@@ -294,6 +333,17 @@ def render(
         raise BtfInputError(f"method must be 'maxmip' or 'fixed', got {method!r}")
     if interpolation not in ("bilinear", "bicubic"):
         raise BtfInputError(f"interpolation must be 'bilinear' or 'bicubic', got {interpolation!r}")
+    if shadow_method not in SHADOW_METHODS:
+        raise BtfInputError(f"shadow_method must be one of {SHADOW_METHODS}, got {shadow_method!r}")
+    if shadow_fields is not None:
+        shadow_fields.check(height.to(torch.float32), boundary, interpolation)
+    by_field = torch.zeros(configs.shape[0], dtype=torch.bool)
+    if shadows and shadow_method != "march":
+        keys = _light_keys(configs)
+        if shadow_fields is None:
+            shadow_fields = ShadowFields(height, boundary=boundary, interpolation=interpolation)
+        chosen = set(keys) if shadow_method == "field" else shadow_fields.chosen(keys)
+        by_field = torch.tensor([k in chosen for k in keys], dtype=torch.bool) & (configs[:, 0] > 0)
     rows_h, cols_w = height.shape
     height = height.to(torch.float32)
     albedo = albedo.to(torch.float32)
@@ -370,7 +420,20 @@ def render(
         hit_u, hit_v, hit_z = torch.stack([kept[v] for v in view_of[idx].tolist()], 1).unbind(0)
         in_shadow = torch.zeros_like(hit_u, dtype=torch.bool)
         if shadows:
-            in_shadow, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top, bias)
+            # Marched where the field leaves the pixel undecided and for the lights without one.
+            undecided = None
+            fielded = by_field[idx].nonzero().squeeze(1)
+            if fielded.numel():
+                lights = [keys[i] for i in idx[fielded].tolist()]
+                sure, undecided_there = _field_shadow(
+                    shadow_fields, lights, wl[fielded], hit_u[fielded], hit_v[fielded], scale=scale, margin=margin,
+                    bias=bias / scale, chunk=chunk, compiled=compiled,
+                )  # fmt: skip
+                in_shadow[fielded] = sure
+                undecided = torch.ones_like(in_shadow)
+                undecided[fielded] = undecided_there
+            marched, steps = _shadow_test(pyr, march, wl, hit_u, hit_v, hit_z, z_top, bias, only=undecided)
+            in_shadow |= marched
             max_steps = max(max_steps, steps)
         value = _kernel("shade", compiled)(field, hit_u, hit_v, in_shadow, wl, wv, brdf)
         if light_intensity is not None:
@@ -386,48 +449,6 @@ def render(
         shadow=shadow_out.reshape(n_cfg, rows_h, cols_w),
         steps=max_steps,
     )
-
-
-def march_cost(
-    relief: float, configs: torch.Tensor, *, shadows: bool = True, levels: int = 0, step: float | None = None
-) -> tuple[int, float]:
-    """(most steps a ray may take, its horizontal travel in texels) to render a height map of
-    `relief` texels (max - min) under configs (N, 4) radians: view rays travel relief x
-    tan(theta_v), shadow rays relief x tan(theta_l). step None: the max-mipmap marcher
-    (:func:`march_steps_bound`), else the fixed-step marcher of that step.
-
-    >>> steps, travel = march_cost(2.0, torch.tensor([[0.0, 0.0, math.pi / 4, 0.0]]), levels=3)
-    >>> steps, round(travel, 6)
-    (18, 2.0)
-    """
-    thetas = configs[:, [0, 2]] if shadows else configs[:, 2:3]
-    travel = relief * math.tan(float(thetas.max())) if len(configs) else 0.0
-    if step is not None:
-        return math.ceil(travel / step) + 2, travel
-    diagonal = torch.tensor([math.sqrt(0.5)], dtype=torch.float64)
-    return int(march_steps_bound(torch.tensor([travel]), diagonal, diagonal, levels)), travel
-
-
-def check_march_cost(
-    relief: float, configs: torch.Tensor, *, shadows: bool, levels: int, step: float | None, texel: float = 1.0
-) -> None:
-    """Refuse a render whose rays would take more than MAX_STEPS steps each (warn above
-    _WARN_STEPS): the relief, in texels, is then far beyond what the map's size makes
-    plausible, most often a height map in another unit. texel: grid texels per map texel."""
-    steps, travel = march_cost(relief, configs, shadows=shadows, levels=levels, step=step)
-    if steps <= _WARN_STEPS:
-        return
-    theta = math.degrees(float((configs[:, [0, 2]] if shadows else configs[:, 2:3]).max()))
-    what = (
-        f"height: a relief of {relief * texel:.4g} texels seen or lit at up to {theta:.1f} deg makes rays "
-        f"travel up to {travel * texel:.4g} texels, {steps} marching steps each"
-    )
-    if steps > MAX_STEPS:
-        raise BtfInputError(
-            f"{what} (more than {MAX_STEPS}): heights are in texels (1 = one texel width); "
-            "scale the height map or lower theta"
-        )
-    log.warning("%s: the render will be slow", what)
 
 
 def _snap(d: torch.Tensor) -> torch.Tensor:
@@ -472,9 +493,10 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
     return hit_u, hit_v, hit_z, steps
 
 
-def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
+def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float, only=None):
     """Cast-shadow flags (K, P) of hit points for K light directions, the rays starting
-    `bias` grid texels above them."""
+    `bias` grid texels above them; only (K, P) bool or None: the points marched (the others
+    are left unshadowed)."""
     k, p = hit_u.shape
     sin_l = torch.hypot(omega_l[:, 0], omega_l[:, 1])
     tan_l = sin_l / omega_l[:, 2]
@@ -484,6 +506,8 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
     t_max = (z_top - oz).clamp_min(0) * tan_l[:, None]
     in_shadow = torch.zeros(k, p, dtype=torch.bool)
     candidate = (t_max > 0) & (sin_l[:, None] > _VERTICAL)
+    if only is not None:
+        candidate &= only
     if not candidate.any():
         return in_shadow, 0
     sel = candidate.reshape(-1).nonzero().squeeze(1)
@@ -500,3 +524,176 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float):
     t, steps = march(pyr, rays)
     in_shadow.view(-1)[sel] = torch.isfinite(t)
     return in_shadow, steps
+
+
+def _light_keys(configs: torch.Tensor) -> list[tuple[float, float]]:
+    """Each configuration's light (theta_l, phi_l) as float32 values: the name its field is kept under."""
+    return [tuple(x) for x in configs[:, :2].to(torch.float32).tolist()]
+
+
+def shadow_field(
+    height: torch.Tensor,
+    omega_l: torch.Tensor,
+    *,
+    boundary: str = "periodic",
+    interpolation: str = "bilinear",
+    supersample: int = FIELD_SUPERSAMPLE,
+    margin: int = 0,
+    chunk: int = DEFAULT_CHUNK,
+    compiled: bool = False,
+) -> torch.Tensor:
+    """Shadow fields (L, s (H + 2 margin), s (W + 2 margin)) of a height map (H, W) in texels
+    for L directional lights omega_l (L, 3) (unit, toward the light), s = supersample.
+
+    A directional light sees a point p = (u, v, z) iff z >= S(u, v) = max over t >= 0 of
+    h((u, v) + t d) - t cot(theta_l), d the light's horizontal direction: S depends on the
+    light alone, not on the view. The field holds S - h (texels, >= 0) at nodes every 1 / s
+    texel, node (i, j) at (column, row) = (j / s - margin, i / s - margin); a point of the
+    surface is in cast shadow where S - h exceeds the shadow bias. One lift ray per node
+    (:func:`btftorch.maxmip.lift_step`) on the surface the render marches (interpolation).
+    margin: texels past the map's edges the nodes reach, for boundary="clamp" (view rays hit
+    outside the map there); a periodic map wraps, margin is then 0.
+
+    >>> round(float(shadow_field(torch.zeros(4, 4), torch.tensor([[0.6, 0.0, 0.8]])).max()), 6)
+    0.0
+    """
+    if height.ndim != 2 or omega_l.ndim != 2 or omega_l.shape[1] != 3 or (omega_l[:, 2] <= 0).any():
+        raise BtfInputError(f"height (H, W) and omega_l (L, 3) above the plane, got {height.shape}, {omega_l.shape}")
+    rows_h, cols_w = height.shape
+    omega_l = omega_l.to(torch.float32)
+    sin_l = torch.hypot(omega_l[:, 0], omega_l[:, 1])
+    tan_l = sin_l / omega_l[:, 2]
+    h = height.to(torch.float32)
+    pad = margin = margin if boundary == "clamp" else 0
+    if boundary == "clamp":
+        reach = float(h.max() - h.min()) * (float(tan_l.max()) if len(tan_l) else 0.0)
+        pad += min(int(math.ceil(reach)) + _CLAMP_SPARE_TEXELS, _CLAMP_MAX_SIZES * max(rows_h, cols_w))
+        h = _pad_for_clamp(h, pad)
+    scale = BICUBIC_SCALE if interpolation == "bicubic" else 1
+    if scale > 1:
+        h = refine_bicubic(h, scale) * scale
+    pyr = build_max_mipmap(h)
+    z_top = float(h.max()) + _RELIEF_MARGIN
+    theta = torch.atan2(sin_l, omega_l[:, 2])[:, None]
+    check_march_cost(
+        z_top - float(h.min()), theta.expand(-1, 4), shadows=True, levels=pyr.offsets.numel() - 1, step=None
+    )
+    s = int(supersample)
+    rows_f, cols_f = s * (rows_h + 2 * margin), s * (cols_w + 2 * margin)
+    node_v, node_u = torch.meshgrid(
+        *[(torch.arange(n) / s + (pad - margin)) * scale for n in (rows_f, cols_f)], indexing="ij"
+    )
+    node_u, node_v = node_u.reshape(-1), node_v.reshape(-1)
+    node_z = bilinear_corners(pyr.corners, pyr.size, node_u, node_v)
+    nodes = node_u.numel()
+    out = torch.zeros(omega_l.shape[0], nodes)
+    # Rays toward the light, in grid axes (u = x, v = -y); a vertical light shadows nothing.
+    du = _snap(omega_l[:, 0] / sin_l.clamp_min(_MIN_SIN))
+    dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(_MIN_SIN))
+    oblique = (sin_l > _VERTICAL).nonzero().squeeze(1)
+    total = oblique.numel() * nodes
+    for first in range(0, total, max(1, chunk)):
+        ray = torch.arange(first, min(first + chunk, total))
+        light, node = oblique[ray // nodes], ray % nodes
+        t_max = (z_top - node_z[node]).clamp_min(0) * tan_l[light]
+        keep = t_max > 0
+        light, node = light[keep], node[keep]
+        rays = Rays(node_u[node], node_v[node], node_z[node], du[light], dv[light], 1 / tan_l[light], t_max[keep])
+        lift, _ = march_maxmip(pyr, rays, compiled=compiled, lift=True)
+        out[light, node] = lift / scale
+    return out.reshape(-1, rows_f, cols_f)
+
+
+class ShadowFields:
+    """Shadow fields (:func:`shadow_field`) of one height map, kept across :func:`render`
+    calls: pass the same object to every call that renders the map (the BTF stage renders its
+    targets batch by batch, and each light recurs in every view).
+
+    height (H, W) texels, boundary and interpolation: those of the renders (checked).
+    planned (N, 4) radians or None: every configuration the calls will render; "auto" counts
+    each light's uses there (None: in each call). supersample: nodes per texel along each
+    axis. max_bytes: the fields kept at most (FIELD_MAX_BYTES).
+    """
+
+    def __init__(
+        self,
+        height: torch.Tensor,
+        *,
+        planned: torch.Tensor | None = None,
+        boundary: str = "periodic",
+        interpolation: str = "bilinear",
+        supersample: int = FIELD_SUPERSAMPLE,
+        max_bytes: int = FIELD_MAX_BYTES,
+    ) -> None:
+        if int(supersample) != supersample or supersample < 1:
+            raise BtfInputError(f"supersample must be a positive integer, got {supersample!r}")
+        self.height = height.detach().to(torch.float32).clone()
+        self.boundary, self.interpolation = boundary, interpolation
+        self.supersample, self.max_bytes = int(supersample), max_bytes
+        self.uses = None if planned is None else Counter(_light_keys(planned))
+        self._kept: dict[tuple[float, float], tuple[int, torch.Tensor]] = {}
+        self._bytes = 0
+
+    def check(self, height: torch.Tensor, boundary: str, interpolation: str) -> None:
+        """Refuse a render of another map, boundary or interpolation than the fields'."""
+        if (boundary, interpolation) != (self.boundary, self.interpolation) or not torch.equal(height, self.height):
+            raise BtfInputError("shadow_fields: made for another height map, boundary or interpolation")
+
+    def chosen(self, keys: list[tuple[float, float]]) -> set[tuple[float, float]]:
+        """The lights among `keys` that shadow_method="auto" gives a field: those used at least
+        FIELD_BREAK_EVEN x supersample^2 times (counted in `planned`, else in `keys`), the
+        most used first (then by angle) while their fields fit in max_bytes."""
+        uses = Counter(keys) if self.uses is None else self.uses
+        paying = [k for k in uses if uses[k] >= FIELD_BREAK_EVEN * self.supersample**2]
+        fit = self.max_bytes // (4 * self.supersample**2 * self.height.numel())
+        return set(sorted(paying, key=lambda k: (-uses[k], k))[:fit]) & set(keys)
+
+    def get(self, keys, omega_l, margin: int, *, chunk: int, compiled: bool) -> list[tuple[int, torch.Tensor]]:
+        """(margin, field) of each light `keys` (directions omega_l (L, 3)), made where missing
+        (or kept with less margin than `margin` texels) and kept while they fit."""
+        margin = margin if self.boundary == "clamp" else 0
+        missing = [i for i, k in enumerate(keys) if k not in self._kept or self._kept[k][0] < margin]
+        fresh = {}
+        if missing:
+            options = {"boundary": self.boundary, "interpolation": self.interpolation, "margin": margin}
+            made = shadow_field(
+                self.height, omega_l[missing], supersample=self.supersample, chunk=chunk, compiled=compiled, **options
+            )
+            for i, field in zip(missing, made):
+                if keys[i] in self._kept:
+                    self._bytes -= self._kept.pop(keys[i])[1].numel() * 4
+                fresh[keys[i]] = (margin, field)
+                if self._bytes + field.numel() * 4 <= self.max_bytes:
+                    self._kept[keys[i]] = fresh[keys[i]]
+                    self._bytes += field.numel() * 4
+        return [fresh[k] if k in fresh else self._kept[k] for k in keys]
+
+
+def _field_shadow(fields: ShadowFields, keys, omega_l, hit_u, hit_v, *, scale, margin, bias, chunk, compiled):
+    """(shadowed, undecided) (K, P) bool of hits (K, P) (grid texels) by the fields of their
+    lights keys (K,) (directions omega_l (K, 3)), bias in texels: shadowed where all four
+    corners of the field's cell are, lit where none is, undecided (to march) in between."""
+    distinct = list(dict.fromkeys(keys))
+    first = [keys.index(k) for k in distinct]
+    got = fields.get(distinct, omega_l[first], margin, chunk=chunk, compiled=compiled)
+    shadowed = torch.empty(hit_u.shape, dtype=torch.bool)
+    undecided = torch.empty(hit_u.shape, dtype=torch.bool)
+    s = fields.supersample
+    for key, (field_margin, field) in zip(distinct, got):
+        rows = torch.tensor([i for i, k in enumerate(keys) if k == key])
+        col = (hit_u[rows] / scale - margin + field_margin) * s
+        row = (hit_v[rows] / scale - margin + field_margin) * s
+        rows_f, cols_f = field.shape
+        if fields.boundary == "clamp":  # the last cell along each axis would wrap: never entered
+            c0 = col.clamp(0, max(cols_f - 2, 0)).floor()
+            r0 = row.clamp(0, max(rows_f - 2, 0)).floor()
+        else:
+            c0 = torch.remainder(col, cols_f).floor().clamp_max(cols_f - 1)
+            r0 = torch.remainder(row, rows_f).floor().clamp_max(rows_f - 1)
+        dark = field > bias
+        cell = (r0 * cols_f + c0).to(torch.int64)
+        shadowed[rows] = neighbourhoods(dark, 2).all(0)[cell]
+        ring = round(_FIELD_RING_TEXELS * s)
+        near = neighbourhoods(torch.roll(dark, (ring, ring), (0, 1)), 2 + 2 * ring).any(0)
+        undecided[rows] = near[cell] & ~shadowed[rows]
+    return shadowed, undecided

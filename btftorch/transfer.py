@@ -37,6 +37,7 @@ fell up to 9 dB below it.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 
@@ -103,14 +104,51 @@ def _registered(
     return captured, modelled, torch.exp(-(gap.square().sum(1) / VISIBLE_TEXELS**2))
 
 
+class Samples(NamedTuple):
+    """What the registration reads of the captured samples, made once a job (:func:`samples`).
+
+    fields (N, H, W, 2C + 3): captured value, model value, the sample's own (unwrapped) hit;
+    views (N, 3): the samples' view directions; floor: e of the model's change (radiance)."""
+
+    fields: torch.Tensor
+    views: torch.Tensor
+    floor: float
+
+
+def samples(images: torch.Tensor, model: RenderResult, sample_configs: torch.Tensor) -> Samples:
+    """The :class:`Samples` of the captured `images` (N, C, H, W) with the model at the
+    samples' configurations sample_configs (N, 4) radians."""
+    views = config_directions(sample_configs.to(torch.float64))[1].to(torch.float32)
+    floor = RATIO_FLOOR * float(model.images.mean().clamp_min(1e-6))
+    fields = torch.cat((images, model.images, model.hit), 1).permute(0, 2, 3, 1).contiguous()
+    return Samples(fields, views, floor)
+
+
+def _lookups(known: Samples, point: torch.Tensor, refs: torch.Tensor, channels: int, *, periodic: bool):
+    """_registered for every target (b,) and reference refs (b, k), each distinct (point,
+    reference) pair looked up once: targets of one view see the same points (a batch of the
+    BTF stage is one view). Returns captured, modelled (D, C, P) and visible (D, P) of the D
+    distinct pairs, and which pair (b, k) each target and reference is."""
+    b, k = refs.shape
+    same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
+    pair = same[:, None] * known.fields.shape[0] + refs
+    distinct, inverse = torch.unique(pair.reshape(-1), return_inverse=True)
+    first = torch.zeros(len(distinct), dtype=torch.long).scatter_(0, inverse, torch.arange(b * k)) // k
+    ref = distinct % known.fields.shape[0]
+    captured, modelled, visible = _registered(
+        known.fields, point[first], known.views[ref], ref, channels, periodic=periodic
+    )
+    return captured, modelled, visible, inverse.reshape(b, k)
+
+
 def transfer(
     target: RenderResult,
     nearest: torch.Tensor,
     weights: torch.Tensor,
     coverage: torch.Tensor,
-    images: torch.Tensor,
-    model: RenderResult,
-    sample_configs: torch.Tensor,
+    images: torch.Tensor | Samples,
+    model: RenderResult | None = None,
+    sample_configs: torch.Tensor | None = None,
     *,
     periodic: bool = True,
 ) -> torch.Tensor:
@@ -119,25 +157,25 @@ def transfer(
     target: the model at the targets (images, hits); nearest (b, k) sample indices and their
     weights (b, k) (summing to 1); coverage (b,) in [0, 1]: 0 at a captured configuration,
     1 at or beyond the coverage distance (scales the render's weight); model: the model at
-    the samples' configurations sample_configs (N, 4) radians.
+    the samples' configurations sample_configs (N, 4) radians. images may instead be the
+    job's :class:`Samples` (model and sample_configs then unused).
     """
     b, c, h, w = target.images.shape
-    views = config_directions(sample_configs.to(torch.float64))[1].to(torch.float32)
-    floor = RATIO_FLOOR * float(model.images.mean().clamp_min(1e-6))
-    # One field per sample: captured value, model value, the sample's own hit (unwrapped).
-    fields = torch.cat((images, model.images, model.hit), 1).permute(0, 2, 3, 1).contiguous()
+    known = images if isinstance(images, Samples) else samples(images, model, sample_configs)
     fallback = FALLBACK_WEIGHT * coverage.to(torch.float32)
     num = fallback[:, None, None] * target.images.reshape(b, c, -1)
     den = fallback[:, None].expand(b, h * w).clone()
     point = target.hit.reshape(b, 3, -1)
+    captured, modelled, visible, pair = _lookups(known, point, nearest, c, periodic=periodic)
     for j in range(nearest.shape[1]):
-        ref = nearest[:, j]
-        captured, modelled, visible = _registered(fields, point, views[ref], ref, c, periodic=periodic)
+        at = pair[:, j]
         # Clamped: a noisy recovery's albedo may dip below 0, and a change must stay positive.
-        change = (target.images.reshape(b, c, -1).clamp_min(0) + floor) / (modelled.clamp_min(0) + floor)
+        change = (target.images.reshape(b, c, -1).clamp_min(0) + known.floor) / (
+            modelled[at].clamp_min(0) + known.floor
+        )
         trust = torch.exp(-(change.mean(1).log() / CHANGE_SCALE).square())
-        weight = weights[:, j, None].to(torch.float32) * visible * trust
-        num += weight[:, None] * captured * change
+        weight = weights[:, j, None].to(torch.float32) * visible[at] * trust
+        num += weight[:, None] * captured[at] * change
         den += weight
     # Nothing trusted and no fallback (a captured configuration whose point no reference
     # sees): the render.
@@ -174,9 +212,9 @@ def coverage_of(distance: torch.Tensor, max_distance: float) -> torch.Tensor:
 def residual(
     target: RenderResult,
     distance: torch.Tensor,
-    images: torch.Tensor,
-    model: RenderResult,
-    sample_configs: torch.Tensor,
+    images: torch.Tensor | Samples,
+    model: RenderResult | None = None,
+    sample_configs: torch.Tensor | None = None,
     *,
     periodic: bool = True,
 ) -> torch.Tensor:
@@ -187,20 +225,26 @@ def residual(
 
     target: the model at the targets (images, hits); distance (b, N): each target's
     configuration distance to every sample; images (N, C, H, W): the captured samples; model:
-    the model at the samples' configurations sample_configs (N, 4) radians.
+    the model at the samples' configurations sample_configs (N, 4) radians. images may instead
+    be the job's :class:`Samples` (model and sample_configs then unused).
     """
     b, c, h, w = target.images.shape
-    views = config_directions(sample_configs.to(torch.float64))[1].to(torch.float32)
-    fields = torch.cat((images, model.images, model.hit), 1).permute(0, 2, 3, 1).contiguous()
+    known = images if isinstance(images, Samples) else samples(images, model, sample_configs)
+    n = known.fields.shape[0]
     point = target.hit.reshape(b, 3, -1)
     d = distance.to(torch.float32)
     kernel = torch.exp(-((d / RESIDUAL_SCALE) ** 2)) + EXACT_WEIGHT * torch.exp(-((d / EXACT_SCALE) ** 2))
     num = torch.zeros(b, c, h * w)
     den = torch.full((b, h * w), RESIDUAL_SHRINK)
-    for j in range(images.shape[0]):
-        ref = torch.full((b,), j, dtype=torch.long)
-        captured, modelled, visible = _registered(fields, point, views[ref], ref, c, periodic=periodic)
-        weight = kernel[:, j, None] * visible
-        num += weight[:, None] * (captured - modelled)
+    same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
+    first = torch.zeros(int(same.max()) + 1, dtype=torch.long).scatter_(0, same, torch.arange(b))
+    # Sample by sample (memory: one sample's lookups at a time), each distinct point set once.
+    for j in range(n):
+        ref = torch.full((len(first),), j, dtype=torch.long)
+        captured, modelled, visible = _registered(
+            known.fields, point[first], known.views[ref], ref, c, periodic=periodic
+        )
+        weight = kernel[:, j, None] * visible[same]
+        num += weight[:, None] * (captured - modelled)[same]
         den += weight
     return (target.images.reshape(b, c, -1) + num / den[:, None]).reshape(b, c, h, w)
