@@ -68,7 +68,10 @@ def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None, periodic: 
 
 def _dot(n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """n . d (K, H, W) of normals (1 or K, 3, H, W) and directions (K, 3)."""
-    return sum(n[:, i] * d[:, i, None, None] for i in range(3))
+    # unbind, not three selects: each select's backward writes a zero-filled (K, 3, H, W)
+    # tensor (measured: 7 % of an evaluation at 512 x 512 x 16 views); the values are the same.
+    nx, ny, nz = n.unbind(1)
+    return nx * d[:, 0, None, None] + ny * d[:, 1, None, None] + nz * d[:, 2, None, None]
 
 
 @dataclass(frozen=True)
@@ -86,8 +89,13 @@ def shading(z, lights, hits, lobe: Lobe | None = None, periodic: bool = True):
     cos_i = _dot(n, lights)
     if lobe is None or lobe.specular <= 0:
         return cos_i.clamp_min(0), None
-    half = F.normalize(lights + lobe.views, dim=-1)
-    return cos_i.clamp_min(0), ggx_lobe(cos_i, _dot(n, lobe.views), _dot(n, half), lobe.roughness)
+    return cos_i.clamp_min(0), ggx_lobe(*_lobe_cosines(n, cos_i, lights, lobe.views), lobe.roughness)
+
+
+def _lobe_cosines(n, cos_i, lights, views):
+    """The cosines ggx_lobe takes: of the normals n with the lights (cos_i, given), views and half vectors."""
+    half = F.normalize(lights + views, dim=-1)
+    return cos_i, _dot(n, views), _dot(n, half)
 
 
 def _albedo(images, e, shade, weights, prior, mu):
@@ -101,67 +109,143 @@ def _diffuse_part(images, e, spec):
     return images if spec is None else images - e[:, :, None, None] * spec[:, None]
 
 
-class _EliminatedData(torch.autograd.Function):
-    """The data term with the albedo eliminated, differentiated in closed form.
+@dataclass(frozen=True)
+class Moments:
+    """The sums over the samples that the data term needs and the height does not change,
+    made once per stage by :func:`data_moments`. With a = e s (shade s) and D = I - e L (the
+    lobe L, times specular), per pixel and channel sum_k w (D - rho a)^2 =
+    S_DD - 2 rho S_DA + rho^2 S_AA, and each S is a contraction of s and L over the samples
+    with these: wei = w e I (K, C, N), w (K, N), e2 = e^2 (K, C), ii = sum_k w I^2 (C, N);
+    prior = mu rho_0 (C, N). Those are float64: the data term is their difference, which
+    cancels to the residual. The gradient does not cancel so: wei_g, w_g, e2_g and wei_c =
+    sum_c w e I (K, N) hold the same in the images' dtype for the backward pass."""
 
-    forward(shade (K, H, W), spec (K, H, W) times specular, or None, images, e, weights,
-    prior, mu) -> (data, albedo). With D = the images less the lobe, a = e shade, rho the
-    albedo, r = D - rho a and g = sum_k w r a, the gradient is
+    wei: torch.Tensor
+    w: torch.Tensor
+    e2: torch.Tensor
+    ii: torch.Tensor
+    prior: torch.Tensor
+    mu: float
+    wei_g: torch.Tensor
+    w_g: torch.Tensor
+    e2_g: torch.Tensor
+    wei_c: torch.Tensor
 
-        d data / d a_k = -2/K (w_k r_k rho + g w_k (D_k - 2 a_k rho) / den),
-        d data / d D_k = 2/K (w_k r_k - g w_k a_k / den),
 
-    den = sum_k w a^2 + mu: a few (K, C, H, W) operations, where autograd records and runs
-    back every product of the elimination (the same gradient, rounded differently)."""
+def data_moments(images, e, weights, prior, mu) -> Moments:
+    """The Moments of images (K, C, H, W), intensities e (K, C), weights (K, H, W), albedo prior (C, H, W)."""
+    k, c = images.shape[:2]
+    img = images.reshape(k, c, -1).double()
+    w = weights.reshape(k, -1).double()
+    e64 = e.double()
+    wei = w[:, None] * e64[:, :, None] * img
+    wei_g = wei.to(images.dtype)
+    return Moments(
+        wei=wei,
+        w=w,
+        e2=e64.square(),
+        ii=(w[:, None] * img.square()).sum(0),
+        prior=mu * prior.reshape(c, -1).double(),
+        mu=mu,
+        wei_g=wei_g,
+        w_g=w.to(images.dtype),
+        e2_g=e64.square().to(images.dtype),
+        wei_c=wei_g.sum(1),
+    )
+
+
+def _contract(x: torch.Tensor, by: torch.Tensor) -> torch.Tensor:
+    """sum_k x_kcn by_kn (C, N): one pass over x, where x * by[:, None] would write a (K, C, N) tensor."""
+    out = x[0] * by[0]
+    for i in range(1, x.shape[0]):
+        out.addcmul_(x[i], by[i])
+    return out
+
+
+class _MomentData(torch.autograd.Function):
+    """The data term with the albedo eliminated, from :class:`Moments`: forward(shade (K, H,
+    W), spec (K, H, W) times specular or None, moments) -> (data, albedo (C, H, W)).
+
+    A few contractions over the samples instead of some 30 passes over (K, C, H, W) tensors
+    and their autograd: the same value and gradient, rounded differently (BENCHMARKS.md,
+    issue 20: half the CPU of an evaluation with its gradient at 512 x 512, 16 oblique
+    samples). With rho = (S_DA + mu rho_0) / den, den = S_AA + mu, and g = 2 (rho S_AA - S_DA),
+    the derivatives by S_DA, S_AA and S_DD are alpha = -2 rho + g / den, beta = rho^2 - g rho /
+    den and 1, and the chain rule through the contractions gives the gradient by s and L."""
 
     @staticmethod
-    def forward(ctx, shade, spec, images, e, weights, prior, mu):
-        ek = e[:, :, None, None]
-        diffuse = _diffuse_part(images, e, spec)
-        albedo = _albedo(diffuse, e, shade, weights, prior, mu)
-        a = ek * shade[:, None]
-        r = diffuse - albedo[None] * a
-        wk = weights[:, None]
-        data = (wk * r.square()).sum() / images.shape[0]
-        ctx.save_for_backward(diffuse, a, r, albedo, weights, e)
-        ctx.mu, ctx.has_spec = mu, spec is not None
+    def forward(ctx, shade, spec, m: Moments):
+        k, h, w = shade.shape
+        s = shade.reshape(k, -1).double()
+        ws = m.w * s
+        s_aa = m.e2.T @ (ws * s)
+        s_da = _contract(m.wei, s)
+        s_dd = m.ii
+        if spec is not None:
+            lobe = spec.reshape(k, -1).double()
+            wl = m.w * lobe
+            s_da = s_da - m.e2.T @ (wl * s)
+            s_dd = s_dd - 2 * _contract(m.wei, lobe) + m.e2.T @ (wl * lobe)
+        den = s_aa + m.mu
+        rho = (s_da + m.prior) / den
+        data = (s_dd - 2 * rho * s_da + rho.square() * s_aa).sum() / k
+        # 2 (rho S_AA - S_DA), from the definition of rho without the cancelling difference.
+        g = 2 * (m.prior - m.mu * rho)
+        alpha = (-2 * rho + g / den).to(shade.dtype)
+        beta = (rho.square() - g * rho / den).to(shade.dtype)
+        ctx.save_for_backward(shade, spec, alpha, beta)
+        ctx.m = m
+        albedo = rho.to(shade.dtype).reshape(-1, h, w)
         ctx.mark_non_differentiable(albedo)
-        return data, albedo
+        return data.to(shade.dtype), albedo
 
     @staticmethod
     def backward(ctx, grad_data, _grad_albedo):
-        diffuse, a, r, albedo, weights, e = ctx.saved_tensors
-        k = a.shape[0]
-        wk, ek = weights[:, None], e[:, :, None, None]
-        wr = wk * r
-        g = (wr * a).sum(0)
-        den = (wk * a.square()).sum(0) + ctx.mu
-        q = g / den
-        scale = -2 * grad_data / k
-        d_a = scale * (wr * albedo[None] + q[None] * wk * (diffuse - 2 * a * albedo[None]))
-        d_shade = (d_a * ek).sum(1)
+        shade, spec, alpha, beta = ctx.saved_tensors
+        m = ctx.m
+        k = shade.shape[0]
+        s = shade.reshape(k, -1)
+        scale = grad_data / k
+        e_alpha = m.e2_g @ alpha  # (K, N)
+        d_s = sum(m.wei_g[:, i] * alpha[i] for i in range(alpha.shape[0])) + 2 * m.w_g * s * (m.e2_g @ beta)
         d_spec = None
-        if ctx.has_spec:
-            d_diffuse = -scale * (wr - q[None] * wk * a)
-            d_spec = -(d_diffuse * ek).sum(1)
-        return d_shade, d_spec, None, None, None, None, None
+        if spec is not None:
+            lobe = spec.reshape(k, -1)
+            d_s = d_s - m.w_g * lobe * e_alpha
+            d_spec = scale * (2 * m.w_g * lobe * m.e2_g.sum(1, keepdim=True) - m.w_g * s * e_alpha - 2 * m.wei_c)
+            d_spec = d_spec.reshape(spec.shape)
+        return (scale * d_s).reshape(shade.shape), d_spec, None
 
 
 def energy_terms(
-    z, images, e, lights, weights, prior, mu, smooth_w, lam, hits=None, lobe=None, *, periodic=True, closed=False
+    z,
+    images,
+    e,
+    lights,
+    weights,
+    prior,
+    mu,
+    smooth_w,
+    lam,
+    hits=None,
+    lobe=None,
+    *,
+    periodic=True,
+    moments: Moments | None = None,
 ):
     """(data, smoothness, albedo) of height z under the current weights; see the module docstring.
 
     periodic: the height tiles; otherwise its border is free (one-sided slopes there).
-    closed: the data term's gradient through the albedo in closed form (:class:`_EliminatedData`,
-    the same gradient rounded differently, about twice as fast) instead of by autograd."""
+    moments: the data term from these sums of images, e, weights, prior and mu
+    (:func:`data_moments`; those arguments are then not read) by :class:`_MomentData`, its
+    gradient in closed form, instead of by autograd through the (K, C, H, W) products."""
     shade, spec = shading(z, lights, hits, lobe, periodic)
     if spec is not None:
         spec = lobe.specular * spec
     # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
     # gradient of a 256 x 256 map look converged before the first step.
-    if closed:
-        data, albedo = _EliminatedData.apply(shade, spec, images, e, weights, prior, mu)
+    if moments is not None:
+        data, albedo = _MomentData.apply(shade, spec, moments)
         smooth = lam * (smooth_w * _second_differences(z, periodic)).sum()
         return data, smooth, albedo
     albedo = _albedo(_diffuse_part(images, e, spec), e, shade, weights, prior, mu)
@@ -187,7 +271,11 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
     No lobe (specular 0) unless the best one removes LOBE_MIN_GAIN of the squared residual.
     """
     with torch.no_grad():
-        shade, _ = shading(z, lights, hits, None, periodic)
+        n = _normal_field(z, lights.shape[0], hits, periodic)
+        cos_i = _dot(n, lights)
+        # The cosines do not depend on the roughness: made once, not at each of some 30 fits.
+        cosines = _lobe_cosines(n, cos_i, lights, views)
+        shade = cos_i.clamp_min(0)
         diffuse = e[:, :, None, None] * shade[:, None]
         w = albedo_weights[:, None]
         den = (w * diffuse.square()).sum(0).clamp_min(1e-12)
@@ -201,8 +289,7 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
             return Lobe(0.0, grid[0], views)  # Lambert explains the images already
 
         def fit(roughness: float) -> tuple[float, float]:
-            _, lobe = shading(z, lights, hits, Lobe(1.0, roughness, views), periodic)
-            basis = off_albedo(e[:, :, None, None] * lobe[:, None])
+            basis = off_albedo(e[:, :, None, None] * ggx_lobe(*cosines, roughness)[:, None])
             ks = max(0.0, ((w * obs * basis).sum() / (w * basis.square()).sum().clamp_min(1e-12)).item())
             return (w * (obs - ks * basis).square()).sum().item(), ks
 

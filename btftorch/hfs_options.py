@@ -18,15 +18,17 @@ class HfsOptions:
     of a baseline start (downsampled images are not images of the downsampled surface), so
     the default is one level from the baseline.
 
-    Images with a side above fine_schedule_above_texels (0, the default: none; measured in
-    BENCHMARKS.md, 8x less CPU at 512 x 512 for twice the normal error) are solved with that
-    schedule on their pyramid level of at most full_schedule_texels a side (the choice of start included:
-    baseline, or the flat start when a glossy lobe is found); each finer level then starts
-    from the baseline start at that level plus the upsampled coarser correction and runs only
-    fine_stages stages of fine_max_iter L-BFGS iterations, the lobe kept, the cast shadows
-    upsampled from the coarser level and the rectified views' hits marched once. Finer
-    levels mostly add high frequencies, which converge fast. Images up to
-    fine_schedule_above_texels a side are solved as before.
+    Images with a side above fine_schedule_above_texels (0, the default: none) are solved
+    with the full schedule on their pyramid level of at most full_schedule_texels a side (the
+    choice of start included: baseline, or the flat start when a glossy lobe is found); each
+    finer level then starts from the baseline start at that level plus the upsampled coarser
+    correction and runs fine_stages stages of fine_max_iter L-BFGS iterations with the full
+    schedule's last fine_stages smoothness weights, the lobe kept, the cast shadows upsampled
+    from the coarser level and the rectified views' hits marched at each stage's start.
+    Images up to fine_schedule_above_texels a side are solved as before. Measured
+    (BENCHMARKS.md, issue 20) at 512 x 512 from 16 oblique samples: 2 x 20 iterations give
+    2.15 deg mean normal error in 111-129 CPU s, 1 x 20 2.95 deg in 67 s, against 1.37 deg
+    in 915 s for the full schedule: opt-in, as the error is still 1.6 times the full schedule's.
     """
 
     levels: int = 1
@@ -48,5 +50,5 @@ class HfsOptions:
     specular: str = "fit"  # fit: a global GGX lobe joins the model | off: Lambert only
     fine_schedule_above_texels: int = 0
     full_schedule_texels: int = 128
-    fine_stages: int = 1
+    fine_stages: int = 2
     fine_max_iter: int = 20

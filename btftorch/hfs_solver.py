@@ -26,10 +26,11 @@ At real sizes, when asked (a side above HfsOptions.fine_schedule_above_texels; 0
 schedule, the choice between the baseline and the flat start included, runs on the pyramid
 level of at most full_schedule_texels a side; every finer level starts from the baseline
 start at that level plus the upsampled coarser correction, z_l = start_l + up(z_{l+1} -
-start_{l+1}), and runs a short schedule (fine_stages x fine_max_iter iterations from the
-full schedule's last lambda; the lobe kept, cast shadows upsampled from the coarser level,
-the hits marched once). That path, its coarse level included, differentiates the data term
-in closed form (:class:`btftorch.hfs_model._EliminatedData`).
+start_{l+1}), and runs a short schedule (fine_stages x fine_max_iter iterations with the
+full schedule's last fine_stages lambdas; the lobe kept, cast shadows upsampled from the
+coarser level, the hits marched at each stage's start). That path, its coarse level
+included, evaluates the data term from per-stage sums over the samples
+(:class:`btftorch.hfs_model._MomentData`).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from .hfs_model import (
     SHADOW,
     cast_shadows,
     classify,
+    data_moments,
     edge_weights,
     energy_terms,
     fit_lobe,
@@ -247,7 +249,7 @@ def _fine_levels(h: int, w: int, opts: HfsOptions) -> int:
     return fine
 
 
-def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, closed=False):
+def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, moments=False):
     """The full schedule from start init (its height and albedo prior `given`, or None to make
     them), then, if a glossy lobe is found or the fit is poor, from a flat start on a pyramid:
     the one that explains the lit samples better is kept.
@@ -256,7 +258,7 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
     the name of the start kept."""
     h, w = images.shape[-2:]
     first = _solve_from(
-        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts, given, closed
+        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts, given, moments
     )
     z, albedo, lobe, classes = first[:4]
     residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
@@ -280,7 +282,7 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
             valid,
             periodic,
             opts,
-            closed=closed,
+            moments=moments,
         )
         hits = _hit_grid(other[0], configs, periodic)
         other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
@@ -304,12 +306,12 @@ def _solve_large(init, fine, images, e, lights, views, configs, valid, periodic,
         pyramid.append((_down(im), _down(va), _down(z0[None])[0] / 2, _down(rho)))
     im, va, z0, rho = pyramid[fine]
     z, albedo, lobe, classes, weights, energy, _, cast, won = _solve_decided(
-        init, (z0, rho), im, e, lights, views, configs, va, periodic, opts, closed=True
+        init, (z0, rho), im, e, lights, views, configs, va, periodic, opts, moments=True
     )
     for row in energy:
         row["level"] += fine
     log.info("hfs: the %s start kept at %d x %d; %d finer levels", won, im.shape[-1], im.shape[-2], fine)
-    # The full schedule's last smoothness onward.
+    # The full schedule's last fine_stages smoothness weights.
     lam = opts.smoothness * opts.smoothness_decay ** max(0, opts.stages - opts.fine_stages)
     short = replace(opts, stages=opts.fine_stages, max_iter=opts.fine_max_iter)
     for level in range(fine - 1, -1, -1):
@@ -341,7 +343,7 @@ def _solve_large(init, fine, images, e, lights, views, configs, valid, periodic,
     return z, albedo, lobe, classes, weights, energy, residual
 
 
-def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, closed=False):
+def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, moments=False):
     """Coarse to fine from a named start (its height and albedo prior `given`, or None to make
     them); returns z, albedo, lobe, classes, weights, energy rows, cast shadows (or None)."""
     z, rho0 = _start(start, images, lights, e, valid, periodic) if given is None else given
@@ -356,7 +358,7 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, periodi
             z = _up_height(z, im.shape[-2:], periodic)
         smooth_w = edge_weights(im, opts.edge_sigma)
         z, albedo, lobe, classes, weights, cast, _ = _solve_level(
-            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy, closed=closed
+            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy, moments=moments
         )
     return z, albedo, lobe, classes, weights, energy, cast
 
@@ -391,11 +393,11 @@ def _keep_lobe(images, e, lights, z, albedo, rho0, smooth_w, opts, configs, hits
 
 
 def _solve_level(
-    images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy, closed=False, **short
+    images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy, moments=False, **short
 ):
     """Continuation stages at one pyramid level; appends to energy.
 
-    closed: the data term's gradient in closed form (see energy_terms).
+    moments: the data term from per-stage sums (:func:`btftorch.hfs_model.data_moments`).
     short (lam, lobe, cast: the smoothness to start from, the lobe and cast shadows (K, H, W)
     or None): a short schedule that keeps the lobe and cast shadows and marches the
     rectified views' hits only between its stages, not after the last.
@@ -437,6 +439,7 @@ def _solve_level(
         # that search has evaluated already (bit for bit: both are x + t d): remember recent
         # evaluations instead of paying a forward and backward pass twice per iteration.
         recent: list = []
+        m = data_moments(images, e, w_all, rho0, opts.albedo_prior) if moments or short else None
 
         def remembered():
             return next((r for r in recent if torch.equal(r[0], z)), None)
@@ -460,7 +463,7 @@ def _solve_level(
                 hits,
                 lobe,
                 periodic=periodic,
-                closed=closed or bool(short),
+                moments=m,
             )
             loss = data + smooth
             loss.backward()

@@ -7,8 +7,9 @@ configurations of configsets.sample_configs(kind, count, seed=0, max_theta_l=75,
 max_theta_v=60) (random: oblique lights and views; rti: a fixed view), then recovered by
 hfs_solver.solve under each --schedule:
 
-    new    the default HfsOptions (the size-aware schedule above 256 texels a side)
-    head   HfsOptions(fine_schedule_above_texels=0): every level the full schedule, as before
+    new    the default HfsOptions
+    fast   HfsOptions(fine_schedule_above_texels=256): the size-aware schedule above 256 a side
+    head   HfsOptions(fine_schedule_above_texels=0): every level the full schedule
 
 (--set k=v,... changes further options of both, and names the schedule with them). Figures:
 the time of hfs_solver.solve (wall clock, one call), the peak resident memory of the solve
@@ -24,8 +25,8 @@ table printed and the chart (bench_hfs_size.png: time and mean error against siz
 every row of the CSV.
 
 Run:   OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_hfs_size.py \
-           --cases stones:512:16:random,bumps:512:16:random,stones:1024:8:rti --schedule new
-Smoke: ... scripts/bench_hfs_size.py --quick (tiny sizes, a scratch --out)
+           --cases stones:512:16:random,bumps:512:16:random,stones:1024:8:rti --schedule fast
+Smoke: ... scripts/bench_hfs_size.py --quick (tiny sizes, fast above 32 texels, a scratch --out)
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ FIELDS = [
     "start_kept",
     "iterations",
 ]
-SCHEDULES = {"new": {}, "head": {"fine_schedule_above_texels": 0}}
+SCHEDULES = {"new": {}, "fast": {"fine_schedule_above_texels": 256}, "head": {"fine_schedule_above_texels": 0}}
 
 
 def parse_set(text: str) -> dict:
@@ -168,7 +169,7 @@ def chart(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     from _bench import save_png
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["family"], r["kind"], r["count"], r["schedule"]), []).append(r)
@@ -176,10 +177,19 @@ def chart(rows: list[dict], path: Path) -> None:
         rs = sorted(rs, key=lambda r: int(r["size"]))
         sizes = [int(r["size"]) for r in rs]
         label = f"{family} {count} {kind}, {schedule}"
-        style = "-o" if schedule == "new" else "--s"
+        style = {"new": "-o", "fast": "-^"}.get(schedule.split()[0], "--s")
         axes[0].plot(sizes, [float(r["time_s"]) for r in rs], style, label=label)
         axes[1].plot(sizes, [float(r["normal_err_mean_deg"]) for r in rs], style, label=label)
     axes[0].axhline(60, color="grey", lw=0.8, ls=":")
+    # The trade-off: CPU seconds (steadier than the wall clock on a shared machine) against error.
+    for r in rows:
+        x, y = float(r["cpu_s"]), float(r["normal_err_mean_deg"])
+        axes[2].plot(x, y, "o", color=f"C{int(r['size']).bit_length() % 10}")
+        axes[2].annotate(f"{r['size']} {r['count']} {r['kind']} {r['schedule']}", (x, y), fontsize=5)
+    axes[2].set_xscale("log")
+    axes[2].set_xlabel("CPU time of the solve (s)")
+    axes[2].set_ylabel("mean normal error (deg)")
+    axes[2].grid(alpha=0.3)
     for ax, ylabel in zip(axes, ("time of hfs_solver.solve (s)", "mean normal error (deg)")):
         ax.set_xscale("log", base=2)
         ax.set_xlabel("size (texels a side)")
@@ -195,7 +205,7 @@ def chart(rows: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", default="stones:128:16:random,stones:256:16:random,stones:512:16:random")
-    ap.add_argument("--schedule", default="new", help="new, head or both")
+    ap.add_argument("--schedule", help="new, fast, head, a comma list, or both (new,head); default new (--quick: fast)")
     ap.add_argument("--set", default="", help="further HfsOptions overrides k=v,k=v")
     ap.add_argument("--specular", type=float, default=0.15)
     ap.add_argument("--roughness", type=float, default=0.3)
@@ -210,18 +220,25 @@ def main(argv=None) -> int:
         print("ROW " + json.dumps(worker(spec["case"], spec["overrides"], args.specular, args.roughness)), flush=True)
         return 0
     extra = parse_set(args.set)
+    schedules_known = SCHEDULES
     if args.quick:
         args.cases = "stones:32:8:random,stones:64:8:random"
-        extra = {"fine_schedule_above_texels": 32, "full_schedule_texels": 32, "max_iter": 3, **extra}
+        extra = {"full_schedule_texels": 32, "max_iter": 3, **extra}
+        # The size-aware path above 32 texels, so that the 64 case takes it.
+        schedules_known = {**SCHEDULES, "fast": {"fine_schedule_above_texels": 32}}
         if args.out == ROOT / "docs/benchmarks/bench_hfs_size":
             args.out = Path(tempfile.mkdtemp(prefix="bench_hfs_size_"))
-    schedules = ["new", "head"] if args.schedule == "both" else [args.schedule]
+    schedule_arg = args.schedule or ("fast" if args.quick else "new")
+    schedules = ["new", "head"] if schedule_arg == "both" else schedule_arg.split(",")
+    unknown = [name for name in schedules if name not in schedules_known]
+    if unknown:
+        raise SystemExit(f"--schedule: unknown {', '.join(unknown)} (choose from {', '.join(SCHEDULES)} or both)")
     path = args.out / "bench_hfs_size.csv"
     rows = {key(r): r for r in read_rows(path)}
     for case in (c.strip() for c in args.cases.split(",") if c.strip()):
         for schedule in schedules:
-            overrides = {**extra, **SCHEDULES[schedule]}
-            name = schedule + "".join(f" {k}={v}" for k, v in extra.items() if k not in SCHEDULES[schedule])
+            overrides = {**extra, **schedules_known[schedule]}
+            name = schedule + "".join(f" {k}={v}" for k, v in extra.items() if k not in schedules_known[schedule])
             spec = json.dumps({"case": case, "overrides": overrides})
             cmd = [sys.executable, __file__, "--worker", spec, "--tree", str(args.tree)]
             cmd += ["--specular", str(args.specular), "--roughness", str(args.roughness)]

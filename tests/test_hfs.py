@@ -158,27 +158,64 @@ def test_fine_levels_apply_only_above_the_threshold():
     )
 
 
+@pytest.mark.parametrize("oblique", [False, True])
 @pytest.mark.parametrize("glossy", [False, True])
-def test_closed_form_gradient_of_the_data_term_matches_autograd(glossy):
+def test_the_data_term_from_moments_equals_autograds(glossy, oblique):
+    """Value, gradient and albedo of _MomentData against autograd through the direct residual."""
     torch.manual_seed(0)
     k, n = 6, 12
-    cfg = torch.stack([torch.rand(k), torch.rand(k) * 6.28, torch.rand(k) * 0.8, torch.rand(k) * 6.28], 1)
+    theta_v = torch.rand(k) * 0.8 if oblique else torch.zeros(k)
+    cfg = torch.stack([torch.rand(k), torch.rand(k) * 6.28, theta_v, torch.rand(k) * 6.28], 1)
     lights = photometric.light_matrix(cfg).double()
     lobe = hfs_model.Lobe(0.3, 0.25, config_directions(cfg.double())[1]) if glossy else None
     images, e = torch.rand(k, 3, n, n, dtype=torch.float64), torch.rand(k, 3, dtype=torch.float64) + 0.5
     weights, prior = torch.rand(k, n, n, dtype=torch.float64), torch.rand(3, n, n, dtype=torch.float64)
     z0 = torch.randn(n, n, dtype=torch.float64)
-    hits = hfs_solver._hit_grid(z0.float(), cfg).double()
+    hits = hfs_solver._hit_grid(z0.float(), cfg)
+    assert (hits is None) != oblique
+    hits = None if hits is None else hits.double()
     out = []
-    for closed in (False, True):
+    for moments in (None, hfs_model.data_moments(images, e, weights, prior, 0.05)):
         z = z0.clone().requires_grad_(True)
         data, smooth, albedo = hfs_model.energy_terms(
-            z, images, e, lights, weights, prior, 0.05, torch.ones(n, n), 0.01, hits, lobe, closed=closed
+            z, images, e, lights, weights, prior, 0.05, torch.ones(n, n), 0.01, hits, lobe, moments=moments
         )
         (data + smooth).backward()
         out.append((data.detach(), z.grad, albedo))
     for a, b in zip(*out):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+
+
+def test_the_data_term_from_moments_keeps_float32_precision():
+    """float32 inputs: the moments cancel in float64, so the value stays within float32
+    rounding of a float64 evaluation, though the data term is a small difference of large sums
+    (images explained to 1e-3). The gradient is summed in float32 from terms of the images'
+    size to a residual's: within a few times the rounding of autograd's through the residual
+    (measured 3.8x) and 1e-3 of its largest component."""
+    torch.manual_seed(1)
+    k, n = 8, 16
+    cfg = torch.stack([torch.rand(k) + 0.2, torch.rand(k) * 6.28, torch.zeros(k), torch.zeros(k)], 1)
+    lights = photometric.light_matrix(cfg).double()
+    z0 = torch.randn(n, n, dtype=torch.float64) * 0.3
+    shade = hfs_model.shading(z0, lights, None)[0]
+    images = 0.6 * shade[:, None].expand(-1, 3, -1, -1) + 1e-3 * torch.randn(k, 3, n, n, dtype=torch.float64)
+    args = (torch.ones(k, 3), torch.ones(k, n, n), torch.full((3, n, n), 0.6), 1e-3)
+
+    def evaluate(dtype, moments):
+        z = z0.to(dtype).clone().requires_grad_(True)
+        im, e, weights, prior = (x.to(dtype) for x in (images, *args[:3]))
+        m = hfs_model.data_moments(im, e, weights, prior, args[3]) if moments else None
+        data = hfs_model.energy_terms(
+            z, im, e, lights.to(dtype), weights, prior, args[3], torch.ones(n, n), 0.0, moments=m
+        )[0]
+        data.backward()
+        return data.double().detach(), z.grad.double()
+
+    v64, g64 = evaluate(torch.float64, True)
+    v32, g32 = evaluate(torch.float32, True)
+    direct32 = evaluate(torch.float32, False)[1]
+    assert abs(v32 - v64) < 1e-5 * v64
+    assert (g32 - g64).abs().max() < min(5 * (direct32 - g64).abs().max(), 1e-3 * g64.abs().max())
 
 
 def _large(size=64, specular=0.0):
@@ -202,9 +239,10 @@ def test_the_short_schedule_reaches_the_finer_levels_and_keeps_the_accuracy():
     res = hfs_solver.solve(images, EIGHT, opts=opts)
     fine = [row for row in res.energy if row["level"] == 0]
     assert {row["level"] for row in res.energy} == {0, 1}
-    assert 0 < len(fine) <= 4 and {row["stage"] for row in fine} == {0}
-    # The short schedule smooths with the full schedule's last lambda.
-    assert fine[0]["lambda"] == pytest.approx(opts.smoothness * opts.smoothness_decay**2)
+    assert 0 < len(fine) <= 2 * 4 and {row["stage"] for row in fine} == {0, 1}  # fine_stages = 2
+    # The short schedule smooths with the full schedule's last fine_stages lambdas.
+    assert fine[0]["lambda"] == pytest.approx(opts.smoothness * opts.smoothness_decay)
+    assert fine[-1]["lambda"] == pytest.approx(opts.smoothness * opts.smoothness_decay**2)
     assert res.height.shape == (64, 64) and res.residual.shape == (8, 64, 64)
     err = normal_error_stats(normals_from_height(res.height), normals_from_height(height))["normal_mean_deg"]
     assert err < 1.0
