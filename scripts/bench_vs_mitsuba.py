@@ -11,7 +11,9 @@ the scene, compiling where it compiles, rendering.
 
 Contenders:
 * btftorch: `btftorch.render.render` with its defaults (what a library user gets);
-* btftorch_compiled: the same with compiled=True (torch.compile), cold (an empty
+* btftorch_field: the same with shadow_method="auto" (the one light's shadow field, looked
+  up at every view's hits; render()'s default is the exact march);
+* btftorch_compiled: render's defaults with compiled=True (torch.compile), cold (an empty
   TORCHINDUCTOR_CACHE_DIR) and warm (the cache the cold run left);
 * btftorch_cli: the command a user runs, `btftorch dataset=heightmap dataset.height=H
   configs=VIEWS stages=[dataset]` (it also renders the 24 default samples and writes every
@@ -58,7 +60,7 @@ ALBEDO = 0.5
 #: Mitsuba's ray offset from the texel centre, texels (btftorch.oracle.CENTRE_OFFSET): a ray
 #: exactly through a mesh vertex is not watertight.
 CENTRE_OFFSET = (2e-3, 1e-3)
-CONTENDERS = ("btftorch", "btftorch_compiled", "btftorch_cli", "mitsuba_llvm", "mitsuba_scalar")
+CONTENDERS = ("btftorch", "btftorch_field", "btftorch_compiled", "btftorch_cli", "mitsuba_llvm", "mitsuba_scalar")
 
 
 def _views(light: tuple[float, float]) -> list[list[float]]:
@@ -77,7 +79,7 @@ def _prepare(work: Path, family: str, size: int, light: tuple[float, float]) -> 
     (work / "views.json").write_text(json.dumps(_views(light)))
 
 
-def _worker_btftorch(work: Path, compiled: bool) -> tuple[float, object]:
+def _worker_btftorch(work: Path, compiled: bool, shadow_method: str) -> tuple[float, object]:
     import torch
 
     from btftorch.io import read_height
@@ -87,7 +89,7 @@ def _worker_btftorch(work: Path, compiled: bool) -> tuple[float, object]:
     configs = torch.tensor(json.loads((work / "views.json").read_text()), dtype=torch.float64).deg2rad()
     albedo = torch.full((1, *height.shape), ALBEDO)
     ready = time.time()
-    images = render(height, albedo, configs.float(), compiled=compiled).images
+    images = render(height, albedo, configs.float(), compiled=compiled, shadow_method=shadow_method).images
     return ready, images[:, 0].numpy()
 
 
@@ -179,7 +181,8 @@ def _worker(args) -> None:
 
     work = Path(args.dir)
     if args.worker.startswith("btftorch"):
-        ready, images = _worker_btftorch(work, compiled=args.worker == "btftorch_compiled")
+        shadow_method = "auto" if args.worker == "btftorch_field" else "march"
+        ready, images = _worker_btftorch(work, compiled=args.worker == "btftorch_compiled", shadow_method=shadow_method)
     else:
         ready, images = _worker_mitsuba(work, "llvm_ad_rgb" if args.worker == "mitsuba_llvm" else "scalar_rgb")
     done = time.time()
