@@ -176,7 +176,7 @@ def to_gray(image: torch.Tensor) -> torch.Tensor:
     """
     img = _image("image", image, gray=False)
     if img.shape[0] == 3:
-        return kornia.color.rgb_to_grayscale(img, rgb_weights=torch.tensor(LUMINANCE))
+        return kornia.color.rgb_to_grayscale(img, rgb_weights=torch.tensor(LUMINANCE, device=img.device))
     return img.mean(0, keepdim=True) if img.shape[0] != 1 else img.clone()
 
 
@@ -210,7 +210,7 @@ def align_gray(gray: torch.Tensor, template: torch.Tensor, *, method: str = "mea
     elif method == "meanstd":
         gd, td = g.double(), t.double()
         gs, ts = gd.std(unbiased=False), td.std(unbiased=False)
-        scale = ts / gs if float(gs) > 1e-12 * max(1.0, float(gd.abs().max())) else torch.zeros(())
+        scale = ts / gs if float(gs) > 1e-12 * max(1.0, float(gd.abs().max())) else gd.new_zeros(())
         out = ((gd - gd.mean()) * scale + td.mean()).float()
     else:
         flat = g.flatten()
@@ -254,8 +254,8 @@ def _ranks(priority: torch.Tensor) -> torch.Tensor:
     flat = priority.flatten()
     order = torch.sort(-flat.double(), stable=True).indices
     dtype = torch.float32 if flat.numel() <= 1 << 24 else torch.float64  # exact integers
-    ranks = torch.empty(flat.numel(), dtype=dtype)
-    ranks[order] = torch.arange(flat.numel() - 1, -1, -1, dtype=dtype)
+    ranks = torch.empty(flat.numel(), dtype=dtype, device=flat.device)
+    ranks[order] = torch.arange(flat.numel() - 1, -1, -1, dtype=dtype, device=flat.device)
     return ranks.reshape(priority.shape)
 
 
@@ -266,10 +266,10 @@ def _extend(x: torch.Tensor, r: int, dim: int, periodic: bool, fill: float) -> t
     """x extended by r entries at both ends of dim: wrapped, or filled with ``fill``."""
     n = x.shape[dim]
     if periodic:
-        return x.index_select(dim, torch.arange(-r, n + r) % n)
+        return x.index_select(dim, torch.arange(-r, n + r, device=x.device) % n)
     shape = list(x.shape)
     shape[dim] = r
-    pad = torch.full(shape, fill, dtype=x.dtype)
+    pad = torch.full(shape, fill, dtype=x.dtype, device=x.device)
     return torch.cat((pad, x, pad), dim=dim)
 
 
@@ -316,8 +316,8 @@ def _candidates(ranks: torch.Tensor, filled: torch.Tensor, reach: int, periodic:
         conflict = d <= reach if conflict is None else conflict & (d <= reach)
     conflict = conflict.to(torch.float32)
     higher = conflict.tril(-1)  # conflicts with pixels of higher rank (earlier in idx)
-    left = torch.ones(idx.numel())
-    chosen = torch.zeros(idx.numel(), dtype=torch.bool)
+    left = torch.ones(idx.numel(), device=idx.device)
+    chosen = torch.zeros(idx.numel(), dtype=torch.bool, device=idx.device)
     while bool(left.any()):
         new = (left > 0) & ((higher @ left) == 0)
         chosen |= new
@@ -331,7 +331,7 @@ def _candidates(ranks: torch.Tensor, filled: torch.Tensor, reach: int, periodic:
 def _block_index(p: torch.Tensor, s: int, n: int, periodic: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """Output indices (N, s) of the blocks of side s centred at p (N,) (wrapped, or
     clamped) and whether each lies inside the output."""
-    idx = p[:, None] + (torch.arange(s) - s // 2)
+    idx = p[:, None] + (torch.arange(s, device=p.device) - s // 2)
     if periodic:
         return idx % n, torch.ones_like(idx, dtype=torch.bool)
     inside = (idx >= 0) & (idx < n)
@@ -386,10 +386,10 @@ class _Axis:
         if self.periodic:
             c = p % m
             ws = torch.zeros_like(p) if r is None else c - (r if k < m else m // 2)
-            return ws, torch.ones(p.numel(), k, dtype=torch.bool)
+            return ws, torch.ones(p.numel(), k, dtype=torch.bool, device=p.device)
         c = torch.minimum(torch.maximum(p, amin), amax)
         ws = torch.zeros_like(p) if k == m else (c - r).clamp(0, m - k)
-        b = ws[:, None] + torch.arange(k)
+        b = ws[:, None] + torch.arange(k, device=ws.device)
         valid = (b >= bmin[:, None]) & (b <= bmax[:, None])
         if r is not None:
             valid &= (b - c[:, None]).abs() <= r
@@ -462,9 +462,9 @@ class _Matcher:
         ys = _Axis(py, h, hr, self.radius, ky, periodic)
         xs = _Axis(px, w, wr, self.radius, kx, periodic)
         n_cand = py.numel()
-        cost = torch.empty(len(sizes), n_cand)
-        best = torch.empty(len(sizes), n_cand)
-        arg = torch.empty(len(sizes), n_cand, dtype=torch.long)
+        cost = torch.empty(len(sizes), n_cand, device=py.device)
+        best = torch.empty(len(sizes), n_cand, device=py.device)
+        arg = torch.empty(len(sizes), n_cand, dtype=torch.long, device=py.device)
         # per side: the block's rectangle inside the output, its template values (zero
         # outside) and the search window, the same for every side (anchored on the largest)
         prep = []
@@ -489,7 +489,7 @@ class _Matcher:
             ly, lx = ky + s0 - 1, kx + s0 - 1
             step = max(1, self.chunk // (ly * lx + 3 * ky * kx))
             for i0 in range(0, n_cand, step):
-                i = torch.arange(i0, min(n_cand, i0 + step))
+                i = torch.arange(i0, min(n_cand, i0 + step), device=py.device)
                 reg = _windows(self.gext, wsy[i] + lo0 + self.py, wsx[i] + lo0 + self.px, ly, lx)
                 for j, (s, lo, _, rect, clipped, tb, vy, vx) in enumerate(prep):
                     d = lo - lo0
@@ -507,7 +507,7 @@ class _Matcher:
             g4 = self.g[None, None]
             for j, (s, lo, hi, rect, clipped, tb, vy, vx) in enumerate(prep):
                 groups = (
-                    [(torch.arange(n_cand), True)]
+                    [(torch.arange(n_cand, device=py.device), True)]
                     if periodic
                     else [(clipped.logical_not().nonzero()[:, 0], False), (clipped.nonzero()[:, 0], True)]
                 )
@@ -563,10 +563,10 @@ def _resolve(
     """
     big = (s > foot).nonzero()[:, 0]
     if big.numel() == 0:
-        return torch.ones(cand.numel(), dtype=torch.bool)
+        return torch.ones(cand.numel(), dtype=torch.bool, device=cand.device)
     h, w = shape
     lo, hi = -(s // 2), s - 1 - s // 2
-    overlap = torch.ones(big.numel(), cand.numel(), dtype=torch.bool)
+    overlap = torch.ones(big.numel(), cand.numel(), dtype=torch.bool, device=cand.device)
     for coord, n in ((cand // w, h), (cand % w, w)):
         # blocks [p + lo, p + hi] of j and i overlap where lo_j - hi_i <= p_i - p_j <= hi_j - lo_i
         d = coord[None, :] - coord[big, None]  # (large j, any i): p_i - p_j
@@ -577,13 +577,13 @@ def _resolve(
             near |= ((d - n) >= lower) & ((d - n) <= upper)
             near |= ((d + n) >= lower) & ((d + n) <= upper)
         overlap &= near
-    overlap[torch.arange(big.numel()), big] = False
+    overlap[torch.arange(big.numel(), device=big.device), big] = False
     outranks = rank[big, None] > rank[None, :]  # big j outranks candidate i
     j_over_i = (overlap & outranks).to(torch.float32)
     i_over_j = (overlap & ~outranks).to(torch.float32)
     overlap = overlap.to(torch.float32)
-    undecided = torch.ones(cand.numel())
-    taken = torch.zeros(cand.numel(), dtype=torch.bool)
+    undecided = torch.ones(cand.numel(), device=cand.device)
+    taken = torch.zeros(cand.numel(), dtype=torch.bool, device=cand.device)
     while bool(undecided.any()):
         blocked = (undecided[big] @ j_over_i) > 0  # by an undecided large block of higher rank
         blocked[big] |= (i_over_j @ undecided) > 0  # a large one by any of higher rank
@@ -686,19 +686,20 @@ def block_copy(
     t, g = tmpl - mu, gray[0] - mu  # centred: smaller terms in the expanded SSD
     ranks = _ranks(prio)
     matcher = _Matcher(t, g, sizes, radius, periodic, chunk)
-    factor = torch.tensor([(1.0 + bias) ** k for k in range(len(sizes))])[:, None]
+    dev = tmpl.device
+    factor = torch.tensor([(1.0 + bias) ** k for k in range(len(sizes))], device=dev)[:, None]
 
     n_sizes = len(sizes)
-    side = torch.tensor(sizes)
+    side = torch.tensor(sizes, device=dev)
     # matches are fixed by a block's centre and side: computed once, when first needed
-    m_cost = torch.zeros(n_sizes, h * w)
-    m_by = torch.zeros(n_sizes, h * w, dtype=torch.long)
+    m_cost = torch.zeros(n_sizes, h * w, device=dev)
+    m_by = torch.zeros(n_sizes, h * w, dtype=torch.long, device=dev)
     m_bx = torch.zeros_like(m_by)
-    matched = torch.zeros(n_sizes, h * w, dtype=torch.bool)
-    source = torch.zeros(h * w, dtype=torch.long)  # flat reference index
-    size_map = torch.zeros(h * w, dtype=torch.long)
-    error = torch.zeros(h * w)
-    filled = torch.zeros(h * w, dtype=torch.bool)
+    matched = torch.zeros(n_sizes, h * w, dtype=torch.bool, device=dev)
+    source = torch.zeros(h * w, dtype=torch.long, device=dev)  # flat reference index
+    size_map = torch.zeros(h * w, dtype=torch.long, device=dev)
+    error = torch.zeros(h * w, device=dev)
+    filled = torch.zeros(h * w, dtype=torch.bool, device=dev)
     blocks = passes = 0
     holes = int(hole_fraction * h * w)
     foot = 0  # index in sizes of the pass's footprint: candidates lie further apart than it
@@ -708,7 +709,7 @@ def block_copy(
         cand = _candidates(ranks, filled.view(h, w), sizes[foot] - 1, periodic)
         # the sizes on offer not matched yet, as bits of a code per candidate
         need = ~matched[offer[0] :, cand]
-        code = (need.long() << torch.arange(len(offer))[:, None]).sum(0)
+        code = (need.long() << torch.arange(len(offer), device=dev)[:, None]).sum(0)
         for pattern in code.unique().tolist():
             ks = [offer[0] + k for k in range(len(offer)) if pattern >> k & 1]
             if ks:
@@ -727,7 +728,7 @@ def block_copy(
         cand, pick, s = cand[taken], pick[taken], s[taken]
         py, px = cand // w, cand % w
         big = int(s.max())
-        off = torch.arange(big) - big // 2  # offsets of the largest block, holding the others
+        off = torch.arange(big, device=dev) - big // 2  # offsets of the largest block, holding the others
         own = (off >= -(s[:, None] // 2)) & (off <= s[:, None] - 1 - s[:, None] // 2)
         axes = []
         for p, b, n, m in ((py, m_by, h, hr), (px, m_bx, w, wr)):

@@ -24,6 +24,7 @@ from . import __version__, hfs, hfs_solver
 from .btfsynth_methods import synthesize_btf
 from .config import BtfsynthConfig, SolverConfig
 from .configsets import auto_holdout, holdout_split, parse_configs
+from .conventions import to_device
 from .datasets import TruthBtf
 from .errors import BtfInputError
 from .io import read_exr, write_exr, write_image
@@ -191,24 +192,33 @@ class BtfsynthOutputs:
 
 
 def run(
-    inputs: BtfsynthInputs, bc: BtfsynthConfig, solver: SolverConfig, *, folder: Path, resume: bool
+    inputs: BtfsynthInputs,
+    bc: BtfsynthConfig,
+    solver: SolverConfig,
+    *,
+    folder: Path,
+    resume: bool,
+    device: torch.device | None = None,
 ) -> BtfsynthOutputs:
     """The BTF at the wanted configurations, written image by image into `folder` as it is made.
 
     Images already there (a killed or repeated run of the same config, `resume`) are read
     back, not made again. method auto: chosen by :func:`choose_method` (solver: its refit).
+    device: where the inputs are moved, once (None: the samples').
     """
-    recovered, samples = inputs.recovered, inputs.samples
+    device = inputs.samples.images.device if device is None else device
+    recovered, samples = to_device(inputs.recovered, device), to_device(inputs.samples, device)
+    synthesized = to_device(inputs.synthesized, device)
     if bc.mode == "synthesize":
-        if inputs.synthesized is None:
+        if synthesized is None:
             raise BtfInputError("btfsynth.mode=synthesize needs the heightsynth stage before it (or from_run)")
-        height, albedo = inputs.synthesized.height, inputs.synthesized.albedo
+        height, albedo = synthesized.height, synthesized.albedo
         if albedo is None:  # an exemplar file without albedo: the recovered mean colour, uniform
             albedo = recovered.albedo.mean((1, 2), keepdim=True).expand(-1, *height.shape)
         periodic = True
     else:  # reconstruct
         height, albedo, periodic = recovered.height, recovered.albedo, inputs.periodic
-    wanted = torch.deg2rad(inputs.targets_deg.double())
+    wanted = torch.deg2rad(inputs.targets_deg.double()).to(device)
     options = dict(
         height=height,
         albedo=albedo,
@@ -225,7 +235,7 @@ def run(
         options["rotate"] = False
         figures["rotate"] = "off: an object capture"
     names = sample_names(wanted, "exr")
-    todo = torch.tensor([not (resume and (folder / n).is_file()) for n in names], dtype=torch.bool)
+    todo = torch.tensor([not (resume and (folder / n).is_file()) for n in names], dtype=torch.bool, device=device)
     figures["resumed"] = int((~todo).sum())
     method, shading = bc.method, bc.shading
     t0 = time.perf_counter()
@@ -347,6 +357,8 @@ def score(
     ):
         return None
     names = outputs.names
+    # The images are read from their files: scored on the CPU.
+    truth_shadow = None if truth_shadow is None else truth_shadow.cpu()
     sums = dict.fromkeys(("sse", "ssim", "sse_shadow", "ssim_shadow", "shadow_values", "values"), 0.0)
     for start in range(0, len(names), SCORE_CHUNK):
         index = range(start, min(start + SCORE_CHUNK, len(names)))
@@ -388,7 +400,8 @@ def score_heldout(
     gap = (held.configs[:, None].double() - outputs.targets[None].double()).abs().amax(2)  # (held, targets)
     closest, at = gap.min(1) if gap.numel() else (torch.ones(len(held)), torch.zeros(len(held), dtype=torch.long))
     if folder is not None and bool((closest < 1e-6).all()):
-        predicted = torch.stack([read_exr(folder / outputs.names[i]) for i in at.tolist()]).clamp(0, 1)
+        images = [read_exr(folder / outputs.names[i]) for i in at.tolist()]
+        predicted = torch.stack(images).to(held.images.device).clamp(0, 1)
     else:
         predicted = synthesize_btf(
             held.configs,

@@ -195,7 +195,7 @@ def synthesize_btf(
     )
     bar = Progress(len(targets), desc="btfsynth", unit="image", enabled=progress)
     keep = write is None or economy
-    out = torch.empty(len(made) if keep else 0, c, *size)
+    out = torch.empty(len(made) if keep else 0, c, *size, device=images.device)
     for index, result in batches:
         if keep:
             out[index] = result
@@ -203,9 +203,9 @@ def synthesize_btf(
             write(index, result)
         bar.update(0 if economy else len(index))
     if economy:
-        full = torch.empty(0 if write else len(targets), c, *size)
+        full = torch.empty(0 if write else len(targets), c, *size, device=images.device)
         for start in range(0, len(targets), batch):
-            index = torch.arange(start, min(start + batch, len(targets)))
+            index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)
             turned = warp_reference(out[inverse[index]], rotation[index], mirrored[index], periodic=periodic)
             if write:
                 write(index, turned)
@@ -244,7 +244,11 @@ def _batches(
     c = images.shape[1]
     # The gray template carries the recovered albedo when known: the reference's gray holds
     # the albedo too, and a white template makes every albedo edge look like a mismatch.
-    template_albedo = torch.ones(1, *size) if albedo is None or method != "blockcopy" else to_gray(albedo.clamp_min(0))
+    template_albedo = (
+        torch.ones(1, *size, device=images.device)
+        if albedo is None or method != "blockcopy"
+        else to_gray(albedo.clamp_min(0))
+    )
     known = None
     if method in ("transfer", "residual"):  # the model at every sample and what is read of it, once
         model = render(height, albedo, sample_configs.to(torch.float32), brdf=brdf, normals=normals, boundary=boundary)
@@ -255,7 +259,7 @@ def _batches(
     fields = None if height is None else ShadowFields(height, planned=targets32, boundary=boundary)
     shadowing = {"shadow_method": shadow_method, "shadow_fields": fields}
     for start in range(0, len(targets), batch):
-        index = torch.arange(start, min(start + batch, len(targets)))
+        index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)
         if method in ("render", "transfer", "residual"):
             made = render(height, albedo, targets32[index], brdf=brdf, normals=normals, boundary=boundary, **shadowing)
             if method == "render":
@@ -290,7 +294,7 @@ def _batches(
             # A second channel of zero albedo renders the lobe alone, in the same march.
             both = render(
                 height,
-                torch.cat((template_albedo, torch.zeros(1, *size))),
+                torch.cat((template_albedo, template_albedo.new_zeros(1, *size))),
                 targets32[index],
                 brdf=brdf,
                 normals=normals,
@@ -299,7 +303,7 @@ def _batches(
             ).images
             templates = both[:, :1]
             glossy = both[:, 1:] if shading == "template" and brdf.specular > 0 else None
-        out = torch.empty(len(index), c, *size)
+        out = torch.empty(len(index), c, *size, device=images.device)
         for j, m in enumerate(index.tolist()):
             warped = warp_reference(images[refs.index[m]], refs.rotation[m], refs.mirrored[m], periodic=periodic)
             if method == "blockcopy":

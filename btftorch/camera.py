@@ -34,15 +34,18 @@ class Camera:
     width: float = 2.0
 
     def __post_init__(self):
+        # The checks of Python numbers: on the CPU, whatever torch's default device.
         for name in ("position", "look_at", "up"):
-            value = torch.as_tensor(getattr(self, name), dtype=torch.float64)
+            value = torch.as_tensor(getattr(self, name), dtype=torch.float64, device="cpu")
             if value.shape != (3,) or not torch.isfinite(value).all():
                 raise BtfInputError(f"Camera: {name} must be 3 finite numbers, got {getattr(self, name)!r}")
-        forward = torch.tensor(self.look_at, dtype=torch.float64) - torch.tensor(self.position, dtype=torch.float64)
+        forward = torch.tensor(self.look_at, dtype=torch.float64, device="cpu") - torch.tensor(
+            self.position, dtype=torch.float64, device="cpu"
+        )
         if forward.norm() == 0:
             raise BtfInputError("Camera: look_at must differ from position")
         if (
-            torch.linalg.cross(forward, torch.tensor(self.up, dtype=torch.float64)).norm()
+            torch.linalg.cross(forward, torch.tensor(self.up, dtype=torch.float64, device="cpu")).norm()
             < _MIN_UP_ACROSS * forward.norm()
         ):
             raise BtfInputError("Camera: up must not be parallel to the view direction")
@@ -58,8 +61,11 @@ def check_size(size) -> tuple[int, int]:
     return int(size[0]), int(size[1])
 
 
-def camera_rays(camera: Camera, *, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Origins and unit directions (H * W, 3) float64 of the rays through the pixel centres.
+def camera_rays(
+    camera: Camera, *, size: tuple[int, int], device: torch.device | str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Origins and unit directions (H * W, 3) float64 of the rays through the pixel centres,
+    on `device`.
 
     Row-major pixels, row 0 at the top of the image (along `up`), column 0 at the left.
 
@@ -68,12 +74,13 @@ def camera_rays(camera: Camera, *, size: tuple[int, int]) -> tuple[torch.Tensor,
     ([-0.5, 0.5, 3.0], [0.0, 0.0, -1.0])
     """
     rows, cols = check_size(size)
-    pos = torch.tensor(camera.position, dtype=torch.float64)
-    forward = F.normalize(torch.tensor(camera.look_at, dtype=torch.float64) - pos, dim=0)
-    right = F.normalize(torch.linalg.cross(forward, torch.tensor(camera.up, dtype=torch.float64)), dim=0)
+    f64 = {"dtype": torch.float64, "device": device}
+    pos = torch.tensor(camera.position, **f64)
+    forward = F.normalize(torch.tensor(camera.look_at, **f64) - pos, dim=0)
+    right = F.normalize(torch.linalg.cross(forward, torch.tensor(camera.up, **f64)), dim=0)
     up = torch.linalg.cross(right, forward)
-    x = ((torch.arange(cols, dtype=torch.float64) + 0.5) / cols * 2 - 1)[None, :].expand(rows, cols).reshape(-1, 1)
-    y = (1 - (torch.arange(rows, dtype=torch.float64) + 0.5) / rows * 2)[:, None].expand(rows, cols).reshape(-1, 1)
+    x = ((torch.arange(cols, **f64) + 0.5) / cols * 2 - 1)[None, :].expand(rows, cols).reshape(-1, 1)
+    y = (1 - (torch.arange(rows, **f64) + 0.5) / rows * 2)[:, None].expand(rows, cols).reshape(-1, 1)
     if camera.orthographic:
         half_w = camera.width / 2
         origins = pos + x * half_w * right + y * (half_w * rows / cols) * up
@@ -83,8 +90,8 @@ def camera_rays(camera: Camera, *, size: tuple[int, int]) -> tuple[torch.Tensor,
     return pos.expand_as(directions).clone(), directions
 
 
-def light_direction(light_dir) -> torch.Tensor:
-    light = torch.as_tensor(light_dir, dtype=torch.float64)
+def light_direction(light_dir, device: torch.device | str = "cpu") -> torch.Tensor:
+    light = torch.as_tensor(light_dir, dtype=torch.float64, device=device)
     if light.shape != (3,) or not torch.isfinite(light).all() or light.norm() == 0:
         raise BtfInputError(f"light_dir must be 3 finite numbers, not all zero, got {light_dir!r}")
     return light / light.norm()

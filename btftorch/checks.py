@@ -19,6 +19,7 @@ from dataclasses import fields, is_dataclass
 from enum import Enum
 from pathlib import Path
 
+import torch
 from omegaconf import MISSING
 
 from . import config as schemas
@@ -194,6 +195,9 @@ def _ranges(cfg: Config) -> list[str]:
         if twice:
             p.append(f"stages lists {', '.join(twice)} more than once: {[str(s) for s in cfg.stages]}")
     p += _integer("threads", cfg.threads, 0)
+    p += _choice("device", cfg.device, schemas.Device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        p.append("device=cuda: torch sees no CUDA device here (device=auto or device=cpu runs on the CPU)")
     p += _flag("resume", cfg.resume) + _flag("overwrite", cfg.overwrite)
     return p
 

@@ -34,6 +34,12 @@ class SamplingKind(Choice):
     ubo81 = "ubo81"
 
 
+class Device(Choice):
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
 class Boundary(Choice):
     periodic = "periodic"
     clamp = "clamp"
@@ -405,6 +411,7 @@ class Config:
     stages: List[Stage] = field(default_factory=lambda: [Stage.dataset, Stage.hfs, Stage.btfsynth])
     from_run: Optional[str] = None
     threads: int = 0
+    device: Device = Device.auto
     resume: bool = True
     overwrite: bool = False
     suite: SuiteConfig = field(default_factory=SuiteConfig)

@@ -5,7 +5,9 @@ The ``configs`` specification (:func:`parse_configs`) names a set wherever a sta
 the UBO2003 81 x 81 set (:func:`ubo81_configs`), a subset of it spread over lights and views
 (:func:`ubo81_subset`), or a JSON or CSV file. The sparse capture configurations of a
 synthetic dataset (:func:`sample_configs`: random, RTI-like, or drawn from the UBO set) and
-their calibration error (:func:`perturb_lights`) are made here too.
+their calibration error (:func:`perturb_lights`) are made here too. Sets are made on the
+CPU, whatever torch's default device (from Python numbers and seeded CPU generators: a seed
+makes the same set everywhere); a stage moves them to its device.
 """
 
 from __future__ import annotations
@@ -67,9 +69,9 @@ def ubo81_subset(stride: int) -> torch.Tensor:
     """
     count = -(-UBO81_CONFIGS // stride)
     if stride % 3:  # 81 = 3^4: a stride prime to 3 is prime to 81
-        return torch.arange(0, UBO81_CONFIGS, stride)
+        return torch.arange(0, UBO81_CONFIGS, stride, device="cpu")
     for step in (stride + 1, stride - 1):
-        index = (torch.arange(count) * step) % UBO81_CONFIGS
+        index = (torch.arange(count, device="cpu") * step) % UBO81_CONFIGS
         if step > 0 and _covers(index):
             return index
     raise AssertionError(f"no spread step next to {stride}")  # every stride up to 6561 has one (tests)
@@ -106,7 +108,7 @@ def parse_configs(spec: str, *, key: str = "configs") -> torch.Tensor:
     if not path.is_file():
         raise BtfInputError(f"{key}: configuration file '{spec}' does not exist")
     rows = _read_config_rows(path, key)
-    configs = torch.tensor(rows, dtype=torch.float64)
+    configs = torch.tensor(rows, dtype=torch.float64, device="cpu")
     try:
         check_config_degrees(configs, f"{key}: {path}")
     except ValueError as err:
@@ -183,8 +185,10 @@ def random_configs(
 
     def cap(n, max_theta):
         cos_min = math.cos(math.radians(max_theta))
-        cos_t = 1 - torch.rand(n, generator=gen, dtype=torch.float64) * (1 - cos_min)
-        return torch.rad2deg(torch.acos(cos_t)), torch.rand(n, generator=gen, dtype=torch.float64) * 360
+        cos_t = 1 - torch.rand(n, generator=gen, dtype=torch.float64, device=gen.device) * (1 - cos_min)
+        return torch.rad2deg(torch.acos(cos_t)), torch.rand(
+            n, generator=gen, dtype=torch.float64, device=gen.device
+        ) * 360
 
     tl, pl = cap(count, max_theta_l)
     tv, pv = cap(count, max_theta_v)
@@ -208,7 +212,9 @@ def perturb_lights(configs: torch.Tensor, degrees: float, *, seed: int) -> torch
         return configs
     g = torch.Generator().manual_seed(seed)
     light, _ = config_directions(configs.double())
-    axis = torch.linalg.cross(light, torch.randn(light.shape, generator=g, dtype=torch.float64))
+    # drawn on the CPU, where the generator is: a seed perturbs alike on every device
+    noise = torch.randn(light.shape, generator=g, dtype=torch.float64, device=g.device).to(light.device)
+    axis = torch.linalg.cross(light, noise)
     axis = axis / axis.norm(dim=1, keepdim=True)
     a = math.radians(degrees)
     rotated = light * math.cos(a) + torch.linalg.cross(axis, light) * math.sin(a)  # axis is perpendicular
@@ -238,7 +244,7 @@ def sample_configs(
         full = full[(full[:, 0] <= max_theta_l) & (full[:, 2] <= max_theta_v)]
         if count > len(full):
             raise BtfInputError(f"{key}.count={count} exceeds the {len(full)} ubo81 configurations in range")
-        pick = torch.randperm(len(full), generator=torch.Generator().manual_seed(seed))[:count]
+        pick = torch.randperm(len(full), generator=torch.Generator().manual_seed(seed), device="cpu")[:count]
         return full[pick.sort().values]
     raise BtfInputError(f"{key}.kind must be one of random, rti, ubo81; got '{kind}'")
 
@@ -274,7 +280,7 @@ def holdout_split(configs: torch.Tensor, count: int) -> tuple[torch.Tensor, torc
     n = len(configs)
     if n < 3 or count < 1:
         raise BtfInputError(f"btfsynth.method=auto needs at least 3 samples and holdout >= 1, got {n} and {count}")
-    held = torch.linspace(0, n - 1, min(count, n - 2)).round().long().unique()
-    keep = torch.ones(n, dtype=torch.bool)
+    held = torch.linspace(0, n - 1, min(count, n - 2), device=configs.device).round().long().unique()
+    keep = torch.ones(n, dtype=torch.bool, device=configs.device)
     keep[held] = False
     return keep.nonzero().squeeze(1), held

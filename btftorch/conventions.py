@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import fields, replace
 
 import torch
 
@@ -100,7 +101,7 @@ def parse_angle_name(relpath: str) -> dict[str, float] | None:
 def ubo81_degrees() -> torch.Tensor:
     """The 81 UBO2003 directions as (81, 2) [theta, phi] in degrees, ring by ring."""
     rows = [(t, 360.0 * k / n) for t, n in UBO81_RINGS for k in range(n)]
-    return torch.tensor(rows, dtype=torch.float64)
+    return torch.tensor(rows, dtype=torch.float64, device="cpu")
 
 
 def check_config_degrees(configs: torch.Tensor, where: str) -> None:
@@ -113,3 +114,27 @@ def check_config_degrees(configs: torch.Tensor, where: str) -> None:
     if (thetas < 0).any() or (thetas >= 90).any():
         bad = thetas[(thetas < 0) | (thetas >= 90)][0].item()
         raise ValueError(f"{where}: theta must be in [0, 90) degrees, got {bad:g}")
+
+
+def resolve_device(setting: str = "auto") -> torch.device:
+    """The torch device of the `device` setting: "auto" is CUDA when torch sees a GPU, else the
+    CPU; "cpu" and "cuda" are themselves (checks.check_config refuses cuda without a GPU)."""
+    if setting == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(str(setting))
+
+
+def to_device(value, device: torch.device | str | None):
+    """A tensor, or a dataclass with its tensor fields, on `device`: moved once, where a stage
+    takes its inputs. `value` itself where device is None or every tensor is there already."""
+    if device is None or value is None:
+        return value
+    device = torch.device(device)
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    moved = {
+        f.name: getattr(value, f.name).to(device)
+        for f in fields(value)
+        if isinstance(getattr(value, f.name), torch.Tensor) and getattr(value, f.name).device != device
+    }
+    return replace(value, **moved) if moved else value

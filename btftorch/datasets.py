@@ -23,6 +23,7 @@ from .brdf import Brdf
 from .checks import check_captures
 from .config import FolderDataset, HeightmapDataset, OutputConfig, RenderConfig, SyntheticDataset
 from .configsets import holdout_split, perturb_lights, sample_configs
+from .conventions import to_device
 from .errors import BtfInputError
 from .formats import read_capture
 from .geometry import config_directions, group_by_view, spread_subset
@@ -108,10 +109,11 @@ def truth_images(
         return made.images, made.shadow if shadow else None
     from .oracle import ALL_BOUNCES, DIRECT_LIGHT, render_mitsuba  # noqa: PLC0415 - optional: mitsuba loads only for an oracle truth
 
+    # Mitsuba takes numpy arrays: it renders from the CPU, and its images join the device once.
     images = render_mitsuba(
-        truth.height,
-        truth.albedo,
-        configs,
+        truth.height.cpu(),
+        truth.albedo.cpu(),
+        configs.cpu(),
         spp=truth.oracle.spp,
         max_depth=ALL_BOUNCES if truth.oracle.interreflection else DIRECT_LIGHT,
         seed=truth.oracle.seed,
@@ -120,7 +122,7 @@ def truth_images(
         periodic=truth.boundary == "periodic",
         variant=truth.oracle.variant,
         progress=progress,
-    )
+    ).to(truth.height.device)
     return images, ours().shadow if shadow else None
 
 
@@ -173,9 +175,9 @@ def cast_shadow(
 ) -> torch.Tensor:
     """Where a height map (H, W) lies in cast shadow (N, H, W) bool at configs (N, 4) radians,
     by :func:`btftorch.render.render`'s test, a chunk of configurations at a time."""
-    shadow = torch.zeros(len(configs), *height.shape, dtype=torch.bool)
+    shadow = torch.zeros(len(configs), *height.shape, dtype=torch.bool, device=height.device)
     order, per_chunk = group_by_view(configs)[1], max(1, chunk_pixels // height.numel())
-    white = torch.ones(1, *height.shape)
+    white = torch.ones(1, *height.shape, device=height.device)
     for first in range(0, len(configs), per_chunk):
         idx = order[first : first + per_chunk]
         shadow[idx] = render(height, white, configs[idx], boundary=boundary, **render_options).shadow
@@ -197,8 +199,8 @@ def write_truth_btf(
     leaves none claiming missing files. resume: images already in `folder` are kept, only
     their cast shadow is found again. Returns the BTF and its cast shadow (M, H, W) bool."""
     names = sample_names(configs, "exr")
-    present = torch.tensor([resume and (folder / n).is_file() for n in names], dtype=torch.bool)
-    shadow = torch.zeros(len(names), *truth.height.shape, dtype=torch.bool)
+    present = torch.tensor([resume and (folder / n).is_file() for n in names], dtype=torch.bool, device=configs.device)
+    shadow = torch.zeros(len(names), *truth.height.shape, dtype=torch.bool, device=truth.height.device)
     order, per_chunk = group_by_view(configs)[1], max(1, chunk_pixels // truth.height.numel())
     bar = Progress(len(names), desc="ground truth", unit="image", enabled=True)
     for first in range(0, len(names), per_chunk):
@@ -222,10 +224,11 @@ def render_samples(
 
     render_options go to :func:`btftorch.render.render` (method, interpolation, compiled, ...).
     """
-    images = truth_images(truth, torch.deg2rad(configs_deg), shadow=False, **render_options)[0]
+    configs = torch.deg2rad(configs_deg).to(truth.height.device)
+    images = truth_images(truth, configs, shadow=False, **render_options)[0]
     if noise > 0:
         images = procedural.add_noise(images, sigma=noise, seed=seed)
-    return SampleSet(images=images, configs=torch.deg2rad(configs_deg))
+    return SampleSet(images=images, configs=configs)
 
 
 def synthetic_truth(
@@ -312,7 +315,7 @@ def spread_lights(configs: torch.Tensor, count: int, *, seed: int) -> tuple[torc
     if isinstance(count, bool) or not isinstance(count, int) or not 3 <= count <= n:
         raise BtfInputError(f"dataset.lights must be a whole number in [3, {n}] (the captures), got {count!r}")
     kept = spread_subset(config_directions(configs.to(torch.float64))[0], count, seed=seed)
-    held = torch.ones(n, dtype=torch.bool)
+    held = torch.ones(n, dtype=torch.bool, device=configs.device)
     held[kept] = False
     return kept, held.nonzero().squeeze(1)
 
@@ -400,14 +403,22 @@ def missing_renderer(ds: DatasetConfig) -> str | None:
 
 
 def build_dataset(
-    ds: DatasetConfig, *, configs_deg: torch.Tensor | None = None, render_cfg: RenderConfig | None = None
+    ds: DatasetConfig,
+    *,
+    configs_deg: torch.Tensor | None = None,
+    render_cfg: RenderConfig | None = None,
+    device: torch.device | None = None,
 ) -> Dataset:
     """The Dataset a dataset config describes (synthetic, heightmap or folder); configs_deg:
-    the configurations the ground truth will be rendered at too (for the compile decision)."""
+    the configurations the ground truth will be rendered at too (for the compile decision);
+    device: where its tensors go (the maps are made or read on the CPU, then moved once);
+    None: the CPU."""
     if ds.kind == "folder":
-        return folder_dataset(
+        data = folder_dataset(
             ds.path, mask=ds.mask, isotropic=ds.isotropic, downsample=ds.downsample, capture=ds.capture
         )
+        data.samples, data.normals_truth = to_device(data.samples, device), to_device(data.normals_truth, device)
+        return data
     brdf = Brdf(specular=ds.brdf.specular, roughness=ds.brdf.roughness)
     if ds.kind == "synthetic":
         truth = synthetic_truth(
@@ -426,6 +437,7 @@ def build_dataset(
         truth.oracle = Oracle(
             spp=ds.spp, interreflection=ds.interreflection, seed=ds.seed, variant=str(ds.mitsuba_variant)
         )
+    truth = to_device(truth, device)
     s = ds.samples
     sample_deg = sample_configs(s.kind, s.count, seed=s.seed, max_theta_l=s.max_theta_l, max_theta_v=s.max_theta_v)
     pixels = truth.height.numel() * (len(sample_deg) + (0 if configs_deg is None else len(configs_deg)))
@@ -456,13 +468,18 @@ class DatasetOutputs:
 
 
 def run(
-    ds: DatasetConfig, render_cfg: RenderConfig, *, truth_configs_deg: torch.Tensor | None = None
+    ds: DatasetConfig,
+    render_cfg: RenderConfig,
+    *,
+    truth_configs_deg: torch.Tensor | None = None,
+    device: torch.device | None = None,
 ) -> DatasetOutputs:
     """Make or read the samples; where the dataset has a ground truth and truth_configs_deg
     (N, 4) degrees are given, the truth is to be rendered there, as :func:`write_outputs`
-    writes it (streamed: a dense BTF need not fit in memory)."""
+    writes it (streamed: a dense BTF need not fit in memory). device: where the samples and
+    the truth are (None: the CPU)."""
     t0 = time.perf_counter()
-    data = build_dataset(ds, configs_deg=truth_configs_deg, render_cfg=render_cfg)
+    data = build_dataset(ds, configs_deg=truth_configs_deg, render_cfg=render_cfg, device=device)
     warnings = []
     if ds.kind == "folder":
         warnings = data.samples.meta.get("read_warnings", []) + check_captures(data.samples, ds.path)
@@ -493,7 +510,7 @@ def run(
     if warnings:
         figures["warnings"] = warnings
     if data.truth is not None and truth_configs_deg is not None:
-        outputs.truth_configs = torch.deg2rad(truth_configs_deg)
+        outputs.truth_configs = torch.deg2rad(truth_configs_deg).to(data.truth.height.device)
         outputs.truth_options = render_options(render_cfg, data.truth.height.numel() * len(truth_configs_deg))
         figures["ground_truth_configs"] = len(truth_configs_deg)
     return outputs
@@ -507,9 +524,10 @@ def write_outputs(
     (:func:`write_truth_btf`; resume: keeping the images a killed run left), and set in
     `outputs` (truth_btf on disk, truth_shadow in memory) with its time in the figures."""
     data = outputs.data
+    samples = to_device(data.samples, "cpu")  # files are written from the CPU
     provenance = {"btftorch": __version__, "dataset": asdict(ds) if is_dataclass(ds) else dict(ds)}
     if ds.kind != "folder":
-        write_sampleset(out / "samples", data.samples, ext=oc.sample_ext, bits=oc.bits, meta={"provenance": provenance})
+        write_sampleset(out / "samples", samples, ext=oc.sample_ext, bits=oc.bits, meta={"provenance": provenance})
     if outputs.truth_configs is not None:
         truth, gt = data.truth, out / "ground_truth"
         write_height(gt / "height.exr", truth.height)
@@ -541,7 +559,7 @@ def write_outputs(
                 )
             )
     if oc.contact_sheet:
-        s = data.samples
+        s = samples
         contact_sheet(
             out / "contact_sheet.png",
             s.images,

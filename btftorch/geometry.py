@@ -51,7 +51,7 @@ def group_by_view(configs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def rotate_configs(configs: torch.Tensor, r: torch.Tensor | float) -> torch.Tensor:
     """Configurations rotated by r (radians, broadcast over rows) about the normal."""
     out = configs.clone()
-    r = torch.as_tensor(r, dtype=configs.dtype)
+    r = torch.as_tensor(r, dtype=configs.dtype, device=configs.device)
     out[..., 1] = torch.remainder(configs[..., 1] + r, TWO_PI)
     out[..., 3] = torch.remainder(configs[..., 3] + r, TWO_PI)
     return out
@@ -133,7 +133,7 @@ def spread_subset(directions: torch.Tensor, count: int, *, seed: int = 0) -> tor
     if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= n:
         raise BtfInputError(f"the number of directions to pick must be an integer in [1, {n}], got {count!r}")
     unit = directions.double() / directions.double().norm(dim=1, keepdim=True)
-    first = int(torch.randint(n, (1,), generator=torch.Generator().manual_seed(seed)))
+    first = int(torch.randint(n, (1,), generator=torch.Generator().manual_seed(seed), device="cpu"))
     chosen = [first]
     nearest = (unit @ unit[first]).clamp(-1, 1)  # cosine to the nearest chosen direction
     for _ in range(count - 1):
@@ -141,4 +141,4 @@ def spread_subset(directions: torch.Tensor, count: int, *, seed: int = 0) -> tor
         pick = int(torch.argmin(nearest))
         chosen.append(pick)
         nearest = torch.maximum(nearest, (unit @ unit[pick]).clamp(-1, 1))
-    return torch.tensor(chosen)
+    return torch.tensor(chosen, device=directions.device)

@@ -120,7 +120,7 @@ def bicubic(field: torch.Tensor, col: torch.Tensor, row: torch.Tensor) -> torch.
     rows_h, cols_w, k = field.shape
     cf, rf, a, b = _cell(col, row, (rows_h, cols_w))
     c0, r0 = cf.to(torch.int64), rf.to(torch.int64)
-    taps = torch.arange(-1, 3)
+    taps = torch.arange(-1, 3, device=col.device)
     cols = (c0[:, None] + taps) % cols_w
     rows = (r0[:, None] + taps) % rows_h
     values = field.reshape(-1, k)[rows[:, :, None] * cols_w + cols[:, None, :]]  # (R, 4, 4, K)
@@ -129,7 +129,7 @@ def bicubic(field: torch.Tensor, col: torch.Tensor, row: torch.Tensor) -> torch.
 
 def _refine_axis(x: torch.Tensor, scale: int, dim: int) -> torch.Tensor:
     taps = torch.stack([torch.roll(x, -k, dims=dim) for k in (-1, 0, 1, 2)], dim=-1)
-    weights = catmull_rom(torch.arange(scale, dtype=x.dtype) / scale)  # (scale, 4)
+    weights = catmull_rom(torch.arange(scale, dtype=x.dtype, device=x.device) / scale)  # (scale, 4)
     # (..., n, ..., scale) -> (..., n, scale, ...): fine index = scale * i + phase.
     fine = torch.einsum("...k,sk->...s", taps, weights).movedim(-1, x.ndim + dim + 1)
     shape = list(x.shape)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from .config import HeightsynthConfig
+from .conventions import to_device
 from .errors import BtfInputError
 from .heightsynth_sampler import Synthesis, check_int, check_map, check_number, synthesize_height
 from .io import read_albedo, read_height, write_albedo, write_height
@@ -142,8 +143,11 @@ class HeightsynthOutputs:
     figures: dict
 
 
-def run(hc: HeightsynthConfig, recovered: HfsResult | None = None) -> HeightsynthOutputs:
-    """Grow a new height map (and albedo) from heightsynth.exemplar, else from the recovered height."""
+def run(
+    hc: HeightsynthConfig, recovered: HfsResult | None = None, *, device: torch.device | None = None
+) -> HeightsynthOutputs:
+    """Grow a new height map (and albedo) from heightsynth.exemplar, else from the recovered
+    height, on `device` (None: the exemplar's; a file's is read on the CPU)."""
     albedo = None
     if hc.exemplar:
         exemplar = read_height(hc.exemplar)
@@ -156,6 +160,7 @@ def run(hc: HeightsynthConfig, recovered: HfsResult | None = None) -> Heightsynt
         source = "recovered height (stage hfs)"
     else:
         raise BtfInputError("stages: 'heightsynth' needs heightsynth.exemplar=PATH or the 'hfs' stage before it")
+    exemplar, albedo = to_device(exemplar, device), to_device(albedo, device)
     t0 = time.perf_counter()
     result = synthesize_height(
         exemplar,
@@ -198,12 +203,13 @@ def score(outputs: HeightsynthOutputs) -> dict:
 
 def write_outputs(folder: Path, outputs: HeightsynthOutputs, hc: HeightsynthConfig) -> None:
     """The new height (and albedo) and a picture of it beside its exemplar, into `folder`."""
-    write_height(folder / "height_synth.exr", outputs.surface.height)
-    if outputs.surface.albedo is not None:
-        write_albedo(folder / "albedo_synth.exr", outputs.surface.albedo)
+    surface = to_device(outputs.surface, "cpu")  # files are written from the CPU
+    write_height(folder / "height_synth.exr", surface.height)
+    if surface.albedo is not None:
+        write_albedo(folder / "albedo_synth.exr", surface.albedo)
     height_panels(
         folder / "exemplar_vs_synth.png",
-        [outputs.exemplar, outputs.synthesis.height],
+        [outputs.exemplar.cpu(), outputs.synthesis.height.cpu()],
         ["exemplar", "synthesized"],
         title=f"heightsynth ({hc.method}, patch {hc.patch}, seed {hc.seed}); one height scale",
     )

@@ -161,8 +161,8 @@ def _gaussian_stack(features: torch.Tensor, levels: int) -> list[torch.Tensor]:
     _, h, w = features.shape
     spec = torch.fft.rfft2(features.double())
     f2 = (
-        torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
-        + torch.fft.rfftfreq(w, dtype=torch.float64)[None, :] ** 2
+        torch.fft.fftfreq(h, dtype=torch.float64, device=features.device)[:, None] ** 2
+        + torch.fft.rfftfreq(w, dtype=torch.float64, device=features.device)[None, :] ** 2
     )
     stack = [features]
     for lev in range(1, levels):
@@ -172,12 +172,12 @@ def _gaussian_stack(features: torch.Tensor, levels: int) -> list[torch.Tensor]:
     return stack
 
 
-def _window(patch: int, sigma: float, channels: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _window(patch: int, sigma: float, channels: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Offsets (patch^2, 2) of a square neighbourhood and the square roots of its Gaussian
     weights, repeated per channel (channels * patch^2,), so a plain SSD of weighted
     vectors is the Gaussian-weighted SSD."""
     r = patch // 2
-    k = torch.arange(-r, r + 1)
+    k = torch.arange(-r, r + 1, device=device)
     offs = torch.stack(torch.meshgrid(k, k, indexing="ij"), dim=-1).reshape(-1, 2)
     g = torch.exp(-(offs.square().sum(1).float()) / (2.0 * sigma**2))
     return offs, g.sqrt().repeat(channels)
@@ -190,7 +190,7 @@ def _exemplar_vectors(
     samples ``spacing`` texels apart (wrapped); with ``dims``, projected onto their first
     principal components (returned as (c patch^2, dims), else None)."""
     _, h, w = level.shape
-    ey, ex = torch.arange(h).repeat_interleave(w), torch.arange(w).repeat(h)
+    ey, ex = torch.arange(h, device=level.device).repeat_interleave(w), torch.arange(w, device=level.device).repeat(h)
     rows = (ey[:, None] + spacing * offs[None, :, 0]) % h
     cols = (ex[:, None] + spacing * offs[None, :, 1]) % w
     vec = level[:, rows, cols].permute(1, 0, 2).reshape(h * w, -1) * weights
@@ -232,13 +232,20 @@ def _output_vectors(
     return vec if proj is None else vec @ proj
 
 
+def _randint(gen: torch.Generator, low: int, high: int, shape, device: torch.device) -> torch.Tensor:
+    """torch.randint drawn by the CPU generator `gen`, put on `device`: a seed makes the
+    same numbers on every device."""
+    return torch.randint(low, high, shape, generator=gen, device=gen.device).to(device)
+
+
 def _pick(ok: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Column (B,) drawn uniformly among the True entries of each row of ok (B, M); every row
     has one. Only the True entries are visited, not a random number per entry."""
     rows, cols = ok.nonzero(as_tuple=True)  # row-major: each row's entries are contiguous
     count = torch.bincount(rows, minlength=ok.shape[0])
     start = count.cumsum(0) - count
-    draw = (torch.rand(ok.shape[0], generator=gen, dtype=torch.float64) * count).long()
+    draw = torch.rand(ok.shape[0], generator=gen, dtype=torch.float64, device=gen.device).to(ok.device)
+    draw = (draw * count).long()
     return cols[start + torch.minimum(draw, count - 1)]
 
 
@@ -267,7 +274,7 @@ def _search_candidates(
 def _unique(cand: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """``valid`` (B, K) with repeated candidates of a row cleared (but one), so that the
     random choice is uniform over distinct exemplar texels."""
-    col = torch.arange(cand.shape[1])
+    col = torch.arange(cand.shape[1], device=cand.device)
     key = torch.where(valid, cand, -1 - col)  # invalid entries never equal anything
     key, order = key.sort(dim=1)
     dup = torch.zeros_like(valid)
@@ -295,19 +302,19 @@ def _coherence_sets(
     """
     h, w = shape
     n = h * w
-    ids = torch.arange(n)
+    ids = torch.arange(n, device=vec.device)
     if k == 1:
         return ids[:, None]
     m = k - 1
     ey, ex = ids // w, ids % w
-    cur = warm[:, 1:].clone() if warm is not None else torch.randint(n, (n, m), generator=gen)
+    cur = warm[:, 1:].clone() if warm is not None else _randint(gen, 0, n, (n, m), vec.device)
     step = max(1, chunk // (6 * m * vec.shape[1]))
     for jump in _SET_JUMPS_WARM if warm is not None else _SET_JUMPS_COLD:
         offers = [cur]
         for dy, dx in ((jump, 0), (-jump, 0), (0, jump), (0, -jump)):
             other = cur[((ey + dy) % h) * w + (ex + dx) % w]
             offers.append(((other // w - dy) % h) * w + (other % w - dx) % w)
-        offers.append(torch.randint(n, (n, m), generator=gen))
+        offers.append(_randint(gen, 0, n, (n, m), vec.device))
         cand = torch.cat(offers, dim=1)
         dy = (cand // w - ey[:, None]).abs()
         dx = (cand % w - ex[:, None]).abs()
@@ -337,7 +344,7 @@ def _coherent_candidates(
     (``spacing`` exemplar texels per grid step), plus random texels."""
     h, w = shape
     _, ny, nx = src.shape
-    k = torch.arange(-1, 2)
+    k = torch.arange(-1, 2, device=src.device)
     oy, ox = k.repeat_interleave(3), k.repeat(3)
     qy, qx = ys[:, None] + oy, xs[:, None] + ox
     if periodic:
@@ -350,13 +357,15 @@ def _coherent_candidates(
     sx = (src[1, qy, qx] - spacing * ox) % w
     cand = sets[sy * w + sx].flatten(1)
     valid = inside.repeat_interleave(sets.shape[1], dim=1)
-    rnd = torch.randint(h * w, (ys.numel(), n_random), generator=gen)
+    rnd = _randint(gen, 0, h * w, (ys.numel(), n_random), src.device)
     cand = torch.cat((cand, rnd), dim=1)
     valid = torch.cat((valid, torch.ones_like(rnd, dtype=torch.bool)), dim=1)
     return cand, _unique(cand, valid)
 
 
-def _block_start(grid: tuple[int, int], spacing: int, shape: tuple[int, int], gen: torch.Generator) -> torch.Tensor:
+def _block_start(
+    grid: tuple[int, int], spacing: int, shape: tuple[int, int], gen: torch.Generator, device: torch.device
+) -> torch.Tensor:
     """Source map (2, ny, nx) of the coarsest level: square blocks of _START_BLOCK of the
     exemplar's smaller side, each a verbatim copy from a random place.
 
@@ -368,11 +377,12 @@ def _block_start(grid: tuple[int, int], spacing: int, shape: tuple[int, int], ge
     h, w = shape
     side = max(1, round(_START_BLOCK * min(h, w) / spacing))
     ny, nx = grid
-    by, bx = torch.arange(ny) // side, torch.arange(nx) // side
-    oy = torch.randint(h, (int(by[-1]) + 1, int(bx[-1]) + 1), generator=gen)
-    ox = torch.randint(w, oy.shape, generator=gen)
-    sy = (oy[by][:, bx] + spacing * (torch.arange(ny) % side)[:, None]) % h
-    sx = (ox[by][:, bx] + spacing * (torch.arange(nx) % side)[None, :]) % w
+    rows, cols = torch.arange(ny, device=device), torch.arange(nx, device=device)
+    by, bx = rows // side, cols // side
+    oy = _randint(gen, 0, h, (int(by[-1]) + 1, int(bx[-1]) + 1), device)
+    ox = _randint(gen, 0, w, oy.shape, device)
+    sy = (oy[by][:, bx] + spacing * (rows % side)[:, None]) % h
+    sx = (ox[by][:, bx] + spacing * (cols % side)[None, :]) % w
     return torch.stack((sy, sx))
 
 
@@ -384,7 +394,7 @@ def _upsample(src: torch.Tensor, fine: tuple[int, int], size: tuple[int, int], s
     _, cy, cx = src.shape
     out = []
     for n_f, n_c, length, period in zip(fine, (cy, cx), size, shape):
-        child = torch.arange(n_f)
+        child = torch.arange(n_f, device=src.device)
         parent = child * n_c // n_f
         shift = torch.round(child * (length / n_f) - parent * (length / n_c)).long()
         out.append((parent, shift, period))
@@ -479,13 +489,13 @@ def synthesize_height(
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise BtfInputError(f"seed must be an int, got {seed!r}")
     chunk = check_int("chunk", chunk, 1)
-    channels, scale = ex[None], torch.ones(1)
+    channels, scale = ex[None], torch.ones(1, device=ex.device)
     if extra is not None:
         extra = check_map("extra", extra, 3)
         if tuple(extra.shape[1:]) != (he, we):
             raise BtfInputError(f"extra must be (C, {he}, {we}) like the exemplar, got {tuple(extra.shape)}")
         channels = torch.cat((channels, extra))
-        scale = torch.cat((scale, torch.full((extra.shape[0],), extra_weight)))
+        scale = torch.cat((scale, torch.full((extra.shape[0],), extra_weight, device=ex.device)))
     # centred, unit-std features: a constant channel becomes 0 (matching ignores it) and the
     # expanded SSD of the exhaustive search does not cancel large values
     centred = channels - channels.mean(dim=(1, 2), keepdim=True)
@@ -496,9 +506,9 @@ def synthesize_height(
     gen = torch.Generator().manual_seed(seed)
     n_ex = he * we
     stack = _gaussian_stack(feats, levels)
-    offs, weights = _window(patch, sigma, feats.shape[0])
+    offs, weights = _window(patch, sigma, feats.shape[0], ex.device)
     grids = [(max(1, round(out_h / 2**lev)), max(1, round(out_w / 2**lev))) for lev in range(levels)]
-    src = _block_start(grids[-1], 2 ** (levels - 1), (he, we), gen)
+    src = _block_start(grids[-1], 2 ** (levels - 1), (he, we), gen, ex.device)
     sets = None
     for lev in reversed(range(levels)):  # coarse to fine
         spacing = 2**lev
@@ -507,8 +517,8 @@ def synthesize_height(
             src = _upsample(src, (ny, nx), (out_h, out_w), (he, we))
             amp = int(round(jitter * spacing)) if lev > 0 else 0
             if amp > 0:
-                move = torch.randint(-amp, amp + 1, src.shape, generator=gen)
-                src = (src + move) % torch.tensor([he, we]).view(2, 1, 1)
+                move = _randint(gen, -amp, amp + 1, src.shape, src.device)
+                src = (src + move) % torch.tensor([he, we], device=src.device).view(2, 1, 1)
         vec, proj = _exemplar_vectors(stack[lev], offs, spacing, weights, dims)
         exhaustive = method == "exhaustive" or ny * nx * n_ex * passes <= _EXHAUSTIVE_BUDGET
         if exhaustive:
@@ -521,7 +531,8 @@ def synthesize_height(
         level_feats = stack[lev][:, src[0], src[1]]
         for _ in range(passes):
             for py, px in _SUBPASSES:
-                grid = torch.meshgrid(torch.arange(py, ny, 2), torch.arange(px, nx, 2), indexing="ij")
+                rows, cols = torch.arange(py, ny, 2, device=src.device), torch.arange(px, nx, 2, device=src.device)
+                grid = torch.meshgrid(rows, cols, indexing="ij")
                 ys, xs = grid[0].flatten(), grid[1].flatten()
                 picked = []
                 for i0 in range(0, ys.numel(), step):  # blocks bound the distance matrices

@@ -21,6 +21,7 @@ import torch
 from .brdf import Brdf
 from .config import RenderConfig, SolverConfig
 from .configsets import random_configs
+from .conventions import to_device
 from .datasets import GroundTruth, render_options
 from .errors import BtfInputError
 from .hfs_model import NORMAL
@@ -93,7 +94,9 @@ def per_pixel(samples: SampleSet, *, trim: float, periodic: bool) -> tuple[torch
         height = integrate_normals(normals)
         height = height - height.mean()
     else:  # zero-mean inside the mask, zero outside
-        mask = torch.ones(normals.shape[1:], dtype=torch.bool) if samples.mask is None else samples.mask
+        mask = samples.mask
+        if mask is None:
+            mask = torch.ones(normals.shape[1:], dtype=torch.bool, device=normals.device)
         height = integrate_normals_masked(normals, mask)
     check_finite(height, "the integrated per-pixel normals")
     return height, albedo, normals
@@ -134,9 +137,13 @@ class HfsOutputs:
     figures: dict
 
 
-def run(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> HfsOutputs:
-    """The hfs stage: height, albedo and normals recovered from the samples (:func:`recover`)."""
+def run(
+    samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", device: torch.device | None = None
+) -> HfsOutputs:
+    """The hfs stage: height, albedo and normals recovered from the samples (:func:`recover`),
+    on `device` (None: the samples')."""
     t0 = time.perf_counter()
+    samples = to_device(samples, device)
     method = solver_method(sc, capture)
     log.info(
         "solver %s%s on %d images of %d x %d (%s capture)",
@@ -188,6 +195,11 @@ def write_outputs(
     recovered | error, where truth_normals (3, H, W) and truth_height (H, W) texels are known);
     classes, weights, residuals and energy where the solve made them. mask (H, W): the pixels
     that are data (pictures leave others blank)."""
+    # Files are written from the CPU: everything moves there once.
+    result = to_device(result, "cpu")
+    configs_deg, mask, truth_normals, truth_height = (
+        to_device(x, "cpu") for x in (configs_deg, mask, truth_normals, truth_height)
+    )
     write_height(folder / "height.exr", result.height)
     write_albedo(
         folder / "albedo.exr", result.albedo if result.albedo.shape[0] == 3 else result.albedo.expand(3, -1, -1)
@@ -290,6 +302,7 @@ def score(result: HfsResult, truth: GroundTruth, *, heldout: int, seed: int, ren
     if heldout > 0:
         opts = render_options(render_cfg, truth.height.numel() * 2 * heldout)
         lights = torch.deg2rad(random_configs(heldout, seed=seed + 1000, max_theta_l=75, fixed_view=True))
+        lights = lights.to(truth.height.device)
         truth_images = render(
             truth.height, truth.albedo, lights.float(), brdf=truth.brdf, boundary=truth.boundary, **opts
         ).images

@@ -336,7 +336,7 @@ def classify(
         diffuse = predict(albedo, e, shade, spec).mean(1)
         observed = images.mean(1)
         scale = (albedo[None] * e[:, :, None, None]).mean(1)
-        classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8)
+        classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8, device=observed.device)
         dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
         if opts.cast_shadows:
             dark |= cast_shadows(z, configs, periodic=periodic) if cast is None else cast
@@ -353,4 +353,4 @@ def cast_shadows(z: torch.Tensor, configs: torch.Tensor, *, periodic: bool = Tru
     """(K, H, W) bool: each pixel's surface point is in cast shadow of height z (the renderer's
     test; beyond a free border the height extends outward)."""
     boundary = "periodic" if periodic else "clamp"
-    return render(z, torch.ones(1, *z.shape), configs.to(torch.float32), boundary=boundary).shadow
+    return render(z, torch.ones(1, *z.shape, device=z.device), configs.to(torch.float32), boundary=boundary).shadow

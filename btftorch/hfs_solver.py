@@ -120,7 +120,7 @@ def _hit_grid(z: torch.Tensor, configs: torch.Tensor, periodic: bool = True) -> 
         return None
     h, w = z.shape
     boundary = "periodic" if periodic else "clamp"
-    hit = render(z.detach(), torch.ones(1, h, w), configs.to(torch.float32), shadows=False, boundary=boundary).hit
+    hit = render(z.detach(), z.new_ones(1, h, w), configs.to(torch.float32), shadows=False, boundary=boundary).hit
     if periodic:
         u, v = torch.remainder(hit[:, 0], w) + 2, torch.remainder(hit[:, 1], h) + 2
     else:
@@ -150,7 +150,7 @@ def _start(name: str, images, lights, e, valid, periodic: bool = True):
     """Initial height (H, W) and albedo prior (C, H, W) of a named start; on a free boundary
     the normals are integrated inside the mask `valid` (H, W) with a free edge."""
     if name == "flat":
-        return torch.zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
+        return images.new_zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
     trim = ROBUST_TRIM if name == "robust" else 0.0
     n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
     z0 = integrate_normals(n0) if periodic else integrate_normals_masked(n0, valid > 0.5)
@@ -193,9 +193,9 @@ def solve(
     lights = light_matrix(configs)
     views = config_directions(configs.to(torch.float64))[1].to(torch.float32)
     warnings = check_lights(lights, regularised=opts.smoothness > 0)
-    e = torch.ones(k, c) if intensity is None else intensity.to(torch.float32)
+    e = torch.ones(k, c, device=images.device) if intensity is None else intensity.to(torch.float32)
     images = images.to(torch.float32)
-    valid = (torch.ones(h, w, dtype=torch.bool) if mask is None else mask).to(torch.float32)
+    valid = (torch.ones(h, w, dtype=torch.bool, device=images.device) if mask is None else mask).to(torch.float32)
 
     init = opts.init
     if init != "flat" and warnings:

@@ -59,11 +59,11 @@ def integrate_normals_masked(
     if normals.ndim != 3 or normals.shape[0] != 3:
         raise BtfInputError(f"normals must be (3, H, W), got {tuple(normals.shape)}")
     h, w = normals.shape[1:]
-    valid = torch.ones(h, w, dtype=torch.bool) if mask is None else mask.to(torch.bool)
+    valid = torch.ones(h, w, dtype=torch.bool, device=normals.device) if mask is None else mask.to(torch.bool)
     if valid.shape != (h, w):
         raise BtfInputError(f"mask must be ({h}, {w}) to match the normals, got {tuple(valid.shape)}")
     if not valid.any():
-        return torch.zeros(h, w)
+        return torch.zeros(h, w, device=normals.device)
     n = normals.double()
     nz = n[2].clamp_min(MIN_NZ)
     p = torch.where(valid, -n[0] / nz, 0.0)
@@ -72,12 +72,12 @@ def integrate_normals_masked(
     edge_x = (valid[:, 1:] & valid[:, :-1]).double()
     edge_y = (valid[1:] & valid[:-1]).double()
     target = _adjoint(0.5 * (p[:, 1:] + p[:, :-1]) * edge_x, 0.5 * (q[1:] + q[:-1]) * edge_y)
-    inverse = _neumann_inverse(h, w)
+    inverse = _neumann_inverse(h, w, normals.device)
 
     def precondition(r: torch.Tensor) -> torch.Tensor:
         return inside * _neumann_solve(inside * r, inverse)
 
-    z = torch.zeros(h, w, dtype=torch.float64)
+    z = torch.zeros(h, w, dtype=torch.float64, device=normals.device)
     residual = target.clone()
     pre = precondition(residual)
     direction = pre.clone()
@@ -97,11 +97,11 @@ def integrate_normals_masked(
     return torch.where(valid, z, 0.0).to(torch.float32)
 
 
-def _neumann_inverse(h: int, w: int) -> torch.Tensor:
+def _neumann_inverse(h: int, w: int, device: torch.device) -> torch.Tensor:
     """1 / the eigenvalues of the rectangle's Neumann graph Laplacian, on the FFT grid of its
     mirrored (2h, 2w) extension (0 for the constant, which it cannot solve for)."""
-    ky = 2 - 2 * torch.cos(torch.pi * torch.arange(2 * h, dtype=torch.float64) / h)
-    kx = 2 - 2 * torch.cos(torch.pi * torch.arange(2 * w, dtype=torch.float64) / w)
+    ky = 2 - 2 * torch.cos(torch.pi * torch.arange(2 * h, dtype=torch.float64, device=device) / h)
+    kx = 2 - 2 * torch.cos(torch.pi * torch.arange(2 * w, dtype=torch.float64, device=device) / w)
     eigen = ky[:, None] + kx[None, :]
     eigen[0, 0] = 1.0
     inverse = 1 / eigen
@@ -128,8 +128,8 @@ def integrate_normals(normals: torch.Tensor) -> torch.Tensor:
     p = -normals[0] / nz  # dh/dx
     q = normals[1] / nz  # dh/drow = -dh/dy
     h, w = p.shape
-    ku = torch.fft.fftfreq(w, dtype=torch.float64)[None, :] * 2 * math.pi
-    kv = torch.fft.fftfreq(h, dtype=torch.float64)[:, None] * 2 * math.pi
+    ku = torch.fft.fftfreq(w, dtype=torch.float64, device=p.device)[None, :] * 2 * math.pi
+    kv = torch.fft.fftfreq(h, dtype=torch.float64, device=p.device)[:, None] * 2 * math.pi
     du = 1j * torch.sin(ku)  # central difference along columns, in Fourier space
     dv = 1j * torch.sin(kv)
     den = du.abs() ** 2 + dv.abs() ** 2

@@ -54,7 +54,7 @@ def drive(
     slow scene.
     """
     out = state.clone()
-    ids = torch.arange(state.shape[1])
+    ids = torch.arange(state.shape[1], device=state.device)
     iterations = work = 0
     marching = ids.numel()
     while ids.numel():

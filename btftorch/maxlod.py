@@ -328,7 +328,7 @@ def march_shell(
         (ox, oy, oz, dx, dy, dz, length, meets_base[idx].to(ox.dtype), ca, cb, cl, t_pole, v_pole, k_max)
     ).to(torch.float32)
     n = idx.numel()
-    zeros = torch.zeros(n, dtype=torch.float32)
+    zeros = torch.zeros(n, dtype=torch.float32, device=rays.device)
     if shadow or method == "fixed":
         k0 = zeros
     else:
@@ -359,7 +359,7 @@ def march_shell(
         )
         hit = (final[_STATUS] == _HIT).nonzero().squeeze(1)
         t_hit = _bisect(g, rays[:, hit], final[_LO, hit], final[_HI, hit], refine)
-    t = torch.full((n,), math.inf, dtype=torch.float64)
+    t = torch.full((n,), math.inf, dtype=torch.float64, device=rays.device)
     t[hit] = t_hit.to(torch.float64)
     result[idx] = t
     return result, rebased, work

@@ -66,13 +66,13 @@ def build_max_mipmap(height: torch.Tensor) -> MaxMipmap:
     while max(level.shape) > 1:
         level = F.max_pool2d(level[None, None], 2, stride=2, ceil_mode=True)[0, 0]
         levels.append(level)
-    sizes = torch.tensor([lv.numel() for lv in levels])
+    sizes = torch.tensor([lv.numel() for lv in levels], device=h.device)
     offsets = torch.cumsum(sizes, 0) - sizes
     return MaxMipmap(
         flat=torch.cat([lv.reshape(-1) for lv in levels]),
         offsets=offsets,
-        widths=torch.tensor([lv.shape[1] for lv in levels]),
-        rows=torch.tensor([lv.shape[0] for lv in levels]),
+        widths=torch.tensor([lv.shape[1] for lv in levels], device=h.device),
+        rows=torch.tensor([lv.shape[0] for lv in levels], device=h.device),
         corners=corners,
         size=(h.shape[0], h.shape[1]),
     )
@@ -314,8 +314,9 @@ def march_cost(
     travel = relief * math.tan(float(thetas.max())) if len(configs) else 0.0
     if step is not None:
         return math.ceil(travel / step) + 2, travel
-    diagonal = torch.tensor([math.sqrt(0.5)], dtype=torch.float64)
-    return int(march_steps_bound(torch.tensor([travel]), diagonal, diagonal, levels)), travel
+    # A bound of Python numbers: worked out on the CPU, wherever the images are.
+    diagonal = torch.tensor([math.sqrt(0.5)], dtype=torch.float64, device="cpu")
+    return int(march_steps_bound(torch.tensor([travel], device="cpu"), diagonal, diagonal, levels)), travel
 
 
 def check_march_cost(

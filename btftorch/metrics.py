@@ -167,14 +167,14 @@ def radial_log_spectrum(texture: torch.Tensor, *, bins: int = 32) -> tuple[torch
     c, h, w = x.shape
     power = torch.fft.fft2(x - x.mean(dim=(1, 2), keepdim=True)).abs().square() / (h * w)
     f = torch.sqrt(
-        torch.fft.fftfreq(h, dtype=torch.float64)[:, None] ** 2
-        + torch.fft.fftfreq(w, dtype=torch.float64)[None, :] ** 2
+        torch.fft.fftfreq(h, dtype=torch.float64, device=x.device)[:, None] ** 2
+        + torch.fft.fftfreq(w, dtype=torch.float64, device=x.device)[None, :] ** 2
     )
     ring = torch.ceil(f * (2 * bins)).long() - 1  # ring i holds (i, i + 1] / (2 bins)
     inside = (f > 0) & (ring < bins)
     ring = ring[inside]
     count = torch.bincount(ring, minlength=bins)
-    total = torch.zeros((c, bins), dtype=torch.float64).index_add_(1, ring, power[:, inside])
+    total = torch.zeros((c, bins), dtype=torch.float64, device=x.device).index_add_(1, ring, power[:, inside])
     mean = total / count.clamp_min(1)
     return torch.where(count > 0, torch.log10(mean), -torch.inf), count
 
@@ -229,7 +229,7 @@ def autocorrelation(texture: torch.Tensor, *, lag: int = 16) -> torch.Tensor:
     x = x - x.mean(dim=(1, 2), keepdim=True)
     acov = torch.fft.ifft2(torch.fft.fft2(x).abs().square()).real / (h * w)
     var = acov[:, :1, :1]
-    k = torch.arange(-lag, lag + 1)
+    k = torch.arange(-lag, lag + 1, device=x.device)
     window = acov[:, (k % h)[:, None], (k % w)[None, :]]
     return torch.where(var > 0, window / var.clamp_min(1e-300), torch.zeros_like(window))
 
@@ -299,7 +299,7 @@ def nearest_patches(
     dim = po.shape[1]
     step = max(1, int(chunk) // pe.shape[0])
     out_d, out_i = [], []
-    ex_d = torch.full((pe.shape[0],), torch.inf)
+    ex_d = torch.full((pe.shape[0],), torch.inf, device=pe.device)
     for i0 in range(0, po.shape[0], step):  # blocks of output patches bound the memory
         d = torch.cdist(po[i0 : i0 + step], pe, compute_mode="use_mm_for_euclid_dist")
         best = d.min(dim=1)
@@ -334,10 +334,11 @@ def copy_offsets(source: torch.Tensor, *, period: tuple[int, int] | None = None)
     if source.dim() != 3 or source.shape[0] != 2:
         raise BtfInputError(f"source must be (2, h, w), got {tuple(source.shape)}")
     h, w = source.shape[1:]
-    grid = torch.stack(torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij"))
+    rows, cols = torch.arange(h, device=source.device), torch.arange(w, device=source.device)
+    grid = torch.stack(torch.meshgrid(rows, cols, indexing="ij"))
     off = source.long() - grid
     if period is not None:
-        off = off % torch.tensor(period, dtype=torch.long).view(2, 1, 1)
+        off = off % torch.tensor(period, dtype=torch.long, device=off.device).view(2, 1, 1)
     return off
 
 
@@ -360,7 +361,7 @@ def constant_regions(offset: torch.Tensor) -> torch.Tensor:
     _, h, w = offset.shape
     same_right = (offset[:, :, 1:] == offset[:, :, :-1]).all(0)
     same_down = (offset[:, 1:, :] == offset[:, :-1, :]).all(0)
-    lab = torch.arange(h * w).reshape(h, w)
+    lab = torch.arange(h * w, device=offset.device).reshape(h, w)
     while True:
         new = lab.clone()
         new[:, 1:] = torch.where(same_right, torch.minimum(new[:, 1:], lab[:, :-1]), new[:, 1:])

@@ -70,7 +70,7 @@ def photometric_stereo(
     """
     check_lights(lights, regularised=False)
     k, c, h, w = images.shape
-    e = torch.ones(k, c) if intensity is None else intensity
+    e = images.new_ones(k, c) if intensity is None else intensity
     gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
     n_dark = min(int(drop_dark * k), k - 3)
     n_bright = min(int(drop_bright * k), k - 3 - n_dark)
@@ -84,7 +84,7 @@ def photometric_stereo(
     atb = torch.einsum("kp,ki,kp->pi", keep, lk, gray.double())
     g = torch.linalg.solve(ata, atb).T.float()  # (3, HW)
     n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
-    n = torch.where(n[2:3] > MIN_NZ, n, torch.tensor([[0.0], [0.0], [1.0]]))
+    n = torch.where(n[2:3] > MIN_NZ, n, n.new_tensor([[0.0], [0.0], [1.0]]))
     n = n / n.norm(dim=0, keepdim=True)
     shading = (lights @ n).clamp_min(0) * keep.float()
     flat = images.reshape(k, c, -1)

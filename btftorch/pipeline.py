@@ -22,6 +22,7 @@ from . import btfsynth, datasets, heightsynth, hfs, scene
 from .checks import check_config
 from .config import Config
 from .configsets import parse_configs
+from .conventions import resolve_device, to_device
 from .datasets import DatasetOutputs
 from .errors import BtfInputError
 from .heightsynth import Surface
@@ -46,9 +47,11 @@ class RunState:
     """What the stages of one run hand on to those after them: made by this run or loaded
     from an earlier one (from_run); None where neither. resume: images an interrupted run of
     this same config and inputs left are kept; btfsynth_choice: the (method, shading) the
-    btfsynth stage used, which the scene stage follows."""
+    btfsynth stage used, which the scene stage follows; device: where every stage works
+    (the `device` setting, resolved once)."""
 
     resume: bool = False
+    device: torch.device = torch.device("cpu")
     dataset: DatasetOutputs | None = None
     recovered: HfsResult | None = None
     synthesized: Surface | None = None
@@ -69,14 +72,14 @@ def run_dataset_stage(cfg: Config, out: Path, state: RunState) -> dict:
         truth_configs = (
             btfsynth.targets(cfg.btfsynth, cfg.configs)[0] if "btfsynth" in cfg.stages else parse_configs(cfg.configs)
         )
-    state.dataset = datasets.run(cfg.dataset, cfg.render, truth_configs_deg=truth_configs)
+    state.dataset = datasets.run(cfg.dataset, cfg.render, truth_configs_deg=truth_configs, device=state.device)
     datasets.write_outputs(out, cfg.dataset, state.dataset, cfg.output, resume=state.resume)
     return state.dataset.figures
 
 
 def run_hfs_stage(cfg: Config, out: Path, state: RunState) -> dict:
     data = _need(state.dataset, "hfs", "dataset").data
-    outputs = hfs.run(data.samples, cfg.solver, capture=data.capture)
+    outputs = hfs.run(data.samples, cfg.solver, capture=data.capture, device=state.device)
     state.recovered = outputs.result
     truth_normals = data.normals_truth
     if truth_normals is None and data.truth is not None:
@@ -100,7 +103,7 @@ def run_hfs_stage(cfg: Config, out: Path, state: RunState) -> dict:
 
 
 def run_heightsynth_stage(cfg: Config, out: Path, state: RunState) -> dict:
-    outputs = heightsynth.run(cfg.heightsynth, state.recovered)
+    outputs = heightsynth.run(cfg.heightsynth, state.recovered, device=state.device)
     state.synthesized = outputs.surface
     heightsynth.write_outputs(out / "heightsynth", outputs, cfg.heightsynth)
     return {**outputs.figures, **heightsynth.score(outputs)}
@@ -120,7 +123,7 @@ def run_btfsynth_stage(cfg: Config, out: Path, state: RunState) -> dict:
         capture=dataset.data.capture,
     )
     folder = out / "btfsynth" / "btf"
-    outputs = btfsynth.run(inputs, cfg.btfsynth, cfg.solver, folder=folder, resume=state.resume)
+    outputs = btfsynth.run(inputs, cfg.btfsynth, cfg.solver, folder=folder, resume=state.resume, device=state.device)
     state.btfsynth_choice = (outputs.method, outputs.shading)
     btfsynth.write_outputs(
         folder, outputs, cfg.btfsynth, spec, contact_max=cfg.output.contact_max if cfg.output.contact_sheet else None
@@ -143,6 +146,7 @@ def run_scene_stage(cfg: Config, out: Path, state: RunState) -> dict:
         recovered=_need(state.recovered, "scene", "hfs"),
         truth=data.truth,
         choice=state.btfsynth_choice,
+        device=state.device,
     )
     scene.write_outputs(out / "scene", outputs, cfg.scene)
     return outputs.figures
@@ -176,6 +180,12 @@ def load_run(run_dir: str | os.PathLike, cfg: Config, state: RunState) -> list[s
     if "heightsynth" not in cfg.stages:
         state.synthesized = heightsynth.load_outputs(run_dir)
         loaded += ["heightsynth"] if state.synthesized is not None else []
+    # Files are read on the CPU; the stages after work on the run's device.
+    if state.dataset is not None:
+        state.dataset.data.samples = to_device(state.dataset.data.samples, state.device)
+        state.dataset.truth_shadow = to_device(state.dataset.truth_shadow, state.device)
+    state.recovered = to_device(state.recovered, state.device)
+    state.synthesized = to_device(state.synthesized, state.device)
     return loaded
 
 
@@ -193,6 +203,7 @@ def run(cfg: Config, out_dir: str | os.PathLike, *, keep: tuple[str, ...] = ()) 
         raise BtfInputError(f"from_run: '{cfg.from_run}' is this run's own folder; write the run elsewhere")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
     digest = run_digest(cfg)
     same = claim_folder(out, digest, overwrite=cfg.overwrite, keep=keep)
     if remove_temporaries(out):
@@ -205,11 +216,12 @@ def run(cfg: Config, out_dir: str | os.PathLike, *, keep: tuple[str, ...] = ()) 
         "machine": machine_info(),
         "config_sha256": digest.config_sha256,
         "inputs_sha256": digest.inputs_sha256,
+        "device": str(device),
         "stages": {},
     }
     start = time.perf_counter()
     # Images an interrupted run left are kept only if that run had this same config and inputs.
-    state = RunState(resume=cfg.resume and same)
+    state = RunState(resume=cfg.resume and same, device=device)
     write_marker(out, digest)
     # A suite entry on data this machine lacks (real captures) is a skip, not a failure.
     missing = [str(path) for path in (cfg.suite.requires or []) if not Path(path).exists()]

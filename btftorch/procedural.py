@@ -13,6 +13,8 @@ texels, which at 64..256 texels looks like real mesostructure; slopes stay mostl
 
 Everything is deterministic by ``seed`` (a local :class:`torch.Generator`; the global RNG
 is never touched) and vectorised (loops run over a few chunks or octaves, never pixels).
+Maps are made on the CPU, where the generator is, whatever torch's default device: a seed
+makes the same map on every machine, and the caller moves it to its device.
 """
 
 from __future__ import annotations
@@ -501,7 +503,8 @@ def make_height(family: str, size, *, seed: int, **params):
     if func is None:
         raise BtfInputError(f"unknown height family {family!r}; known families: {', '.join(FAMILIES)}")
     _check_params(func, params, f"height family {family!r}")
-    return func(size, seed=seed, **params)
+    with torch.device("cpu"):
+        return func(size, seed=seed, **params)
 
 
 # ----------------------------------------------------------------------------- albedo
@@ -591,6 +594,11 @@ def make_albedo(kind: str, height: torch.Tensor, *, seed: int, labels=None, **pa
     """
     if not isinstance(height, torch.Tensor) or height.ndim != 2:
         raise BtfInputError("height must be a tensor (H, W)")
+    with torch.device("cpu"):
+        return _make_albedo(kind, height.cpu(), seed=seed, labels=labels, **params)
+
+
+def _make_albedo(kind: str, height: torch.Tensor, *, seed: int, labels=None, **params) -> torch.Tensor:
     if kind == "uniform":
         _check_params(albedo_uniform, params, "albedo kind 'uniform'")
         return albedo_uniform(tuple(height.shape), **params)
@@ -618,6 +626,6 @@ def add_noise(images: torch.Tensor, *, sigma: float, seed: int) -> torch.Tensor:
         raise BtfInputError("images must be a tensor (N, C, H, W)")
     sigma = _non_negative("sigma", sigma)
     gen = _generator(seed)
-    noise = torch.randn(images.shape, generator=gen, dtype=torch.float32)
+    noise = torch.randn(images.shape, generator=gen, dtype=torch.float32, device=gen.device)
     out = images + (sigma * noise).to(device=images.device, dtype=images.dtype)
     return out.clamp_min(0.0)

@@ -44,8 +44,9 @@ class Quadric:
     radius: float = 0.0
 
     def __post_init__(self):
-        a = torch.as_tensor(self.a, dtype=torch.float64)
-        b = torch.as_tensor(self.b, dtype=torch.float64)
+        # The checks of Python numbers: on the CPU, whatever torch's default device.
+        a = torch.as_tensor(self.a, dtype=torch.float64, device="cpu")
+        b = torch.as_tensor(self.b, dtype=torch.float64, device="cpu")
         if a.shape != (3, 3) or b.shape != (3,):
             raise BtfInputError(f"Quadric: a must be 3 x 3 and b 3 values, got {tuple(a.shape)} and {tuple(b.shape)}")
         if not (torch.isfinite(a).all() and torch.isfinite(b).all() and math.isfinite(self.c)):
@@ -96,8 +97,9 @@ def cylinder(radius: float) -> Quadric:
     return Quadric(tuple(map(tuple, a)), tuple(b), c, kind="cylinder", radius=radius)
 
 
-def _coefficients(q: Quadric, dtype: torch.dtype):
-    return torch.tensor(q.a, dtype=dtype), torch.tensor(q.b, dtype=dtype), q.c
+def _coefficients(q: Quadric, like: torch.Tensor):
+    on = {"dtype": like.dtype, "device": like.device}
+    return torch.tensor(q.a, **on), torch.tensor(q.b, **on), q.c
 
 
 def _check_points(name: str, x: torch.Tensor) -> None:
@@ -109,7 +111,7 @@ def _check_points(name: str, x: torch.Tensor) -> None:
 
 def _quadratic(q: Quadric, origin: torch.Tensor, direction: torch.Tensor):
     """f(origin + t direction) = qa t^2 + qb t + qc: the three coefficients, each (...,)."""
-    a, b, c = _coefficients(q, origin.dtype)
+    a, b, c = _coefficients(q, origin)
     ad = direction @ a
     qa = (direction * ad).sum(-1)
     qb = 2 * (origin * ad).sum(-1) + direction @ b
@@ -180,7 +182,7 @@ def normal(quadric: Quadric, points: torch.Tensor) -> torch.Tensor:
     tensor([[0., 0., 1.]])
     """
     _check_points("points", points)
-    a, b, _ = _coefficients(quadric, points.dtype)
+    a, b, _ = _coefficients(quadric, points)
     return F.normalize(2 * points @ a + b, dim=-1)
 
 

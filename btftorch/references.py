@@ -175,8 +175,8 @@ def canonical_configs(targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     canonical = torch.stack((tl, delta, tv, zero), 1)
     key = torch.round(canonical / 1e-6).long()
     unique, inverse = torch.unique(key, dim=0, return_inverse=True)
-    first = torch.full((len(unique),), len(t), dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(len(t)), reduce="amin"
+    first = torch.full((len(unique),), len(t), dtype=torch.long, device=t.device).scatter_reduce(
+        0, inverse, torch.arange(len(t), device=t.device), reduce="amin"
     )
     # Mirroring phi -> -phi comes after the rotation: rotate the canonical by -base, then mirror.
     rotation = torch.remainder(torch.where(mirrored, -base, base), TWO_PI)

@@ -187,7 +187,7 @@ def march_maxmip(
     n = rays.ou.shape[0]
     packed = pack_rays(rays)
     level = torch.ceil(torch.log2(rays.t_max.clamp_min(1))).clamp(0, top)
-    state = torch.stack((torch.zeros(n), level, torch.zeros(n) if lift else torch.full((n,), math.inf)))
+    state = torch.stack((torch.zeros_like(level), level, torch.full_like(level, 0.0 if lift else math.inf)))
     consts = (pyr.flat, pyr.offsets, pyr.widths, pyr.rows, pyr.corners, rows_h, cols_w, top)
     bound = int(march_steps_bound(rays.t_max, rays.du, rays.dv, top).max()) + compact_every if n else 0
     step = _kernel("lift" if lift else "maxmip", compiled)
@@ -207,7 +207,7 @@ def march_fixed(
     rows_h, cols_w = pyr.size
     n = rays.ou.shape[0]
     packed = torch.stack(tuple(rays))
-    state = torch.stack((torch.zeros(n), torch.full((n,), math.inf)))
+    state = torch.stack((torch.zeros(n, device=packed.device), torch.full((n,), math.inf, device=packed.device)))
     # A step below float32's spacing of t would leave t where it is: never shorter than two
     # ulps of the longest ray; then one step a `step` (the last parks the ray), two to spare
     # for the rounding of the sums t + step.
@@ -337,13 +337,13 @@ def render(
         raise BtfInputError(f"shadow_method must be one of {SHADOW_METHODS}, got {shadow_method!r}")
     if shadow_fields is not None:
         shadow_fields.check(height.to(torch.float32), boundary, interpolation)
-    by_field = torch.zeros(configs.shape[0], dtype=torch.bool)
+    by_field = torch.zeros(configs.shape[0], dtype=torch.bool, device=configs.device)
     if shadows and shadow_method != "march":
         keys = _light_keys(configs)
         if shadow_fields is None:
             shadow_fields = ShadowFields(height, boundary=boundary, interpolation=interpolation)
         chosen = set(keys) if shadow_method == "field" else shadow_fields.chosen(keys)
-        by_field = torch.tensor([k in chosen for k in keys], dtype=torch.bool) & (configs[:, 0] > 0)
+        by_field = (configs[:, 0] > 0) & torch.tensor([k in chosen for k in keys], device=configs.device)
     rows_h, cols_w = height.shape
     height = height.to(torch.float32)
     albedo = albedo.to(torch.float32)
@@ -387,23 +387,23 @@ def render(
     n_chan = albedo.shape[0]
     omega_l, omega_v = (w.to(torch.float32) for w in config_directions(configs.to(torch.float64)))
     rr, cc = torch.meshgrid(
-        (torch.arange(rows_h, dtype=torch.float32) + margin) * scale,
-        (torch.arange(cols_w, dtype=torch.float32) + margin) * scale,
+        (torch.arange(rows_h, dtype=torch.float32, device=height.device) + margin) * scale,
+        (torch.arange(cols_w, dtype=torch.float32, device=height.device) + margin) * scale,
         indexing="ij",
     )
     rr, cc = rr.reshape(-1), cc.reshape(-1)
     pixels = rr.numel()
-    images = torch.empty(n_cfg, n_chan, pixels)
-    hits = torch.empty(n_cfg, 3, pixels)
-    shadow_out = torch.zeros(n_cfg, pixels, dtype=torch.bool)
+    images = rr.new_empty(n_cfg, n_chan, pixels)
+    hits = rr.new_empty(n_cfg, 3, pixels)
+    shadow_out = torch.zeros(n_cfg, pixels, dtype=torch.bool, device=rr.device)
     per_chunk = max(1, chunk // pixels)
     max_steps = 0
     # Configurations of one view (ubo81: 81 lights a view) share its view rays: chunks follow
     # the configurations grouped by view, each view is marched once, in the chunk that meets
     # it first, and its hits are kept for the next chunk, where the same view goes on.
     view_of, order = group_by_view(configs)
-    some_config = torch.empty(int(view_of.max()) + 1 if n_cfg else 0, dtype=torch.long).scatter_(
-        0, view_of, torch.arange(n_cfg)
+    some_config = view_of.new_empty(int(view_of.max()) + 1 if n_cfg else 0).scatter_(
+        0, view_of, torch.arange(n_cfg, device=view_of.device)
     )
     kept: dict[int, torch.Tensor] = {}
     bar = Progress(n_cfg, desc="render", unit="image", enabled=progress)
@@ -478,7 +478,7 @@ def _view_hits(pyr, march, omega_v, cc, rr, z_top, z_bottom):
         rays = Rays(
             ou[sel].reshape(-1),
             ov[sel].reshape(-1),
-            torch.full((m * p,), z_top),
+            torch.full((m * p,), z_top, device=cc.device),
             ex(du),
             ex(dv),
             ex(-1 / tan_v),
@@ -504,7 +504,7 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float, o
     dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(_MIN_SIN))
     oz = hit_z + bias
     t_max = (z_top - oz).clamp_min(0) * tan_l[:, None]
-    in_shadow = torch.zeros(k, p, dtype=torch.bool)
+    in_shadow = torch.zeros(k, p, dtype=torch.bool, device=hit_u.device)
     candidate = (t_max > 0) & (sin_l[:, None] > _VERTICAL)
     if only is not None:
         candidate &= only
@@ -581,19 +581,19 @@ def shadow_field(
     s = int(supersample)
     rows_f, cols_f = s * (rows_h + 2 * margin), s * (cols_w + 2 * margin)
     node_v, node_u = torch.meshgrid(
-        *[(torch.arange(n) / s + (pad - margin)) * scale for n in (rows_f, cols_f)], indexing="ij"
+        *[(torch.arange(n, device=h.device) / s + (pad - margin)) * scale for n in (rows_f, cols_f)], indexing="ij"
     )
     node_u, node_v = node_u.reshape(-1), node_v.reshape(-1)
     node_z = bilinear_corners(pyr.corners, pyr.size, node_u, node_v)
     nodes = node_u.numel()
-    out = torch.zeros(omega_l.shape[0], nodes)
+    out = node_z.new_zeros(omega_l.shape[0], nodes)
     # Rays toward the light, in grid axes (u = x, v = -y); a vertical light shadows nothing.
     du = _snap(omega_l[:, 0] / sin_l.clamp_min(_MIN_SIN))
     dv = _snap(-omega_l[:, 1] / sin_l.clamp_min(_MIN_SIN))
     oblique = (sin_l > _VERTICAL).nonzero().squeeze(1)
     total = oblique.numel() * nodes
     for first in range(0, total, max(1, chunk)):
-        ray = torch.arange(first, min(first + chunk, total))
+        ray = torch.arange(first, min(first + chunk, total), device=h.device)
         light, node = oblique[ray // nodes], ray % nodes
         t_max = (z_top - node_z[node]).clamp_min(0) * tan_l[light]
         keep = t_max > 0
@@ -676,11 +676,11 @@ def _field_shadow(fields: ShadowFields, keys, omega_l, hit_u, hit_v, *, scale, m
     distinct = list(dict.fromkeys(keys))
     first = [keys.index(k) for k in distinct]
     got = fields.get(distinct, omega_l[first], margin, chunk=chunk, compiled=compiled)
-    shadowed = torch.empty(hit_u.shape, dtype=torch.bool)
-    undecided = torch.empty(hit_u.shape, dtype=torch.bool)
+    shadowed = torch.empty(hit_u.shape, dtype=torch.bool, device=hit_u.device)
+    undecided = torch.empty(hit_u.shape, dtype=torch.bool, device=hit_u.device)
     s = fields.supersample
     for key, (field_margin, field) in zip(distinct, got):
-        rows = torch.tensor([i for i, k in enumerate(keys) if k == key])
+        rows = torch.tensor([i for i, k in enumerate(keys) if k == key], device=hit_u.device)
         col = (hit_u[rows] / scale - margin + field_margin) * s
         row = (hit_v[rows] / scale - margin + field_margin) * s
         rows_f, cols_f = field.shape

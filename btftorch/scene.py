@@ -39,6 +39,7 @@ import torch
 from . import btfsynth, btfsynth_methods
 from .config import BtfsynthConfig, SceneConfig
 from .configsets import UBO81_CONFIGS
+from .conventions import to_device
 from .errors import BtfInputError
 from .heightfield import bilinear
 from .metrics import psnr, ssim
@@ -84,8 +85,8 @@ def quantize_configs(configs: torch.Tensor, tolerance: float) -> tuple[torch.Ten
     grid = torch.stack(snapped, 1)
     key = torch.round(grid / _SAME_RAD).long()
     _, inverse = torch.unique(key, dim=0, return_inverse=True)
-    first = torch.full((int(inverse.max()) + 1,), len(grid), dtype=torch.long).scatter_reduce(
-        0, inverse, torch.arange(len(grid)), reduce="amin"
+    first = torch.full((int(inverse.max()) + 1,), len(grid), dtype=torch.long, device=grid.device).scatter_reduce(
+        0, inverse, torch.arange(len(grid), device=grid.device), reduce="amin"
     )
     return grid[first], inverse
 
@@ -130,14 +131,17 @@ def scene_configs(
     cylinder) carrying `lod` needs, quantised to `tolerance` radians (:func:`quantize_configs`)."""
     offset = lod.amplitude * float(lod.table.mean())
     quadric, cam, uv_scale = reference_surface(kind, radius, offset, camera)
-    trace = trace_base(quadric, cam, light_dir, size=size)
+    trace = trace_base(quadric, cam, light_dir, size=size, device=lod.table.device)
     lit = trace.mask & (trace.configs[..., 0] < math.pi / 2)
     configs, inverse = (
         quantize_configs(trace.configs[lit].double(), tolerance)
         if lit.any()
-        else (torch.zeros(0, 4, dtype=torch.float64), torch.zeros(0, dtype=torch.long))
+        else (
+            torch.zeros(0, 4, dtype=torch.float64, device=lit.device),
+            torch.zeros(0, dtype=torch.long, device=lit.device),
+        )
     )
-    index = torch.full(lit.shape, -1, dtype=torch.long)
+    index = torch.full(lit.shape, -1, dtype=torch.long, device=lit.device)
     index[lit] = inverse
     texel = torch.stack((trace.uv[0], -trace.uv[1])) * (uv_scale * lod.scale)
     return SceneConfigs(configs, index, texel, trace.mask)
@@ -147,7 +151,7 @@ def lookup_btf(needed: SceneConfigs, btf: torch.Tensor) -> torch.Tensor:
     """The picture (C, H, W): each lit pixel reads BTF image btf[index] (U, C, Ht, Wt) at its
     texel (bilinear, periodic); unlit and empty pixels are 0."""
     lit = needed.index >= 0
-    out = torch.zeros(btf.shape[1], *lit.shape)
+    out = torch.zeros(btf.shape[1], *lit.shape, device=btf.device)
     if not lit.any():
         return out
     # Texel (c, r) is the centre of pixel (r, c); its coordinates are wrapped in float64, in
@@ -204,7 +208,7 @@ def synthesize_union(
 ) -> tuple[torch.Tensor, list]:
     """The BTF images (U, C, Ht, Wt) at the union (U, 4) radians, and btfsynth's warnings."""
     if not len(union):
-        return torch.zeros(0, samples.shape[1], *samples.shape[-2:]), []
+        return torch.zeros(0, samples.shape[1], *samples.shape[-2:], device=samples.device), []
     btf, _, warnings = btfsynth_methods.synthesize_btf(union, samples, sample_configs, **synthesis)
     return btf, warnings
 
@@ -320,6 +324,7 @@ def run(
     recovered: HfsResult,
     truth: GroundTruth | None,
     choice: tuple[str, str] | None = None,
+    device: torch.device | None = None,
 ) -> SceneOutputs:
     """Each scene shape pictured from the recovered material by the cheaper path, and scored
     against the geometric reference: the ray cast of the true relief (synthetic data) or of
@@ -332,8 +337,11 @@ def run(
     lobe directly (:func:`render_geometric`); auto prices both first (:class:`PathCosts`, from
     the counts of configurations, texels and surface pixels) and takes the cheaper for one
     frame. A BTF pays over many frames: after N = build / (cast - look-up) of them, infinite
-    (recorded as null) where a cast costs no more than a look-up.
+    (recorded as null) where a cast costs no more than a look-up. device: where the inputs
+    are moved, once (None: the recovery's).
     """
+    device = recovered.height.device if device is None else device
+    samples, recovered, truth = (to_device(x, device) for x in (samples, recovered, truth))
     relief = truth if truth is not None else recovered
     method, shading = choice or (bc.method, bc.shading)
     method = "blockcopy" if method == "auto" else method
@@ -468,7 +476,8 @@ def score(picture: torch.Tensor, geometric: torch.Tensor) -> dict:
 
 def write_outputs(folder: Path, outputs: SceneOutputs, sc: SceneConfig) -> None:
     """scenes.png: each shape's geometric reference, its picture, and their difference, side by side."""
-    panels = [(shape, reference, picture) for shape, (reference, picture) in outputs.pictures.items()]
+    # Pictures are drawn on the CPU.
+    panels = [(shape, reference.cpu(), picture.cpu()) for shape, (reference, picture) in outputs.pictures.items()]
     shown = (
         f"BTF ({outputs.method}, {outputs.configs_union} configurations at {sc.tolerance_deg:g} deg)"
         if outputs.path == "btf"

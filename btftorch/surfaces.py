@@ -114,8 +114,11 @@ class BaseTrace(NamedTuple):
     configs: torch.Tensor
 
 
-def trace_base(quadric: Quadric, camera: Camera, light_dir, *, size: tuple[int, int]) -> BaseTrace:
-    """Per-pixel BTF lookup parameters on a parametric base surface under a distant light.
+def trace_base(
+    quadric: Quadric, camera: Camera, light_dir, *, size: tuple[int, int], device: torch.device | str = "cpu"
+) -> BaseTrace:
+    """Per-pixel BTF lookup parameters on a parametric base surface under a distant light,
+    traced on `device`.
 
     light_dir: 3 numbers, world frame, toward the light. A BTF looked up at configuration
     configs[r, c] and texel (u * scale, -v * scale) shades pixel (r, c) (times the light's
@@ -130,8 +133,8 @@ def trace_base(quadric: Quadric, camera: Camera, light_dir, *, size: tuple[int, 
     if quadric.kind not in PARAMETRIC:
         raise BtfInputError(f"trace_base supports the {', '.join(PARAMETRIC)} quadrics, got {quadric.kind!r}")
     rows, cols = check_size(size)
-    light = light_direction(light_dir)
-    origins, directions = camera_rays(camera, size=(rows, cols))
+    light = light_direction(light_dir, device)
+    origins, directions = camera_rays(camera, size=(rows, cols), device=device)
     t = intersect(quadric, origins, directions)
     mask = torch.isfinite(t)
     point = torch.where(mask[:, None], origins + torch.where(mask, t, 0)[:, None] * directions, 0)
@@ -173,10 +176,10 @@ class GeometricRender(NamedTuple):
     shadow_steps: int
 
 
-def _albedo_of(albedo):
-    """(constant (C,), None) or (None, texture (H, W, C)) from a number (C = 1), (C,) or a
-    (C, Ht, Wt) texture."""
-    a = torch.as_tensor(albedo, dtype=torch.float32)
+def _albedo_of(albedo, device: torch.device):
+    """(constant (C,), None) or (None, texture (H, W, C)) on `device` from a number (C = 1),
+    (C,) or a (C, Ht, Wt) texture."""
+    a = torch.as_tensor(albedo, dtype=torch.float32, device=device)
     if not torch.isfinite(a).all():
         raise BtfInputError("albedo must be finite")
     if a.ndim <= 1 and a.numel() >= 1:
@@ -279,8 +282,9 @@ def render_geometric(
     if int(chunk) != chunk or chunk < 1:
         raise BtfInputError(f"chunk must be a positive integer, got {chunk!r}")
     rows, cols = check_size(size)
-    light = light_direction(light_dir)
-    albedo_const, albedo_tex = _albedo_of(albedo)
+    dev = lod.table.device
+    light = light_direction(light_dir, dev)
+    albedo_const, albedo_tex = _albedo_of(albedo, dev)
     channels = albedo_const.numel() if albedo_tex is None else albedo_tex.shape[2]
 
     g = relief_of(quadric, lod, step=step, interpolation=interpolation)
@@ -289,13 +293,13 @@ def render_geometric(
     # A hit is bisected to within step / 2^refine along its view ray.
     bias = shadow_bias(step / 2**refine) / lod.scale  # world units
 
-    origins, directions = camera_rays(camera, size=(rows, cols))
+    origins, directions = camera_rays(camera, size=(rows, cols), device=dev)
     pixels = rows * cols
-    images = torch.zeros(pixels, channels)
-    mask = torch.zeros(pixels, dtype=torch.bool)
-    points, normals = torch.zeros(pixels, 3), torch.zeros(pixels, 3)
-    uvs = torch.zeros(pixels, 2)
-    shadow = torch.zeros(pixels, dtype=torch.bool)
+    images = torch.zeros(pixels, channels, device=dev)
+    mask = torch.zeros(pixels, dtype=torch.bool, device=dev)
+    points, normals = torch.zeros(pixels, 3, device=dev), torch.zeros(pixels, 3, device=dev)
+    uvs = torch.zeros(pixels, 2, device=dev)
+    shadow = torch.zeros(pixels, dtype=torch.bool, device=dev)
     view_work = shadow_work = 0
     for first in range(0, pixels, chunk):
         sl = slice(first, min(first + chunk, pixels))

@@ -133,7 +133,8 @@ def _lookups(known: Samples, point: torch.Tensor, refs: torch.Tensor, channels: 
     same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
     pair = same[:, None] * known.fields.shape[0] + refs
     distinct, inverse = torch.unique(pair.reshape(-1), return_inverse=True)
-    first = torch.zeros(len(distinct), dtype=torch.long).scatter_(0, inverse, torch.arange(b * k)) // k
+    first = torch.zeros(len(distinct), dtype=torch.long, device=refs.device)
+    first = first.scatter_(0, inverse, torch.arange(b * k, device=refs.device)) // k
     ref = distinct % known.fields.shape[0]
     captured, modelled, visible = _registered(
         known.fields, point[first], known.views[ref], ref, channels, periodic=periodic
@@ -234,13 +235,13 @@ def residual(
     point = target.hit.reshape(b, 3, -1)
     d = distance.to(torch.float32)
     kernel = torch.exp(-((d / RESIDUAL_SCALE) ** 2)) + EXACT_WEIGHT * torch.exp(-((d / EXACT_SCALE) ** 2))
-    num = torch.zeros(b, c, h * w)
-    den = torch.full((b, h * w), RESIDUAL_SHRINK)
+    num = torch.zeros(b, c, h * w, device=d.device)
+    den = torch.full((b, h * w), RESIDUAL_SHRINK, device=d.device)
     same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
-    first = torch.zeros(int(same.max()) + 1, dtype=torch.long).scatter_(0, same, torch.arange(b))
+    first = same.new_zeros(int(same.max()) + 1).scatter_(0, same, torch.arange(b, device=same.device))
     # Sample by sample (memory: one sample's lookups at a time), each distinct point set once.
     for j in range(n):
-        ref = torch.full((len(first),), j, dtype=torch.long)
+        ref = torch.full_like(first, j)
         captured, modelled, visible = _registered(
             known.fields, point[first], known.views[ref], ref, c, periodic=periodic
         )

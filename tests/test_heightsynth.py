@@ -93,7 +93,7 @@ def test_coherence_sets_find_exact_repeats():
     # outside the exclusion radius, which the propagation search must find
     tile = make_height("bumps", 16, seed=0)
     ex = tile.repeat(2, 2)
-    offs, weights = sampler._window(5, 5 / 3, 1)
+    offs, weights = sampler._window(5, 5 / 3, 1, ex.device)
     vec, _ = sampler._exemplar_vectors(ex[None], offs, 1, weights, None)
     sets = sampler._coherence_sets(vec, 3, (32, 32), 2, None, torch.Generator().manual_seed(0), 1 << 20)
     assert torch.equal(sets[:, 0], torch.arange(32 * 32))

@@ -31,6 +31,9 @@ stages: [dataset, hfs, btfsynth]
 from_run: null
 # torch threads; 0 keeps torch's default.
 threads: 0
+# where tensors live: auto (CUDA when torch sees a GPU, else CPU), cpu or cuda; files are read
+# and written on the CPU
+device: auto
 # a run folder whose metrics.json records this same config and inputs (the content of every
 # input file), finished, is not run again (a re-run sweep with the same hydra.sweep.dir picks
 # up where it stopped); false: always run
