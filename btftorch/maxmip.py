@@ -90,19 +90,25 @@ class Rays(NamedTuple):
     t_max: torch.Tensor
 
 
-def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
-    """First s in [0, span + reach] where the bilinear patch rises to the ray; inf where none.
-
-    Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
-    a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
-    """
+def _patch_along_ray(corners, a0, b0, du, dv, z0, dz):
+    """(A, B, C) of f(s) = h - z = C s^2 + B s + A: the bilinear patch of corners (4, ...)
+    (h00, h01, h10, h11) minus the ray a = a0 + du s, b = b0 + dv s, z = z0 + dz s."""
     h00, h01, h10, h11 = corners.unbind(0)
     e1 = h01 - h00
     e2 = h10 - h00
     e3 = h00 - h01 - h10 + h11
     a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
     b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
-    c_coef = e3 * du * dv
+    return a_coef, b_coef, e3 * du * dv
+
+
+def _first_root(corners, a0, b0, du, dv, z0, dz, span, reach):
+    """First s in [0, span + reach] where the bilinear patch rises to the ray; inf where none.
+
+    Patch h(a, b) = h00 + e1 a + e2 b + e3 a b in local coordinates a, b in [0, 1], ray
+    a = a0 + du s, b = b0 + dv s, z = z0 + dz s: f(s) = h - z = C s^2 + B s + A.
+    """
+    a_coef, b_coef, c_coef = _patch_along_ray(corners, a0, b0, du, dv, z0, dz)
     inf = torch.full_like(a0, math.inf)
     disc = b_coef * b_coef - 4 * c_coef * a_coef
     sq = torch.sqrt(disc.clamp_min(0))
@@ -226,13 +232,7 @@ def maxmip_step(rays, state, flat, offsets, widths, rows, corners, rows_h: int, 
 def _highest_above(corners, a0, b0, du, dv, z0, dz, span):
     """max over s in [0, span] of the bilinear patch minus the ray (the f(s) = C s^2 + B s + A
     of :func:`_first_root`): at the ends, or at the vertex when f is concave there."""
-    h00, h01, h10, h11 = corners.unbind(0)
-    e1 = h01 - h00
-    e2 = h10 - h00
-    e3 = h00 - h01 - h10 + h11
-    a_coef = h00 + e1 * a0 + e2 * b0 + e3 * a0 * b0 - z0
-    b_coef = e1 * du + e2 * dv + e3 * (a0 * dv + b0 * du) - dz
-    c_coef = e3 * du * dv
+    a_coef, b_coef, c_coef = _patch_along_ray(corners, a0, b0, du, dv, z0, dz)
     ends = torch.maximum(a_coef, a_coef + span * (b_coef + span * c_coef))
     vertex = -b_coef / (2 * c_coef).clamp_max(-1e-30)
     inside = (c_coef < 0) & (vertex > 0) & (vertex < span)
