@@ -284,6 +284,7 @@ def run(
             shading=shading,
             write=write,
             progress=True,
+            planned=wanted,
             **options,
         )
         figures["warnings"] = warnings

@@ -91,6 +91,7 @@ def synthesize_btf(
     write: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
     progress: bool = False,
     shadow_method: str = "auto",
+    planned: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
@@ -122,7 +123,9 @@ def synthesize_btf(
     large BTFs (under the economy by the canonical images, which the rotations read).
     shadow_method: the renders' of the targets (:func:`btftorch.render.render`): under
     "auto" a light gets its shadow field when the job's targets use it often enough (ubo81:
-    81 times), and the fields are kept for the whole job.
+    81 times), and the fields are kept for the whole job. planned (P, 4) radians or None
+    (the targets): every configuration of the job that auto counts, the targets among them;
+    a resumed job passes all of its configurations, so it renders what a fresh run renders.
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -163,9 +166,10 @@ def synthesize_btf(
     size = tuple(height.shape) if needs_height else (h, w)
     if mode == "synthesize":
         search_radius = None  # a new surface's texels have no place in the samples: search them all
-    made = targets
+    made, planned = targets, targets if planned is None else planned
     if economy:
         made, inverse, rotation, mirrored = canonical_configs(targets)
+        planned = canonical_configs(planned)[0]
     refs = reference_set(
         made,
         configs,
@@ -192,6 +196,7 @@ def synthesize_btf(
         batch=batch,
         size=size,
         shadow_method=shadow_method,
+        planned=planned,
     )
     bar = Progress(len(targets), desc="btfsynth", unit="image", enabled=progress)
     keep = write is None or economy
@@ -237,6 +242,7 @@ def _batches(
     batch,
     size,
     shadow_method,
+    planned,
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
@@ -255,8 +261,8 @@ def _batches(
         known = samples(images, model, sample_configs)
         del model
     # The targets' lights recur across batches (every view of ubo81 has the same 81): their
-    # shadow fields are kept for the job, counted over all of its targets.
-    fields = None if height is None else ShadowFields(height, planned=targets32, boundary=boundary)
+    # shadow fields are kept for the job, counted over all of its configurations.
+    fields = None if height is None else ShadowFields(height, planned=planned.to(torch.float32), boundary=boundary)
     shadowing = {"shadow_method": shadow_method, "shadow_fields": fields}
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)

@@ -13,6 +13,7 @@ import torch
 
 from btftorch import btfsynth_methods, datasets, transfer
 from btftorch.brdf import Brdf
+from btftorch.configsets import sample_configs
 from btftorch.conventions import direction
 from btftorch.errors import BtfInputError
 from btftorch.render import FIELD_BREAK_EVEN, ShadowFields, render, shadow_field
@@ -155,3 +156,21 @@ def test_shared_lookups_equal_each_target_alone():
         )
         assert torch.equal(both[0][i : i + 1], alone)
         assert torch.equal(both[1][i : i + 1], transfer.residual(one, distance[i : i + 1], images, model, SAMPLES))
+
+
+def test_a_resumed_job_renders_what_a_fresh_one_does():
+    # One light recurs in 4 targets: the fresh job gives it a shadow field. A resumed job with
+    # one target left counts the job's planned configurations, not only what is left, so it
+    # uses the field too; marched, two of these images differ from the field's (steep stones,
+    # a 75 degree light), which is what the test would catch.
+    synthesize_btf = btfsynth_methods.synthesize_btf
+    truth = datasets.synthetic_truth("stones", (48, 48), seed=0)
+    samples = datasets.render_samples(truth, sample_configs("random", 6, seed=0, max_theta_l=75, max_theta_v=60))
+    views = [(0, 0), (30, 60), (45, 200), (60, 300)]
+    targets = torch.deg2rad(torch.tensor([[75.0, 40.0, *v] for v in views], dtype=torch.float64))
+    kw = dict(height=truth.height, albedo=truth.albedo, brdf=truth.brdf, method="render", rotate=False, economy=False)
+    fresh = synthesize_btf(targets, samples.images, samples.configs, **kw)[0]
+    marched = synthesize_btf(targets[2:], samples.images, samples.configs, shadow_method="march", **kw)[0]
+    resumed = synthesize_btf(targets[2:], samples.images, samples.configs, planned=targets, **kw)[0]
+    assert not torch.equal(fresh[2:], marched)
+    assert torch.equal(fresh[2:], resumed)
