@@ -155,6 +155,11 @@ def _ranges(cfg: Config) -> list[str]:
         p += _integer(f"solver.{key}", getattr(sc, key), 1)
     p += _integer("solver.max_iter", sc.max_iter, 0)
     p += _integer("solver.heldout", sc.heldout, 0)
+    # The size-aware schedule: 0 turns it off; the coarse level must hold a pyramid's worth.
+    p += _integer("solver.fine_schedule_above_texels", sc.fine_schedule_above_texels, 0)
+    p += _integer("solver.full_schedule_texels", sc.full_schedule_texels, MIN_SIDE)
+    p += _integer("solver.fine_stages", sc.fine_stages, 1)
+    p += _integer("solver.fine_max_iter", sc.fine_max_iter, 1)
     for key in ("smoothness", "albedo_prior", "shadow_ratio", "highlight_margin"):
         p += _number(f"solver.{key}", getattr(sc, key), 0)
     p += _number("solver.smoothness_decay", sc.smoothness_decay, 0, 1, low_open=True)
