@@ -19,15 +19,14 @@ import torch
 from .errors import BtfInputError
 from .io import EXR_EXTS, atomic_write, read_exr
 from .samplesets import MANIFEST_NAME, direction_key, manifest_entries
-from .ubo2014 import COLOR_MODEL_RGB, META_TEXT_BYTES, read_ubo2014_btf, read_ubo2014_header
+from .ubo2014 import COLOR_MODEL_PCA, COLOR_MODEL_RGB, META_TEXT_BYTES, read_ubo2014_btf, read_ubo2014_header
 
-#: The signature and colour model our DFMF files carry: plain RGB (btflib's
-#: ``undecorrelate.m`` passes it through), the colour mean zero and the matrix the identity.
 DFMF_SIGNATURE = b"!DFMF08FCR"
 DFMF_DTYPES = {"float16": "<f2", "float32": "<f4", "float64": "<f8"}
 #: The meta-data layout written: version 4 is the first to name the channels.
 _META_VERSION = 4
-_CHANNEL_NAMES = {1: ("Y",), 3: ("R", "G", "B")}
+#: Three channels are written decorrelated: principal colour axes, strongest first.
+_CHANNEL_NAMES = {1: ("Y",), 3: ("PC1", "PC2", "PC3")}
 
 
 def _u32(*values: int) -> bytes:
@@ -58,57 +57,76 @@ def _dfmf_header(lights: torch.Tensor, views: torch.Tensor, height: int, width: 
     return DFMF_SIGNATURE + _dfmf_meta(channels) + sampling + _u32(width, height) + _u32(0)
 
 
-def _dfmf_model_block(components: int) -> bytes:
-    """The DFMF head: component count, colour model (RGB), mean and matrix."""
+def _dfmf_model_block(components: int, color_model: int, color_matrix: torch.Tensor) -> bytes:
+    """The DFMF head: component count (the most of any channel; each channel gives its own),
+    colour model, mean (zero) and matrix."""
     return (
         _u32(components)
-        + np.asarray([COLOR_MODEL_RGB], "<i4").tobytes()
+        + np.asarray([color_model], "<i4").tobytes()
         + np.zeros(3, "<f4").tobytes()
-        + np.eye(3, dtype="<f4").tobytes()
+        + color_matrix.numpy().astype("<f4").tobytes()
     )
+
+
+def _decorrelation(view_rows: torch.Tensor) -> torch.Tensor:
+    """The orthonormal colour matrix (3, 3) whose rows are the principal colour axes of one
+    view's rows (3, L, P), strongest first (its uncentred second moment's eigenvectors).
+    Orthonormal, so an error in the decorrelated channels is the same error in RGB; a
+    material's luminance holds nearly all of its energy (99.9 % on the stones), so the
+    components go where the energy is instead of a third to each of R, G and B."""
+    _, vectors = torch.linalg.eigh(torch.einsum("clp,dlp->cd", view_rows, view_rows))
+    return vectors.flip(1).mT.contiguous()
 
 
 @dataclass
 class _StreamingSvd:
-    """A truncated SVD of the matrix of rows appended so far, per channel: U (C, n, k), S (C, k),
-    V (C, P, k). A block of rows (one view's lights) is folded in by Brand's update: its
-    projection on V and an orthonormal basis of its residual (QR) make a small (k + L) square
-    matrix whose SVD rotates the factors. It is exact while the rank stays within ``rank``,
-    so one pass over the views, with one view in memory, gives the factorisation."""
+    """A truncated SVD of the matrix of rows appended so far: U (n, k), S (k), V (P, k). A
+    block of rows is folded in by Brand's update: its projection on V and an orthonormal
+    basis of its residual (QR) make a small (k + L) square matrix whose SVD rotates the
+    factors. It is exact while the rank stays within what is kept, so one pass over the
+    views, a few views in memory, gives the factorisation."""
 
-    rank: int
     u: torch.Tensor
     s: torch.Tensor
     v: torch.Tensor
 
     @classmethod
-    def empty(cls, rank: int, channels: int, pixels: int) -> _StreamingSvd:
+    def empty(cls, pixels: int) -> _StreamingSvd:
         zeros = torch.zeros
         return cls(
-            rank,
-            zeros(channels, 0, 0, dtype=torch.float64),
-            zeros(channels, 0, dtype=torch.float64),
-            zeros(channels, pixels, 0, dtype=torch.float64),
+            zeros(0, 0, dtype=torch.float64), zeros(0, dtype=torch.float64), zeros(pixels, 0, dtype=torch.float64)
         )
 
-    def append(self, rows: torch.Tensor) -> None:
-        """Fold in rows (C, L, P)."""
-        c, k = rows.shape[0], self.s.shape[1]
+    def append(self, rows: torch.Tensor, keep: int) -> None:
+        """Fold in rows (L, P), then keep the ``keep`` strongest components."""
+        k = len(self.s)
         projection = rows @ self.v
-        q, r = torch.linalg.qr((rows - projection @ self.v.mT).mT)
+        q, r = torch.linalg.qr((rows - projection @ self.v.T).T)
         middle = torch.cat(
             (
-                torch.cat((torch.diag_embed(self.s), rows.new_zeros(c, k, q.shape[2])), dim=2),
-                torch.cat((projection, r.mT), dim=2),
+                torch.cat((torch.diag(self.s), rows.new_zeros(k, q.shape[1])), dim=1),
+                torch.cat((projection, r.T), dim=1),
             ),
-            dim=1,
+            dim=0,
         )
         mu, ms, mvh = torch.linalg.svd(middle, full_matrices=False)
-        keep = min(self.rank, ms.shape[1])
-        mu, ms, mv = mu[..., :keep], ms[:, :keep], mvh.mT[..., :keep]
-        self.u = torch.cat((self.u @ mu[:, :k], mu[:, k:]), dim=1)
+        mu, ms, mv = mu[:, :keep], ms[:keep], mvh.T[:, :keep]
+        self.u = torch.cat((self.u @ mu[:k], mu[k:]), dim=0)
         self.s = ms
-        self.v = torch.cat((self.v, q), dim=2) @ mv
+        self.v = torch.cat((self.v, q), dim=1) @ mv
+
+    def truncate(self, keep: int) -> None:
+        self.u, self.s, self.v = self.u[:, :keep], self.s[:keep], self.v[:, :keep]
+
+
+def _shares(svds: list[_StreamingSvd], components: int) -> list[int]:
+    """How many of ``components`` each channel keeps: the strongest singular values of all
+    channels together (every component costs the same bytes, so this is the least squared
+    error for the size)."""
+    strength = torch.cat([svd.s for svd in svds])
+    channel = torch.cat([torch.full((len(svd.s),), c) for c, svd in enumerate(svds)])
+    kept = channel[strength.argsort(descending=True)[:components]]
+    return [int((kept == c).sum()) for c in range(len(svds))]
 
 
 def _factor_bytes(u: torch.Tensor, s: torch.Tensor, sxv: torch.Tensor, dtype: str, where: Path) -> bytes:
@@ -148,14 +166,15 @@ def write_ubo2014_dfmf(
 
     lights (nL, 2) and views (nV, 2) are (theta, phi) radians. ``images_of_view(v)`` gives view
     v's images (nL, C, H, W), lights in the order of ``lights``; it is called once per view, in
-    order, so no more than one view is in memory beside the factors. The layout is the Bonn
-    group's DFMF: colour model 0 (plain RGB: every channel keeps the same number of components,
-    so a decorrelation such as YUV, whose use is to keep fewer for chroma, would only add a
-    transform), then per channel the SVD of the (light + nL * view, x + W * y) matrix truncated
-    to ``components``, computed in one pass over the views (:class:`_StreamingSvd`): U
-    (orthonormal columns) and SxV (right singular vectors times the singular values), each as
-    ``dtype`` (float16 as the Bonn files have it, float32 or float64). The cosine flag is set:
-    the values are radiance, cos(theta_l) included. Written atomically.
+    order, so no more than a few views are in memory beside the factors. The layout is the
+    Bonn group's DFMF: three channels are decorrelated by the principal colour axes of the
+    first view (colour model 3, an orthonormal matrix: the file's channels times it are RGB);
+    then per channel the SVD of the (light + nL * view, x + W * y) matrix, computed in one pass
+    over the views (:class:`_StreamingSvd`). ``components`` is the number kept in all, shared
+    among the channels by their singular values (mostly the luminance). Each channel's U
+    (orthonormal columns) and SxV (right singular vectors times the singular values) are
+    stored as ``dtype`` (float16 as the Bonn files have it, float32 or float64). The cosine
+    flag is set: the values are radiance, cos(theta_l) included. Written atomically.
     """
     path = Path(path)
     if dtype not in DFMF_DTYPES:
@@ -164,14 +183,33 @@ def write_ubo2014_dfmf(
     if components < 1 or not len(lights) or not len(views):
         raise ValueError(f"{path}: needs at least one component, light and view")
     shape = (len(lights), channels, height, width)
-    svd = _StreamingSvd.empty(components, channels, height * width)
+    svds = [_StreamingSvd.empty(height * width) for _ in range(channels)]
+    # Brand's update costs about P k (k + L) per fold of L rows: folding several views at once
+    # (at least k / 2 rows) keeps the pass near P k^2 per view block instead of per view.
+    block_views = max(1, math.ceil(components / 2 / len(lights)))
+    matrix, pending = torch.eye(channels, dtype=torch.float64), []
     for v in range(len(views)):
-        svd.append(_view_rows(images_of_view(v), shape, v, path))
-    head = _dfmf_header(lights, views, height, width, channels) + _dfmf_model_block(len(svd.s[0]))
+        rows = _view_rows(images_of_view(v), shape, v, path)
+        if v == 0 and channels == 3:
+            matrix = _decorrelation(rows)
+        pending.append(torch.einsum("dc,clp->dlp", matrix, rows))
+        if len(pending) == block_views or v == len(views) - 1:
+            block = torch.cat(pending, dim=1)
+            shares = _shares(svds, components) if len(svds[0].s) else [components] * channels
+            for svd, rows_c, share in zip(svds, block, shares):
+                # Room beyond the current share for a channel whose later views gain weight.
+                svd.append(rows_c, min(components, share + max(16, share // 4)))
+            pending = []
+    shares = _shares(svds, components)
+    for svd, share in zip(svds, shares):
+        svd.truncate(share)
+    color_model = COLOR_MODEL_PCA if channels == 3 else COLOR_MODEL_RGB
+    head = _dfmf_header(lights, views, height, width, channels)
+    head += _dfmf_model_block(max(shares), color_model, matrix if channels == 3 else torch.eye(3))
     with atomic_write(path) as tmp, open(tmp, "wb") as out:
         out.write(head)
-        for c in range(channels):
-            out.write(_factor_bytes(svd.u[c], svd.s[c], svd.v[c] * svd.s[c], DFMF_DTYPES[dtype], path))
+        for svd in svds:
+            out.write(_factor_bytes(svd.u, svd.s, svd.v * svd.s, DFMF_DTYPES[dtype], path))
     return path.stat().st_size
 
 
@@ -239,8 +277,9 @@ def btf_to_dfmf(
     btf_folder: str | os.PathLike, path: str | os.PathLike, *, components: int, dtype: str = "float16"
 ) -> int:
     """Write a BTF folder (manifest.json, configurations on a full light x view grid) as a DFMF
-    file (:func:`write_ubo2014_dfmf`), reading its EXRs one view at a time; returns the file's
-    size in bytes. Lights and views are numbered in the order the manifest first lists them."""
+    file (:func:`write_ubo2014_dfmf`: ``components`` in all, shared among the decorrelated
+    channels), reading its EXRs one view at a time; returns the file's size in bytes. Lights
+    and views are numbered in the order the manifest first lists them."""
     grid = _btf_grid(btf_folder)
     channels, height, width = grid.shape
     return write_ubo2014_dfmf(

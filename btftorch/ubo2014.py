@@ -50,7 +50,7 @@ META_TEXT_BYTES = 80
 #: files have none, which reads as RGB.
 COLOR_MODEL_RGB = 0
 _COLOR_MODEL_YUV = 1
-_COLOR_MODEL_PCA = 3  # row vectors times the file's matrix, plus its mean
+COLOR_MODEL_PCA = 3  # row vectors times the file's matrix, plus its mean
 _COLOR_MODEL_YCOCG = 4
 _COLOR_MODEL_LOG_Y = 9  # log(Y), U, V
 _COLOR_MODEL_LOG_YUV = 10  # log Y, log |U|, log |V|
@@ -308,7 +308,7 @@ def _undecorrelate(values: torch.Tensor, model: dict, where: Path) -> torch.Tens
         raise BtfInputError(f"UBO2014 BTF '{where}': colour model {code} needs 3 channels, has {values.shape[1]}")
     if code == _COLOR_MODEL_YUV:
         return torch.einsum("rc,ncp->nrp", _YUV_TO_RGB, values)
-    if code == _COLOR_MODEL_PCA:
+    if code == COLOR_MODEL_PCA:
         return torch.einsum("ncp,cr->nrp", values, model["color_matrix"]) + model["color_mean"][None, :, None]
     if code == _COLOR_MODEL_YCOCG:
         return torch.einsum("rc,ncp->nrp", _YCOCG_TO_RGB, values)

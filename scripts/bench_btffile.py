@@ -5,7 +5,8 @@ A BTF made by btftorch's renderer: the default stones material
 (btftorch.datasets.synthetic_truth, seed 0) over ubo81 lights x ubo81 views at --size, written
 as a float32 EXR folder with manifest.json one view at a time (kept in --work and reused by a
 later run of the same size). For each of --components it is written as a Bonn DFMF file
-(btf_to_dfmf: one SVD per colour channel, float16 factors) and measured:
+(btf_to_dfmf: the channels decorrelated by their principal colour axes, one SVD per channel,
+``--components`` in all shared among them by singular value, float16 factors) and measured:
 
 * size_pct: the file's bytes over the bytes of the float32 folder (every file in it), percent;
 * psnr_db: PSNR of the decoded file against the folder over all images (peak 1, a white
@@ -123,7 +124,7 @@ def chart(rows: list[dict], path: Path) -> None:
     ax.axhline(TARGET_DB, color="grey", linestyle="--")
     ax.set_xlabel("DFMF file size, % of the float32 EXR folder")
     ax.set_ylabel("PSNR (dB, peak 1)")
-    ax.set_title(f"stones BTF, 81 x 81 at {rows[0]['size']} px: components per channel")
+    ax.set_title(f"stones BTF, 81 x 81 at {rows[0]['size']} px: components in all")
     fig.tight_layout()
     save_png(fig, path)
 
@@ -131,7 +132,7 @@ def chart(rows: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=256)
-    p.add_argument("--components", default="32,64,128,256,512")
+    p.add_argument("--components", default="96,192,384,768,1536", help="components in all (the channels share them)")
     p.add_argument("--reads", type=int, default=20, help="random image and texel reads timed per file")
     p.add_argument("--work", default=None, help="where the BTF folder and files go (default: the temp folder)")
     p.add_argument("--out", default="outputs/bench_btffile")

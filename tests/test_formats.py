@@ -366,10 +366,11 @@ GRID_RANK, GRID_SIZE = 3, 16
 
 def _low_rank_btf(*, noise: float = 0.0) -> SampleSet:
     """6 lights x 4 views x 16 x 16, view-major: per channel a rank-3 (light x view, pixel)
-    matrix of positive values, plus Gaussian noise of sigma ``noise``."""
+    matrix of positive values, the angular factors the same in every channel (so any colour
+    rotation of the channels has that rank too), plus Gaussian noise of sigma ``noise``."""
     gen = torch.Generator().manual_seed(0)
     n_lv, n_px = len(GRID_LIGHTS) * len(GRID_VIEWS), GRID_SIZE * GRID_SIZE
-    angular = torch.rand(C, n_lv, GRID_RANK, generator=gen) + 0.2
+    angular = torch.rand(1, n_lv, GRID_RANK, generator=gen) + 0.2
     spatial = torch.rand(C, GRID_RANK, n_px, generator=gen) / GRID_RANK
     values = (angular @ spatial).transpose(0, 1) + noise * torch.randn(n_lv, C, n_px, generator=gen)
     degrees = [(*light, *view) for view in GRID_VIEWS for light in GRID_LIGHTS]
@@ -385,10 +386,11 @@ def btf_folder(tmp_path: Path) -> Path:
 
 
 def test_dfmf_writer_is_exact_at_the_rank_and_read_by_the_reader(btf_folder: Path, tmp_path: Path) -> None:
-    """Components = the rank and float32 factors: the existing reader gives the images back to
-    float32 rounding, with the folder's configurations, lights fastest."""
+    """Components = the rank of the three channels together and float32 factors: the existing
+    reader gives the images back to float32 rounding, with the folder's configurations, lights
+    fastest."""
     path = tmp_path / "exact.btf"
-    size = dfmf.btf_to_dfmf(btf_folder, path, components=GRID_RANK, dtype="float32")
+    size = dfmf.btf_to_dfmf(btf_folder, path, components=C * GRID_RANK, dtype="float32")
     assert size == path.stat().st_size
     samples = ubo2014.read_ubo2014_btf(path)
     truth = _low_rank_btf()
@@ -401,12 +403,12 @@ def test_dfmf_writer_is_exact_at_the_rank_and_read_by_the_reader(btf_folder: Pat
 
 
 def test_dfmf_writer_truncates_noise_within_the_stated_error(tmp_path: Path) -> None:
-    """Rank 3 plus noise of sigma 1e-3, kept to 3 components as float16 (the default): the
-    error is about the noise (60 dB), the file a small share of the float32 folder."""
+    """Rank 3 a channel plus noise of sigma 1e-3, kept to 9 components as float16 (the
+    default): the error is about the noise (60 dB), the file a small share of the float32 folder."""
     folder = tmp_path / "noisy"
     write_sampleset(folder, _low_rank_btf(noise=1e-3))
     path = tmp_path / "noisy.btf"
-    dfmf.btf_to_dfmf(folder, path, components=GRID_RANK)
+    dfmf.btf_to_dfmf(folder, path, components=C * GRID_RANK)
     figures = dfmf.dfmf_error(folder, path)
     assert 55 < figures["psnr_db"] < 70
     folder_bytes = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
@@ -414,28 +416,55 @@ def test_dfmf_writer_truncates_noise_within_the_stated_error(tmp_path: Path) -> 
     assert figures["size_ratio"] < 0.1
 
 
-def test_dfmf_writer_streams_one_view_at_a_time(tmp_path: Path) -> None:
-    """write_ubo2014_dfmf asks for each view once, in order; fewer components than the rank
-    cost what the best rank-k approximation costs, about."""
-    truth = _low_rank_btf(noise=0.05)
+def _write_views(path: Path, truth: SampleSet, components: int, asked: list[int] | None = None) -> None:
     n_l = len(GRID_LIGHTS)
-    asked = []
 
     def images_of_view(v: int) -> torch.Tensor:
-        asked.append(v)
+        if asked is not None:
+            asked.append(v)
         return truth.images[v * n_l : (v + 1) * n_l]
 
     lights, views = (torch.deg2rad(torch.tensor(d, dtype=torch.float64)) for d in (GRID_LIGHTS, GRID_VIEWS))
-    path = tmp_path / "two.btf"
     dfmf.write_ubo2014_dfmf(
-        path, images_of_view, lights, views, components=2, height=GRID_SIZE, width=GRID_SIZE, dtype="float64"
+        path, images_of_view, lights, views, components=components, height=GRID_SIZE, width=GRID_SIZE, dtype="float64"
     )
+
+
+def test_dfmf_writer_streams_one_view_at_a_time(tmp_path: Path) -> None:
+    """write_ubo2014_dfmf asks for each view once, in order; fewer components than the rank
+    cost about what the best choice of that many costs: the strongest singular values of the
+    three channels decorrelated by the first view's principal colour axes."""
+    truth = _low_rank_btf(noise=0.05)
+    asked: list[int] = []
+    path = tmp_path / "six.btf"
+    _write_views(path, truth, 6, asked)
     assert asked == list(range(len(GRID_VIEWS)))
-    matrix = truth.images.double().flatten(2).transpose(0, 1)  # (C, light x view, pixel)
-    u, s, vh = torch.linalg.svd(matrix, full_matrices=False)
-    best = float(((u[..., :2] * s[:, None, :2]) @ vh[:, :2] - matrix).pow(2).sum())
+    rgb = truth.images.double().flatten(2).transpose(0, 1)  # (C, light x view, pixel)
+    matrix = dfmf._decorrelation(rgb[:, : len(GRID_LIGHTS)])
+    torch.testing.assert_close(matrix @ matrix.T, torch.eye(C, dtype=torch.float64))
+    s = torch.linalg.svdvals(torch.einsum("dc,cnp->dnp", matrix, rgb))
+    best = float(rgb.square().sum() - s.flatten().square().sort(descending=True).values[:6].sum())
     got = float((ubo2014.read_ubo2014_btf(path).images.double() - truth.images.double()).pow(2).sum())
     assert best <= got * (1 + 1e-9) and got < 1.05 * best
+
+
+def test_dfmf_writer_spends_components_on_the_luminance(tmp_path: Path) -> None:
+    """A tinted material (rank 4 in luminance, one colour, a faint chroma noise): 4 components
+    in all hold it to the noise, where a third of them to each of R, G and B could not."""
+    gen = torch.Generator().manual_seed(1)
+    n_lv, n_px = len(GRID_LIGHTS) * len(GRID_VIEWS), GRID_SIZE * GRID_SIZE
+    luminance = (torch.rand(n_lv, 4, generator=gen) + 0.2) @ torch.rand(4, n_px, generator=gen) / 4
+    tint = torch.tensor([0.8, 0.6, 0.4])[None, :, None]
+    values = luminance[:, None] * tint + 1e-4 * torch.randn(n_lv, C, n_px, generator=gen)
+    degrees = [(*light, *view) for view in GRID_VIEWS for light in GRID_LIGHTS]
+    truth = SampleSet(
+        images=values.reshape(n_lv, C, GRID_SIZE, GRID_SIZE),
+        configs=torch.deg2rad(torch.tensor(degrees, dtype=torch.float64)),
+    )
+    path = tmp_path / "tinted.btf"
+    _write_views(path, truth, 4)
+    error = (ubo2014.read_ubo2014_btf(path).images.double() - truth.images.double()).square().mean()
+    assert float(error) < 2e-8  # the noise's 1e-8 per value; a rank-4 luminance split 1-2-1 is ~1e-4
 
 
 def test_dfmf_random_access_equals_the_full_decode(btf_folder: Path, tmp_path: Path) -> None:
