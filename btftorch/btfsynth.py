@@ -302,7 +302,9 @@ def run(
 
 def _write_btf_image(folder: Path, name: str, image: torch.Tensor, *, previews: bool, half: bool) -> None:
     """One BTF image (linear EXR, and an sRGB PNG preview when asked), each written atomically."""
-    write_exr(folder / name, image, half=half)
+    # ZIP shrinks a float32 render by 2 % for 10 ms of CPU at 256 x 256 (a tenth of a transferred
+    # image's time); a half-float one by 38 %.
+    write_exr(folder / name, image, half=half, compress=half)
     if previews:
         write_image(folder.parent / "previews" / Path(name).with_suffix(".png"), image.clamp(0, 1), bits=8)
 

@@ -114,12 +114,12 @@ def _check_exists(path: Path, what: str) -> None:
         raise BtfInputError(f"{what} '{path}' does not exist")
 
 
-def write_exr(path: str | os.PathLike, image: torch.Tensor, *, half: bool = False) -> None:
+def write_exr(path: str | os.PathLike, image: torch.Tensor, *, half: bool = False, compress: bool = True) -> None:
     """Write a linear image (C, H, W), C in {1, 3, 4}, to an EXR file.
 
     Channels: 1 -> Y, 3 -> R, G, B, 4 -> R, G, B, A. Pixels are float32, or float16 with
     ``half=True``; values beyond the half range (|x| > 65504) raise ValueError rather than
-    being written as inf.
+    being written as inf. ``compress``: ZIP (lossless), else stored uncompressed.
     """
     hwc = _to_hwc(image, str(path))
     names = _EXR_CHANNELS.get(hwc.shape[2])
@@ -132,7 +132,8 @@ def write_exr(path: str | os.PathLike, image: torch.Tensor, *, half: bool = Fals
         hwc = hwc.astype(np.float16)
     # Each channel its own contiguous array: OpenEXR writes strided views wrongly, silently.
     channels = {name: np.ascontiguousarray(hwc[:, :, i]) for i, name in enumerate(names)}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    compression = OpenEXR.ZIP_COMPRESSION if compress else OpenEXR.NO_COMPRESSION
+    header = {"compression": compression, "type": OpenEXR.scanlineimage}
     with atomic_write(path) as tmp, OpenEXR.File(header, channels) as exr:
         try:
             exr.write(tmp)

@@ -47,6 +47,16 @@ def test_exr_round_trip_exact(tmp_path, c):
     assert torch.equal(back, image)
 
 
+@pytest.mark.parametrize("compress", [True, False])
+def test_exr_compression_is_lossless_and_named_in_the_header(tmp_path, compress):
+    image = rand_image(3)
+    io.write_exr(tmp_path / "c.exr", image, compress=compress)
+    assert torch.equal(io.read_exr(tmp_path / "c.exr"), image)
+    with io.OpenEXR.File(str(tmp_path / "c.exr")) as exr:
+        found = exr.header()["compression"]
+    assert found == (io.OpenEXR.ZIP_COMPRESSION if compress else io.OpenEXR.NO_COMPRESSION)
+
+
 def test_exr_half_round_trip(tmp_path):
     image = rand_image() * 1000
     io.write_exr(tmp_path / "h.exr", image, half=True)

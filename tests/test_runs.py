@@ -250,7 +250,8 @@ def test_an_output_that_cannot_be_written_is_one_message(tmp_path):
 class _FullDisk:
     """Stands in for OpenEXR on a full disk: the write fails part way, as OpenEXR reports it."""
 
-    ZIP_COMPRESSION, scanlineimage = io.OpenEXR.ZIP_COMPRESSION, io.OpenEXR.scanlineimage
+    ZIP_COMPRESSION, NO_COMPRESSION = io.OpenEXR.ZIP_COMPRESSION, io.OpenEXR.NO_COMPRESSION
+    scanlineimage = io.OpenEXR.scanlineimage
 
     class File:
         def __init__(self, *args, **kwargs):
