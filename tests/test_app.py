@@ -221,45 +221,34 @@ def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
         pipeline.run(_btf_job("btfsynth.method=auto", "btfsynth.select_crop=8"), tmp_path / "bad")
 
 
-def _cli(args, cwd):
-    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
-    return subprocess.run(
-        [sys.executable, "-m", "btftorch", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
-    )
-
-
-def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path):
-    res = _cli(["dataset=folder", f"dataset.path={tmp_path / 'missing'}", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
-    assert res.returncode == 2
-    out = res.stdout + res.stderr
-    assert "Traceback" not in out
+def test_cli_bad_input_is_one_message_exit_2_no_traceback(tmp_path, cli_refusal):
+    missing = [f"dataset.path={tmp_path / 'missing'}", f"hydra.run.dir={tmp_path / 'r'}"]
+    out = cli_refusal("dataset=folder", *missing, cwd=tmp_path)
     assert str(tmp_path / "missing") in out and "does not exist" in out
 
 
-def test_help_and_version_are_btftorchs(tmp_path):
-    res = _cli(["--help"], tmp_path)
+def test_help_and_version_are_btftorchs(tmp_path, run_cli):
+    res = run_cli("--help", cwd=tmp_path)
     assert res.returncode == 0 and "Bidirectional Texture Function" in res.stdout
     groups = app.config_groups(Path(app._conf_path()))
     assert {"dataset", "solver", "suite", "preset", "experiment"} <= set(groups)
     assert all(f"  {group} " in res.stdout for group in groups) and "schema" not in res.stdout
     assert all(choice in res.stdout for choice in groups["solver"] + groups["dataset"] + groups["experiment"])
     assert res.stdout.count("\n  btftorch ") >= 5  # the examples
-    version = _cli(["--version"], tmp_path)
+    version = run_cli("--version", cwd=tmp_path)
     assert version.returncode == 0 and version.stdout.strip() == f"btftorch {btftorch.__version__}"
     # Hydra's own flags, used wrongly, are a usage error too
-    clash = _cli(["--multirun", "--cfg", "job"], tmp_path)
+    clash = run_cli("--multirun", "--cfg", "job", cwd=tmp_path)
     assert clash.returncode == 2 and "Traceback" not in clash.stderr and "--help" in clash.stderr
 
 
-def test_packaged_experiments_are_found_from_any_folder_and_an_unknown_one_is_an_error(tmp_path):
+def test_packaged_experiments_are_found_from_any_folder_and_an_unknown_one_is_an_error(tmp_path, run_cli, cli_refusal):
     # tmp_path has no conf/: the experiments come with the package
-    suite = _cli(["+experiment=suite", "--cfg", "hydra"], tmp_path)
+    suite = run_cli("+experiment=suite", "--cfg", "hydra", cwd=tmp_path)
     assert suite.returncode == 0 and "suite: glob(*)" in suite.stdout
-    unknown = _cli(["+experiment=nosuch", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
-    assert unknown.returncode == 2 and "experiment/nosuch" in unknown.stderr
-    assert "Traceback" not in unknown.stderr and not (tmp_path / "r").exists()
-    key = _cli(["+nosuch=1", f"hydra.run.dir={tmp_path / 'k'}"], tmp_path)
-    assert key.returncode == 2 and "nosuch" in key.stdout + key.stderr
+    assert "experiment/nosuch" in cli_refusal("+experiment=nosuch", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
+    assert not (tmp_path / "r").exists()
+    assert "nosuch" in cli_refusal("+nosuch=1", f"hydra.run.dir={tmp_path / 'k'}", cwd=tmp_path)
 
 
 # (values outside a choice, e.g. render.method=raytrace, fail at composition: tests/test_checks.py)
@@ -295,8 +284,8 @@ def test_bicubic_interpolation_reaches_the_renderer(tmp_path):
         assert torch.allclose(samples.images, images, atol=1e-5) is same
 
 
-def test_cli_mistyped_key_fails_without_traceback(tmp_path):
-    res = _cli(["dataset.famly=x"], tmp_path)
+def test_cli_mistyped_key_fails_without_traceback(tmp_path, run_cli):
+    res = run_cli("dataset.famly=x", cwd=tmp_path)
     assert res.returncode != 0
     out = res.stdout + res.stderr
     assert "famly" in out and "Traceback" not in out
@@ -321,20 +310,20 @@ def test_runs_started_together_get_their_own_folders(tmp_path):
     assert all((r / "samples" / "manifest.json").is_file() for r in runs)
 
 
-def test_user_conf_folder_joins_the_search_path(tmp_path):
+def test_user_conf_folder_joins_the_search_path(tmp_path, run_cli):
     exp = tmp_path / "conf" / "experiment"
     exp.mkdir(parents=True)
     (exp / "tiny.yaml").write_text(
         "# @package _global_\ndataset:\n  size: [16, 16]\n  samples:\n"
         "    count: 3\noutput:\n  ground_truth: false\n  contact_sheet: false\n"
     )
-    res = _cli(["+experiment=tiny", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+    res = run_cli("+experiment=tiny", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert read_sampleset(tmp_path / "r" / "samples").images.shape == (3, 3, 16, 16)
 
 
-def test_log_lines_appear_once(tmp_path):
-    res = _cli(TINY + ["output.ground_truth=false", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+def test_log_lines_appear_once(tmp_path, run_cli):
+    res = run_cli(*TINY, "output.ground_truth=false", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
     assert res.returncode == 0
     out = res.stdout + res.stderr
     assert out.count("stage dataset done") == 1
@@ -364,14 +353,14 @@ def test_heightsynth_stage_grows_a_height_file_to_the_asked_size(tmp_path):
     assert (tmp_path / "run" / "heightsynth" / "exemplar_vs_synth.png").stat().st_size > 0
 
 
-def test_heightsynth_stage_refuses_nan_heights_and_a_missing_exemplar(tmp_path):
+def test_heightsynth_stage_refuses_nan_heights_and_a_missing_exemplar(tmp_path, cli_refusal):
     bad = tmp_path / "bad.exr"
     height = torch.zeros(32, 32)
     height[3, 4] = float("nan")
     write_height(bad, height)
-    res = _cli(["stages=[heightsynth]", f"heightsynth.exemplar={bad}", f"hydra.run.dir={tmp_path / 'a'}"], tmp_path)
-    out = res.stdout + res.stderr
-    assert res.returncode == 2 and "heightsynth.exemplar" in out and "NaN" in out and "Traceback" not in out
+    run = f"hydra.run.dir={tmp_path / 'a'}"
+    out = cli_refusal("stages=[heightsynth]", f"heightsynth.exemplar={bad}", run, cwd=tmp_path)
+    assert "heightsynth.exemplar" in out and "NaN" in out
     cfg = app.to_config(_compose(["stages=[heightsynth]"]))
     with pytest.raises(pipeline.BtfInputError, match="heightsynth.exemplar"):
         pipeline.run(cfg, tmp_path / "b")

@@ -5,7 +5,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import subprocess
 import sys
 
@@ -159,17 +158,9 @@ def test_keys_added_with_plus_that_nothing_reads_are_refused_with_the_closest_ke
     assert checks.check_config(app.to_config(_compose([*TINY, "+dataset.height_params.scale=2"]))) == []
 
 
-def test_the_command_refuses_an_unknown_key_with_one_message_and_exit_2(tmp_path):
-    res = subprocess.run(
-        [sys.executable, "-m", "btftorch", *TINY, "+solver.max_itr=5", f"hydra.run.dir={tmp_path / 'r'}"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR=""),
-    )
-    out = res.stdout + res.stderr
-    assert res.returncode == 2 and "solver.max_itr" in out and "Traceback" not in out
+def test_the_command_refuses_an_unknown_key_with_one_message_and_exit_2(tmp_path, cli_refusal):
+    out = cli_refusal(*TINY, "+solver.max_itr=5", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
+    assert "solver.max_itr" in out
 
 
 @pytest.mark.parametrize("side", [1, 3])

@@ -10,9 +10,6 @@ the same values everywhere), and stages move them; they pass here because they s
 
 import contextlib
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -181,18 +178,8 @@ def test_device_cuda_without_a_gpu_is_refused_before_any_stage(monkeypatch, tmp_
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is here: device=cuda is valid")
-def test_cli_device_cuda_without_a_gpu_is_one_message_and_exit_2(tmp_path):
-    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
-    res = subprocess.run(
-        [sys.executable, "-m", "btftorch", "device=cuda", f"hydra.run.dir={tmp_path / 'r'}"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    out = res.stdout + res.stderr
-    assert res.returncode == 2 and "device" in out and "Traceback" not in out
+def test_cli_device_cuda_without_a_gpu_is_one_message_and_exit_2(tmp_path, cli_refusal):
+    assert "device" in cli_refusal("device=cuda", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
 
 
 def test_device_auto_resolves_to_the_cpu_here_and_metrics_json_records_it(monkeypatch, tmp_path):

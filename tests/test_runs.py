@@ -234,17 +234,10 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     assert failure["type"] == "KeyboardInterrupt"
 
 
-def test_an_output_that_cannot_be_written_is_one_message(tmp_path):
+def test_an_output_that_cannot_be_written_is_one_message(tmp_path, cli_refusal):
     (tmp_path / "file").write_text("")
-    proc = subprocess.run(
-        [sys.executable, "-m", "btftorch", f"hydra.run.dir={tmp_path / 'file' / 'run'}"],
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "cannot write" in proc.stderr and str(tmp_path / "file" / "run") in proc.stderr
+    out = cli_refusal(f"hydra.run.dir={tmp_path / 'file' / 'run'}", cwd=tmp_path, env=ENV)
+    assert "cannot write" in out and str(tmp_path / "file" / "run") in out
 
 
 class _FullDisk:

@@ -2,9 +2,6 @@
 cheaper path (a BTF or a direct cast)."""
 
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -201,18 +198,8 @@ def test_the_cast_path_pictures_the_recovered_material_against_the_true_relief()
         assert reference is picture and "psnr_db" not in captured.figures["shapes"][shape]
 
 
-def test_a_wrong_scene_path_is_refused_at_composition_with_exit_2(tmp_path):
-    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", HYDRA_FULL_ERROR="")
-    res = subprocess.run(
-        [sys.executable, "-m", "btftorch", "scene.path=sometimes", f"hydra.run.dir={tmp_path / 'r'}"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    out = res.stdout + res.stderr
-    assert res.returncode == 2 and "scene.path" in out and "Traceback" not in out
+def test_a_wrong_scene_path_is_refused_at_composition_with_exit_2(tmp_path, cli_refusal):
+    assert "scene.path" in cli_refusal("scene.path=sometimes", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
     assert not (tmp_path / "r").exists()
     # a caller past Hydra meets the start-up check
     assert any("scene.path" in p for p in checks._scene_ranges(SceneConfig(path="sometimes")))
