@@ -113,7 +113,7 @@ class _StreamingSvd:
         mu, ms, mv = mu[:, :keep], ms[:keep], mvh.T[:, :keep]
         self.u = torch.cat((self.u @ mu[:k], mu[k:]), dim=0)
         self.s = ms
-        self.v = torch.cat((self.v, q), dim=1) @ mv
+        self.v = self.v @ mv[:k] + q @ mv[k:]  # not cat((v, q)) @ mv: no (P, k + L) copy
 
     def truncate(self, keep: int) -> None:
         self.u, self.s, self.v = self.u[:, :keep], self.s[:keep], self.v[:, :keep]
@@ -192,13 +192,14 @@ def write_ubo2014_dfmf(
         rows = _view_rows(images_of_view(v), shape, v, path)
         if v == 0 and channels == 3:
             matrix = _decorrelation(rows)
-        pending.append(torch.einsum("dc,clp->dlp", matrix, rows))
+        # float32 while pending (the images' own precision), float64 one channel at a time
+        pending.append(torch.einsum("dc,clp->dlp", matrix, rows).float())
         if len(pending) == block_views or v == len(views) - 1:
             block = torch.cat(pending, dim=1)
             shares = _shares(svds, components) if len(svds[0].s) else [components] * channels
             for svd, rows_c, share in zip(svds, block, shares):
                 # Room beyond the current share for a channel whose later views gain weight.
-                svd.append(rows_c, min(components, share + max(16, share // 4)))
+                svd.append(rows_c.double(), min(components, share + max(16, share // 4)))
             pending = []
     shares = _shares(svds, components)
     for svd, share in zip(svds, shares):
