@@ -147,22 +147,18 @@ def transfer(
     nearest: torch.Tensor,
     weights: torch.Tensor,
     coverage: torch.Tensor,
-    images: torch.Tensor | Samples,
-    model: RenderResult | None = None,
-    sample_configs: torch.Tensor | None = None,
+    known: Samples,
     *,
     periodic: bool = True,
 ) -> torch.Tensor:
-    """Images (b, C, H, W) at b targets from the captured `images` (N, C, H, W).
+    """Images (b, C, H, W) at b targets from the job's captured samples ``known``
+    (:func:`samples`: the captures with the model at their configurations).
 
     target: the model at the targets (images, hits); nearest (b, k) sample indices and their
     weights (b, k) (summing to 1); coverage (b,) in [0, 1]: 0 at a captured configuration,
-    1 at or beyond the coverage distance (scales the render's weight); model: the model at
-    the samples' configurations sample_configs (N, 4) radians. images may instead be the
-    job's :class:`Samples` (model and sample_configs then unused).
+    1 at or beyond the coverage distance (scales the render's weight).
     """
     b, c, h, w = target.images.shape
-    known = images if isinstance(images, Samples) else samples(images, model, sample_configs)
     fallback = FALLBACK_WEIGHT * coverage.to(torch.float32)
     num = fallback[:, None, None] * target.images.reshape(b, c, -1)
     den = fallback[:, None].expand(b, h * w).clone()
@@ -213,9 +209,7 @@ def coverage_of(distance: torch.Tensor, max_distance: float) -> torch.Tensor:
 def residual(
     target: RenderResult,
     distance: torch.Tensor,
-    images: torch.Tensor | Samples,
-    model: RenderResult | None = None,
-    sample_configs: torch.Tensor | None = None,
+    known: Samples,
     *,
     periodic: bool = True,
 ) -> torch.Tensor:
@@ -225,12 +219,9 @@ def residual(
     exp(-(d / EXACT_SCALE)^2)) and shrunk by RESIDUAL_SHRINK toward the render.
 
     target: the model at the targets (images, hits); distance (b, N): each target's
-    configuration distance to every sample; images (N, C, H, W): the captured samples; model:
-    the model at the samples' configurations sample_configs (N, 4) radians. images may instead
-    be the job's :class:`Samples` (model and sample_configs then unused).
+    configuration distance to every sample; known: the job's captured samples (:func:`samples`).
     """
     b, c, h, w = target.images.shape
-    known = images if isinstance(images, Samples) else samples(images, model, sample_configs)
     n = known.fields.shape[0]
     point = target.hit.reshape(b, 3, -1)
     d = distance.to(torch.float32)

@@ -151,11 +151,9 @@ def test_shared_lookups_equal_each_target_alone():
     both = transfer.transfer(made, nearest, weights, coverage, known), transfer.residual(made, distance, known)
     for i in range(4):
         one = made._replace(images=made.images[i : i + 1], hit=made.hit[i : i + 1], shadow=made.shadow[i : i + 1])
-        alone = transfer.transfer(
-            one, nearest[i : i + 1], weights[i : i + 1], coverage[i : i + 1], images, model, SAMPLES
-        )
+        alone = transfer.transfer(one, nearest[i : i + 1], weights[i : i + 1], coverage[i : i + 1], known)
         assert torch.equal(both[0][i : i + 1], alone)
-        assert torch.equal(both[1][i : i + 1], transfer.residual(one, distance[i : i + 1], images, model, SAMPLES))
+        assert torch.equal(both[1][i : i + 1], transfer.residual(one, distance[i : i + 1], known))
 
 
 def test_a_resumed_job_renders_what_a_fresh_one_does():
