@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 
 #: Roughness below this is taken as this: the GGX distribution of alpha = 0 is a delta.
-_MIN_ROUGHNESS = 1e-3
+MIN_ROUGHNESS = 1e-3
 #: Cosines are clamped to at least this where they divide (grazing directions).
-_MIN_COSINE = 1e-6
+MIN_COSINE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -33,12 +33,12 @@ def ggx_lobe(cos_i: torch.Tensor, cos_o: torch.Tensor, cos_h: torch.Tensor, roug
     Cosines of the normal with the light, view and half vectors (any matching shapes).
     Multiplied by `specular` and added to albedo * cos_i, it is the rendered radiance.
     """
-    alpha2 = max(roughness, _MIN_ROUGHNESS) ** 2
-    cos_o = cos_o.clamp_min(_MIN_COSINE)
+    alpha2 = max(roughness, MIN_ROUGHNESS) ** 2
+    cos_o = cos_o.clamp_min(MIN_COSINE)
     d = alpha2 / (math.pi * (cos_h.clamp_min(0).square() * (alpha2 - 1) + 1).square())
 
     def smith(c):
-        c = c.clamp_min(_MIN_COSINE)
+        c = c.clamp_min(MIN_COSINE)
         return 2 * c / (c + torch.sqrt(alpha2 + (1 - alpha2) * c.square()))
 
     lobe = math.pi * d * smith(cos_i) * smith(cos_o) / (4 * cos_o)

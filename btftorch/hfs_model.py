@@ -14,7 +14,7 @@ import kornia
 import torch
 import torch.nn.functional as F
 
-from .brdf import ggx_lobe
+from .brdf import MIN_COSINE, MIN_ROUGHNESS, ggx_lobe
 from .hfs_options import HfsOptions
 from .metrics import normals_from_height
 from .render import render
@@ -56,12 +56,17 @@ def edge_weights(images: torch.Tensor, sigma: float) -> torch.Tensor:
     return torch.exp(-(grad.square().sum(0)) / sigma**2)
 
 
+def _padded(n: torch.Tensor, periodic: bool) -> torch.Tensor:
+    """Normals (3, H, W) padded by 2 texels, as the rectified hits' grid coordinates expect."""
+    return F.pad(n[None], (2, 2, 2, 2), mode="circular" if periodic else "replicate")[0]
+
+
 def _normal_field(z: torch.Tensor, k: int, hits: torch.Tensor | None, periodic: bool = True) -> torch.Tensor:
     """Normals (1 or K, 3, H, W) of height z at each pixel, or at its rectified hit (K, H, W, 2)."""
     n = normals_from_height(z, periodic=periodic)
     if hits is None:
         return n[None]
-    padded = F.pad(n[None], (2, 2, 2, 2), mode="circular" if periodic else "replicate").expand(k, -1, -1, -1)
+    padded = _padded(n, periodic)[None].expand(k, -1, -1, -1)
     sampled = F.grid_sample(padded, hits, mode="bilinear", align_corners=True)
     return sampled * torch.rsqrt(sampled.square().sum(1, keepdim=True).clamp_min(1e-16))
 
@@ -118,7 +123,7 @@ class Moments:
     with these: wei = w e I (K, C, N), w (K, N), e2 = e^2 (K, C), ii = sum_k w I^2 (C, N);
     prior = mu rho_0 (C, N). Those are float64: the data term is their difference, which
     cancels to the residual. The gradient does not cancel so: wei_g, w_g, e2_g and wei_c =
-    sum_c w e I (K, N) hold the same in the images' dtype for the backward pass."""
+    sum_c w e I (K, N) hold the same in the images' dtype for the gradient."""
 
     wei: torch.Tensor
     w: torch.Tensor
@@ -138,13 +143,18 @@ def data_moments(images, e, weights, prior, mu) -> Moments:
     img = images.reshape(k, c, -1).double()
     w = weights.reshape(k, -1).double()
     e64 = e.double()
-    wei = w[:, None] * e64[:, :, None] * img
+    # Few passes over (K, C, H W): each is some 100 MB at 512 x 512 x 16 samples.
+    wei = img * w[:, None]
+    ii = wei[0] * img[0]
+    for i in range(1, k):
+        ii.addcmul_(wei[i], img[i])
+    wei.mul_(e64[:, :, None])
     wei_g = wei.to(images.dtype)
     return Moments(
         wei=wei,
         w=w,
         e2=e64.square(),
-        ii=(w[:, None] * img.square()).sum(0),
+        ii=ii,
         prior=mu * prior.reshape(c, -1).double(),
         mu=mu,
         wei_g=wei_g,
@@ -154,67 +164,205 @@ def data_moments(images, e, weights, prior, mu) -> Moments:
     )
 
 
+#: Samples x pixels that one chunk of :class:`_ShadedData` holds: a chunk's temporaries (1 MB
+#: in float32) stay in the cache and in reused heap memory; whole (K, H, W) temporaries at 512
+#: x 512 and up exceed glibc's mmap threshold (32 MB), and each fresh one pays its page
+#: faults. Measured at 512 x 16 and 1024 x 8: 2^18 about 8 % faster than 2^17.
+CHUNK_ELEMENTS = 2**18
+
+
+def _lobe_dirs(lights: torch.Tensor, lobe: Lobe | None) -> torch.Tensor:
+    """(rows, K, 3): the lights, and with a lobe (specular > 0) the views and half vectors."""
+    if lobe is None or lobe.specular <= 0:
+        return lights[None]
+    views = lobe.views.to(lights.dtype)
+    return torch.stack((lights, views, F.normalize(lights + views, dim=-1)))
+
+
+def _fused_normals(z: torch.Tensor, hits: torch.Tensor | None, periodic: bool):
+    """The normals of z as :class:`_ShadedData` takes them, (3, H W) or padded (3, H + 4, W +
+    4), and the grid (1, K H, W, 2) of the rectified hits (K, H, W, 2) or None."""
+    n = normals_from_height(z, periodic=periodic)
+    if hits is None:
+        return n.reshape(3, -1), None
+    return _padded(n, periodic), hits.reshape(1, -1, *hits.shape[2:])
+
+
+def _sample(normals: torch.Tensor, grid: torch.Tensor | None, k: int) -> torch.Tensor:
+    """The normals per pixel (3, N), or sampled at the hits (3, K, N), not normalised."""
+    if grid is None:
+        return normals
+    return F.grid_sample(normals[None], grid, mode="bilinear", align_corners=True).view(3, k, -1)
+
+
+def fast_shading(
+    z: torch.Tensor, lights: torch.Tensor, hits: torch.Tensor | None, lobe: Lobe | None, periodic: bool = True
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`shading`'s values without a gradient, chunk by chunk and rounded differently,
+    (K, H, W) each: max(0, n . l) and the lobe's term times its specular (or None)."""
+    k = lights.shape[0]
+    normals, grid = _fused_normals(z, hits, periodic)
+    n = _sample(normals, grid, k)
+    dirs = _lobe_dirs(lights.to(z.dtype), lobe)
+    shade = n.new_empty(k, n.shape[-1])
+    spec = None if dirs.shape[0] == 1 else torch.empty_like(shade)
+    step = max(1, CHUNK_ELEMENTS // k)
+    for sl in (slice(p, p + step) for p in range(0, n.shape[-1], step)):
+        cos = _cosines(n[..., sl], dirs)[0]
+        shade[:, sl] = cos[0].clamp_min(0)
+        if spec is not None:
+            spec[:, sl] = _ggx(cos, lobe.specular, lobe.roughness, False)[0]
+    return shade.view(k, *z.shape), None if spec is None else spec.view(k, *z.shape)
+
+
+def _cosines(n: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Cosines (rows, K, P) of dirs (rows, K, 3) with normals n: (3, P) unit, one per pixel
+    for every sample, or (3, K, P) samples of them, normalised here (1 / |n| (K, P) returned)."""
+    rows, k = dirs.shape[:2]
+    if n.ndim == 2:
+        return (dirs.reshape(-1, 3) @ n).reshape(rows, k, -1), None
+    inv = (n[0] * n[0]).addcmul_(n[1], n[1]).addcmul_(n[2], n[2]).clamp_min_(1e-16).rsqrt_()
+    cos = n.new_empty(rows, *n.shape[1:])
+    for j in range(rows):
+        d = dirs[j, :, :, None]
+        torch.mul(n[0], d[:, 0], out=cos[j]).addcmul_(n[1], d[:, 1]).addcmul_(n[2], d[:, 2]).mul_(inv)
+    return cos, inv
+
+
+def _ggx(cos: torch.Tensor, specular: float, roughness: float, grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """specular * ggx_lobe (K, P) of cosines (3, K, P) (light, view, half), rounded
+    differently; with grad also its derivatives by the three cosines (3, K, P).
+
+    With c the cosines clamped as ggx_lobe clamps them, a2 the squared roughness, r = sqrt(a2
+    + (1 - a2) c^2) and t = max(0, c_h)^2 (a2 - 1) + 1, the lobe is specular a2 c_i / ((c_i +
+    r_i) (c_o + r_o) t^2) (the view's 1 / c_o cancels in its Smith term), and its logarithmic
+    derivatives are a2 / (r_i c_i (c_i + r_i)), -(r_o + (1 - a2) c_o) / (r_o (c_o + r_o)) and
+    4 (1 - a2) max(0, c_h) / t: 0 where a clamp binds."""
+    a2 = max(roughness, MIN_ROUGHNESS) ** 2
+    c = cos[:2].clamp_min(MIN_COSINE)
+    r = c.square().mul_(1 - a2).add_(a2).sqrt_()
+    cr = c + r
+    half = cos[2].clamp_min(0)
+    t = half.square().mul_(a2 - 1).add_(1)
+    spec = ((specular * a2) * c[0]).div_(cr[0] * cr[1] * t.square()).masked_fill_(cos[0] <= 0, 0)
+    if not grad:
+        return spec, None
+    dlog = torch.empty_like(cos)
+    torch.reciprocal(r[0] * c[0] * cr[0], out=dlog[0]).mul_(a2)
+    torch.div(r[1].add(c[1], alpha=1 - a2), r[1] * cr[1], out=dlog[1]).neg_()
+    dlog[:2].masked_fill_(cos[:2] < MIN_COSINE, 0)
+    torch.div(half.mul_(4 * (1 - a2)), t, out=dlog[2])
+    return spec, dlog.mul_(spec)
+
+
 def _contract(x: torch.Tensor, by: torch.Tensor) -> torch.Tensor:
-    """sum_k x_kcn by_kn (C, N): one pass over x, where x * by[:, None] would write a (K, C, N) tensor."""
-    out = x[0] * by[0]
-    for i in range(1, x.shape[0]):
-        out.addcmul_(x[i], by[i])
-    return out
+    """sum_k x_kcp by_kp (C, P) of a chunk: its (K, C, P) product stays in the cache."""
+    return (x * by[:, None]).sum(0)
 
 
-class _MomentData(torch.autograd.Function):
-    """The data term with the albedo eliminated, from :class:`Moments`: forward(shade (K, H,
-    W), spec (K, H, W) times specular or None, moments) -> (data, albedo (C, H, W)).
+class _ShadedData(torch.autograd.Function):
+    """The data term with the albedo eliminated, from the normals and :class:`Moments`:
+    forward(normals, moments, dirs, specular, roughness, grid) -> (data, albedo (C, H W)).
 
-    A few contractions over the samples instead of some 30 passes over (K, C, H, W) tensors
-    and their autograd: the same value and gradient, rounded differently (BENCHMARKS.md,
-    issue 20: half the CPU of an evaluation with its gradient at 512 x 512, 16 oblique
-    samples). With rho = (S_DA + mu rho_0) / den, den = S_AA + mu, and g = 2 (rho S_AA - S_DA),
-    the derivatives by S_DA, S_AA and S_DD are alpha = -2 rho + g / den, beta = rho^2 - g rho /
-    den and 1, and the chain rule through the contractions gives the gradient by s and L."""
+    normals (3, H W) per pixel, or (3, H + 4, W + 4) padded and sampled at the rectified hits
+    grid (1, K H, W, 2); dirs (rows, K, 3) as :func:`_lobe_dirs` makes them. The shading
+    (cosines, Lambert and GGX terms), the albedo, the data term and its gradient by the
+    normals run chunk by chunk of pixels, the gradient in closed form, made in the forward
+    pass while the chunk is in the cache (L-BFGS asks for it at every evaluation): in the
+    direct form some 70 element-wise passes over (K, H, W) tensors and their autograd.
+
+    With a = e s (shade s) and D = I - e L (L the lobe times specular), rho = (S_DA + mu
+    rho_0) / den, den = S_AA + mu, and g = 2 (rho S_AA - S_DA), the derivatives of the term
+    by S_DA, S_AA and S_DD are alpha = -2 rho + g / den, beta = rho^2 - g rho / den and 1;
+    the chain rule through the sums gives the gradient by s and L, the cosines' by the
+    normals, and a sample's normalisation n = m / |m| takes the radial part (n . dn =
+    cosines . their gradient) off."""
 
     @staticmethod
-    def forward(ctx, shade, spec, m: Moments):
-        k, h, w = shade.shape
-        s = shade.reshape(k, -1).double()
-        ws = m.w * s
-        s_aa = m.e2.T @ (ws * s)
-        s_da = _contract(m.wei, s)
-        s_dd = m.ii
-        if spec is not None:
-            lobe = spec.reshape(k, -1).double()
-            wl = m.w * lobe
-            s_da = s_da - m.e2.T @ (wl * s)
-            s_dd = s_dd - 2 * _contract(m.wei, lobe) + m.e2.T @ (wl * lobe)
-        den = s_aa + m.mu
-        rho = (s_da + m.prior) / den
-        data = (s_dd - 2 * rho * s_da + rho.square() * s_aa).sum() / k
-        # 2 (rho S_AA - S_DA), from the definition of rho without the cancelling difference.
-        g = 2 * (m.prior - m.mu * rho)
-        alpha = (-2 * rho + g / den).to(shade.dtype)
-        beta = (rho.square() - g * rho / den).to(shade.dtype)
-        ctx.save_for_backward(shade, spec, alpha, beta)
-        ctx.m = m
-        albedo = rho.to(shade.dtype).reshape(-1, h, w)
+    def forward(ctx, normals, m: Moments, dirs, specular: float, roughness: float, grid):
+        k = dirs.shape[1]
+        n = _sample(normals, grid, k)
+        c, size = m.prior.shape
+        albedo = n.new_empty(c, size)
+        grad_n = torch.empty_like(n) if ctx.needs_input_grad[0] else None
+        data = n.new_zeros((), dtype=torch.float64)
+        step = max(1, CHUNK_ELEMENTS // k)
+        for sl in (slice(p, p + step) for p in range(0, size, step)):
+            cos, inv = _cosines(n[..., sl], dirs)
+            shade = cos[0].clamp_min(0)
+            s = shade.double()
+            w, wei = m.w[:, sl], m.wei[..., sl]
+            ws = w * s
+            s_aa = m.e2.T @ (ws * s)
+            s_da = _contract(wei, s)
+            s_dd = m.ii[:, sl]
+            spec = None
+            if dirs.shape[0] == 3:
+                spec, dspec = _ggx(cos, specular, roughness, grad_n is not None)
+                lobe = spec.double()
+                wl = w * lobe
+                s_da -= m.e2.T @ (wl * s)
+                s_dd = s_dd - 2 * _contract(wei, lobe) + m.e2.T @ (wl * lobe)
+            den = s_aa + m.mu
+            rho = (s_da + m.prior[:, sl]) / den
+            data += (s_dd - 2 * rho * s_da + rho.square() * s_aa).sum()
+            albedo[:, sl] = rho
+            if grad_n is None:
+                continue
+            # 2 (rho S_AA - S_DA), from the definition of rho without the cancelling difference.
+            g = 2 * (m.prior[:, sl] - m.mu * rho)
+            alpha = (-2 * rho + g / den).to(n.dtype)
+            beta = (rho.square() - g * rho / den).to(n.dtype)
+            w = m.w_g[:, sl]
+            d_s = (m.wei_g[..., sl] * alpha).sum(1).addcmul_(w * shade, m.e2_g @ beta, value=2)
+            if spec is None:
+                grad_cos = d_s.masked_fill_(cos[0] < 0, 0)[None]
+            else:
+                wl, e_alpha = w * spec, m.e2_g @ alpha
+                d_s.addcmul_(wl, e_alpha, value=-1).masked_fill_(cos[0] < 0, 0)
+                grad_cos = dspec.mul_(2 * wl * m.e2_g.sum(1, keepdim=True) - w * shade * e_alpha - 2 * m.wei_c[:, sl])
+                grad_cos[0] += d_s
+            _normals_grad(n[..., sl], dirs, cos, inv, grad_cos, grad_n[..., sl])
+        ctx.save_for_backward(normals, grad_n, grid)
+        ctx.samples = k
         ctx.mark_non_differentiable(albedo)
-        return data.to(shade.dtype), albedo
+        return (data / k).to(n.dtype), albedo
 
     @staticmethod
     def backward(ctx, grad_data, _grad_albedo):
-        shade, spec, alpha, beta = ctx.saved_tensors
-        m = ctx.m
-        k = shade.shape[0]
-        s = shade.reshape(k, -1)
-        scale = grad_data / k
-        e_alpha = m.e2_g @ alpha  # (K, N)
-        d_s = sum(m.wei_g[:, i] * alpha[i] for i in range(alpha.shape[0])) + 2 * m.w_g * s * (m.e2_g @ beta)
-        d_spec = None
-        if spec is not None:
-            lobe = spec.reshape(k, -1)
-            d_s = d_s - m.w_g * lobe * e_alpha
-            d_spec = scale * (2 * m.w_g * lobe * m.e2_g.sum(1, keepdim=True) - m.w_g * s * e_alpha - 2 * m.wei_c)
-            d_spec = d_spec.reshape(spec.shape)
-        return (scale * d_s).reshape(shade.shape), d_spec, None
+        normals, grad_n, grid = ctx.saved_tensors
+        if grid is not None:
+            # Linear in its gradient: the scale goes on after, on the smaller grid of normals.
+            grad_n = torch.ops.aten.grid_sampler_2d_backward(
+                grad_n.view(1, 3, *grid.shape[1:3]), normals[None], grid, 0, 0, True, [True, False]
+            )[0][0]
+        return grad_n * (grad_data / ctx.samples), None, None, None, None, None
+
+
+def _normals_grad(
+    n: torch.Tensor,
+    dirs: torch.Tensor,
+    cos: torch.Tensor,
+    inv: torch.Tensor | None,
+    grad_cos: torch.Tensor,
+    out: torch.Tensor,
+) -> None:
+    """out (3, P) or (3, K, P): the gradient by the normals n of a function of their cosines
+    cos with dirs (rows, K, 3), from its gradient grad_cos (rows, K, P) by them; inv: 1 / |n|
+    of samples (which :func:`_cosines` normalised), None for unit normals per pixel."""
+    rows, k = dirs.shape[:2]
+    if inv is None:
+        # One normal per pixel for every sample: the sum over them is a matrix product.
+        torch.mm(dirs.reshape(-1, 3).T, grad_cos.reshape(rows * k, -1), out=out)
+        return
+    # The clamp of |m|^2 never binds: a height's normals have n_z > 0 and the samples are
+    # convex combinations of them.
+    radial = (cos * grad_cos).sum(0).mul_(inv)
+    for i in range(3):
+        row = torch.mul(grad_cos[0], dirs[0, :, i, None], out=out[i])
+        for j in range(1, rows):
+            row.addcmul_(grad_cos[j], dirs[j, :, i, None])
+        row.addcmul_(n[i], radial, value=-1).mul_(inv)
 
 
 def energy_terms(
@@ -237,17 +385,21 @@ def energy_terms(
 
     periodic: the height tiles; otherwise its border is free (one-sided slopes there).
     moments: the data term from these sums of images, e, weights, prior and mu
-    (:func:`data_moments`; those arguments are then not read) by :class:`_MomentData`, its
-    gradient in closed form, instead of by autograd through the (K, C, H, W) products."""
-    shade, spec = shading(z, lights, hits, lobe, periodic)
-    if spec is not None:
-        spec = lobe.specular * spec
+    (:func:`data_moments`; those arguments are then not read) by :class:`_ShadedData`, the
+    shading included and its gradient in closed form, instead of by autograd through the
+    (K, C, H, W) products."""
     # Sums, not means: L-BFGS's gradient tolerance is absolute, and per-pixel means make the
     # gradient of a 256 x 256 map look converged before the first step.
     if moments is not None:
-        data, albedo = _MomentData.apply(shade, spec, moments)
+        normals, grid = _fused_normals(z, hits, periodic)
+        dirs = _lobe_dirs(lights.to(z.dtype), lobe)
+        specular, roughness = (0.0, 0.0) if dirs.shape[0] == 1 else (lobe.specular, lobe.roughness)
+        data, albedo = _ShadedData.apply(normals, moments, dirs, specular, roughness, grid)
         smooth = lam * (smooth_w * _second_differences(z, periodic)).sum()
-        return data, smooth, albedo
+        return data, smooth, albedo.reshape(-1, *z.shape)
+    shade, spec = shading(z, lights, hits, lobe, periodic)
+    if spec is not None:
+        spec = lobe.specular * spec
     albedo = _albedo(_diffuse_part(images, e, spec), e, shade, weights, prior, mu)
     pred = predict(albedo, e, shade, spec)
     data = (weights[:, None] * (images - pred).square()).sum() / images.shape[0]
@@ -321,21 +473,41 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
 
 
 def classify(
-    images, e, lights, z, albedo, opts: HfsOptions, configs, hits=None, lobe=None, cast=None, *, periodic=True
+    images,
+    e,
+    lights,
+    z,
+    albedo,
+    opts: HfsOptions,
+    configs,
+    hits=None,
+    lobe=None,
+    cast=None,
+    *,
+    periodic=True,
+    fast: bool = False,
 ):
     """Classes and weights (K, H, W) of every sample under height z, albedo (C, H, W) and lobe.
 
     Highlights are samples brighter than the model's prediction (Lambert, plus the fitted
     lobe if any) by the margin: what the model cannot explain. cast (K, H, W) bool: the cast
-    shadows of z if already known (otherwise rendered when opts.cast_shadows).
+    shadows of z if already known (otherwise rendered when opts.cast_shadows). fast: the
+    shading by :func:`fast_shading` and the means over the channels by a matrix product (no
+    (K, C, H, W) temporaries), rounded differently.
     """
     with torch.no_grad():
-        shade, spec = shading(z, lights, hits, lobe, periodic)
-        if spec is not None:
-            spec = lobe.specular * spec
-        diffuse = predict(albedo, e, shade, spec).mean(1)
+        if fast:
+            c = e.shape[1]
+            shade, spec = fast_shading(z, lights, hits, lobe, periodic)
+            scale = (e @ albedo.reshape(c, -1)).div_(c).view_as(shade)
+            diffuse = scale * shade if spec is None else (scale * shade).addcmul_(e.mean(1)[:, None, None], spec)
+        else:
+            shade, spec = shading(z, lights, hits, lobe, periodic)
+            if spec is not None:
+                spec = lobe.specular * spec
+            diffuse = predict(albedo, e, shade, spec).mean(1)
+            scale = (albedo[None] * e[:, :, None, None]).mean(1)
         observed = images.mean(1)
-        scale = (albedo[None] * e[:, :, None, None]).mean(1)
         classes = torch.full(observed.shape, NORMAL, dtype=torch.uint8, device=observed.device)
         dark = (observed < opts.shadow_ratio * diffuse) | (shade < opts.attached_cos)
         if opts.cast_shadows:

@@ -27,8 +27,9 @@ class HfsOptions:
     from the coarser level and the rectified views' hits marched at each stage's start.
     Images up to fine_schedule_above_texels a side are solved as before. Measured
     (BENCHMARKS.md, issue 20) at 512 x 512 from 16 oblique samples: 2 x 20 iterations give
-    2.15 deg mean normal error in 111-129 CPU s, 1 x 20 2.95 deg in 67 s, against 1.37 deg
-    in 915 s for the full schedule: opt-in, as the error is still 1.6 times the full schedule's.
+    2.15 deg mean normal error in 74-79 CPU s (96-129 before the fused data term), 1 x 20
+    2.95 deg in 67 s before it, against 1.37 deg in 915 s for the full schedule: opt-in, as
+    the error is still 1.6 times the full schedule's.
     """
 
     levels: int = 1

@@ -29,8 +29,10 @@ start at that level plus the upsampled coarser correction, z_l = start_l + up(z_
 start_{l+1}), and runs a short schedule (fine_stages x fine_max_iter iterations with the
 full schedule's last fine_stages lambdas; the lobe kept, cast shadows upsampled from the
 coarser level, the hits marched at each stage's start). That path, its coarse level
-included, evaluates the data term from per-stage sums over the samples
-(:class:`btftorch.hfs_model._MomentData`).
+included, evaluates the data term from per-stage sums over the samples, the shading fused
+in, chunk by chunk of pixels with its gradient in closed form
+(:class:`btftorch.hfs_model._ShadedData`); its short schedule classifies by
+:func:`btftorch.hfs_model.fast_shading`.
 """
 
 from __future__ import annotations
@@ -383,13 +385,17 @@ def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, h
 
 def _keep_lobe(images, e, lights, z, albedo, rho0, smooth_w, opts, configs, hits, valid, periodic, lobe, cast):
     """Between stages of a short schedule: classes under the kept lobe and cast shadows, then
-    the albedo under them. Returns albedo, classes, weights."""
-    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic)
+    the albedo under them from the sums the next stage's data term needs (made here once).
+    Returns albedo, classes, weights, those sums (:func:`btftorch.hfs_model.data_moments`)."""
+    classes, weights = classify(
+        images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic, fast=True
+    )
+    m = data_moments(images, e, weights * valid, rho0, opts.albedo_prior)
     with torch.no_grad():
         albedo = energy_terms(
-            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
+            z, images, e, lights, None, rho0, None, smooth_w, 0.0, hits, lobe, periodic=periodic, moments=m
         )[2]
-    return albedo, classes, weights
+    return albedo, classes, weights, m
 
 
 def _solve_level(
@@ -411,7 +417,7 @@ def _solve_level(
         albedo = _keep_lobe(
             images, e, lights, z0, rho0, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
         )[0]
-        albedo, classes, weights = _keep_lobe(
+        albedo, classes, weights, m = _keep_lobe(
             images, e, lights, z0, albedo, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
         )
     else:
@@ -439,7 +445,8 @@ def _solve_level(
         # that search has evaluated already (bit for bit: both are x + t d): remember recent
         # evaluations instead of paying a forward and backward pass twice per iteration.
         recent: list = []
-        m = data_moments(images, e, w_all, rho0, opts.albedo_prior) if moments or short else None
+        if not short:
+            m = data_moments(images, e, w_all, rho0, opts.albedo_prior) if moments else None
 
         def remembered():
             return next((r for r in recent if torch.equal(r[0], z)), None)
@@ -501,10 +508,22 @@ def _solve_level(
             if not short or stage < opts.stages - 1:
                 hits = _hit_grid(z.detach(), configs, periodic)
             _, _, albedo = energy_terms(
-                z, images, e, lights, w_all, rho0, opts.albedo_prior, smooth_w, lam, hits, lobe, periodic=periodic
+                z,
+                images,
+                e,
+                lights,
+                w_all,
+                rho0,
+                opts.albedo_prior,
+                smooth_w,
+                lam,
+                hits,
+                lobe,
+                periodic=periodic,
+                moments=m,
             )
             if short:
-                albedo, classes, weights = _keep_lobe(
+                albedo, classes, weights, m = _keep_lobe(
                     images,
                     e,
                     lights,

@@ -161,7 +161,8 @@ def test_fine_levels_apply_only_above_the_threshold():
 @pytest.mark.parametrize("oblique", [False, True])
 @pytest.mark.parametrize("glossy", [False, True])
 def test_the_data_term_from_moments_equals_autograds(glossy, oblique):
-    """Value, gradient and albedo of _MomentData against autograd through the direct residual."""
+    """Value, gradient and albedo of the data term from per-stage sums (hfs_model._ShadedData)
+    against autograd through the direct residual."""
     torch.manual_seed(0)
     k, n = 6, 12
     theta_v = torch.rand(k) * 0.8 if oblique else torch.zeros(k)
