@@ -129,6 +129,10 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> H
     raise BtfInputError(f"solver.method must be auto, hfs, photometric or baseline; got '{sc.method}'")
 
 
+#: Above this side the log names the size-aware schedule (solver.fine_schedule_above_texels).
+LARGE_TEXELS = 256
+
+
 @dataclass
 class HfsOutputs:
     """What the hfs stage hands on: the recovery, and what metrics.json records of the stage."""
@@ -154,6 +158,14 @@ def run(
         samples.images.shape[-2],
         capture,
     )
+    if method == "hfs" and sc.fine_schedule_above_texels == 0 and max(samples.images.shape[-2:]) > LARGE_TEXELS:
+        # Measured at 512 x 16 oblique (BENCHMARKS.md): 915 against 72 CPU s, 1.37 against 2.15 deg.
+        log.info(
+            "hfs: the full schedule at every level; solver.fine_schedule_above_texels=%d is about 10x "
+            "faster above %d texels a side, with about 1.6x the normal error",
+            LARGE_TEXELS,
+            LARGE_TEXELS,
+        )
     result = recover(samples, sc, capture=capture)
     # Per-pixel methods sort out no sample: none is an outlier. Pixels outside the mask are no data.
     outliers = 0.0

@@ -7,10 +7,12 @@ import torch
 
 from btftorch import hfs, hfs_model, hfs_solver, integration, photometric
 from btftorch.brdf import Brdf
+from btftorch.config import SolverConfig
 from btftorch.errors import BtfInputError
 from btftorch.geometry import config_directions
 from btftorch.metrics import height_rmse, normal_error_stats, normals_from_height
 from btftorch.render import render
+from btftorch.samplesets import SampleSet
 
 
 def configs(*lights):
@@ -273,3 +275,16 @@ def test_the_size_options_reach_the_solver_from_the_config():
 
     opts = hfs.solver_options(SolverConfig(fine_max_iter=7, fine_schedule_above_texels=0, full_schedule_texels=64))
     assert (opts.fine_max_iter, opts.fine_schedule_above_texels, opts.full_schedule_texels) == (7, 0, 64)
+
+
+@pytest.mark.parametrize(("side", "setting", "named"), [(257, 0, True), (256, 0, False), (257, 256, False)])
+def test_a_large_hfs_job_names_the_size_aware_schedule_in_its_log(monkeypatch, caplog, side, setting, named):
+    """Above LARGE_TEXELS a side, with the full schedule, the log names the setting that makes it
+    about 10x faster (the solve itself is stubbed: only the stage's log is checked)."""
+    samples = SampleSet(images=torch.rand(2, 3, side, 8), configs=torch.zeros(2, 4))
+    monkeypatch.setattr(
+        hfs, "recover", lambda s, sc, capture: hfs_solver.HfsResult(torch.zeros(side, 8), torch.zeros(3, side, 8))
+    )
+    with caplog.at_level("INFO", logger=hfs.log.name):
+        hfs.run(samples, SolverConfig(method="hfs", fine_schedule_above_texels=setting))
+    assert ("solver.fine_schedule_above_texels=256" in caplog.text) is named
