@@ -78,6 +78,10 @@ def _decorrelation(view_rows: torch.Tensor) -> torch.Tensor:
     return vectors.flip(1).mT.contiguous()
 
 
+#: Pixels per block of the streaming SVD's V update.
+_ROWS_PER_BLOCK = 8192
+
+
 @dataclass
 class _StreamingSvd:
     """A truncated SVD of the matrix of rows appended so far: U (n, k), S (k), V (P, k). A
@@ -113,7 +117,12 @@ class _StreamingSvd:
         mu, ms, mv = mu[:, :keep], ms[:keep], mvh.T[:, :keep]
         self.u = torch.cat((self.u @ mu[:k], mu[k:]), dim=0)
         self.s = ms
-        self.v = self.v @ mv[:k] + q @ mv[k:]  # not cat((v, q)) @ mv: no (P, k + L) copy
+        # In blocks of pixels: the new V is the only (P, keep) array made beside the old.
+        v = self.v.new_empty(self.v.shape[0], mv.shape[1])
+        for start in range(0, len(v), _ROWS_PER_BLOCK):
+            part = slice(start, start + _ROWS_PER_BLOCK)
+            torch.addmm(q[part] @ mv[k:], self.v[part], mv[:k], out=v[part])
+        self.v = v
 
     def truncate(self, keep: int) -> None:
         self.u, self.s, self.v = self.u[:, :keep], self.s[:keep], self.v[:, :keep]

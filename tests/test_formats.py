@@ -493,3 +493,14 @@ def test_btf_to_dfmf_refuses_a_btf_off_the_grid(tmp_path: Path) -> None:
     with pytest.raises(BtfInputError, match="holey.*not a full light x view grid"):
         dfmf.btf_to_dfmf(folder, tmp_path / "holey.btf", components=2)
     assert not (tmp_path / "holey.btf").exists()
+
+
+def test_dfmf_writer_in_pixel_blocks_is_the_one_block_file(tmp_path: Path, monkeypatch) -> None:
+    """The streaming SVD updates V a block of pixels at a time: blocks of 100 of the 256 pixels
+    (a short last one) give the images of one block, to float64 rounding."""
+    truth = _low_rank_btf(noise=0.01)
+    _write_views(tmp_path / "one.btf", truth, 5)
+    monkeypatch.setattr(dfmf, "_ROWS_PER_BLOCK", 100)
+    _write_views(tmp_path / "blocks.btf", truth, 5)
+    one, blocks = (ubo2014.read_ubo2014_btf(tmp_path / name).images for name in ("one.btf", "blocks.btf"))
+    torch.testing.assert_close(blocks, one, rtol=0, atol=1e-12)
