@@ -451,13 +451,9 @@ def _solve_level(
         def remembered():
             return next((r for r in recent if torch.equal(r[0], z)), None)
 
-        def closure():
-            hit = remembered()
-            if hit is not None:
-                z.grad = hit[2].clone()
-                return hit[1]
-            optimizer.zero_grad()
-            data, smooth, _ = energy_terms(
+        def terms():
+            """The stage's energy terms at z, with the hits and sums the stage has now."""
+            return energy_terms(
                 z,
                 images,
                 e,
@@ -472,6 +468,14 @@ def _solve_level(
                 periodic=periodic,
                 moments=m,
             )
+
+        def closure():
+            hit = remembered()
+            if hit is not None:
+                z.grad = hit[2].clone()
+                return hit[1]
+            optimizer.zero_grad()
+            data, smooth, _ = terms()
             loss = data + smooth
             loss.backward()
             recent.insert(0, (z.detach().clone(), loss.detach(), z.grad.clone(), (data.item(), smooth.item())))
@@ -507,21 +511,7 @@ def _solve_level(
         with torch.no_grad():
             if not short or stage < opts.stages - 1:
                 hits = _hit_grid(z.detach(), configs, periodic)
-            _, _, albedo = energy_terms(
-                z,
-                images,
-                e,
-                lights,
-                w_all,
-                rho0,
-                opts.albedo_prior,
-                smooth_w,
-                lam,
-                hits,
-                lobe,
-                periodic=periodic,
-                moments=m,
-            )
+            _, _, albedo = terms()
             if short:
                 albedo, classes, weights, m = _keep_lobe(
                     images,
