@@ -464,7 +464,7 @@ def test_dfmf_writer_spends_components_on_the_luminance(tmp_path: Path) -> None:
     path = tmp_path / "tinted.btf"
     _write_views(path, truth, 4)
     error = (ubo2014.read_ubo2014_btf(path).images.double() - truth.images.double()).square().mean()
-    assert float(error) < 2e-8  # the noise's 1e-8 per value; a rank-4 luminance split 1-2-1 is ~1e-4
+    assert float(error) < 2e-8  # the noise: 1e-8 a value; a rank-4 luminance split 1-2-1 over RGB: 3-4e-4
 
 
 def test_dfmf_random_access_equals_the_full_decode(btf_folder: Path, tmp_path: Path) -> None:
