@@ -153,6 +153,7 @@ def choose_method(
         "albedo": fit.albedo,
         "brdf": fit.brdf,
         "normals": fit.normals,
+        "interreflection": fit.interreflection,
         "periodic": periodic,
     }
     candidates = OBJECT_CANDIDATES if capture == "object" else AUTO_CANDIDATES
@@ -224,6 +225,7 @@ def run(
         albedo=albedo,
         brdf=recovered.brdf,
         normals=recovered.normals if bc.mode == "reconstruct" else None,
+        interreflection=recovered.interreflection,
         isotropic=inputs.isotropic,
         periodic=periodic,
         **synthesis_options(bc),

@@ -31,9 +31,10 @@ import torch
 from .blockcopy import block_copy, to_gray
 from .brdf import Brdf
 from .errors import BtfInputError
+from .interreflection import Bounce
 from .progress import Progress
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
-from .render import SHADOW_METHODS, ShadowFields, render
+from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
 from .transfer import coverage_of, residual, samples, transfer, transfer_weights
 
 __all__ = ["METHODS", "MODES", "SHADINGS", "shade_by_template", "synthesize_btf"]
@@ -92,6 +93,7 @@ def synthesize_btf(
     progress: bool = False,
     shadow_method: str = "auto",
     planned: torch.Tensor | None = None,
+    interreflection: float = 0.0,
 ) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
@@ -126,6 +128,9 @@ def synthesize_btf(
     81 times), and the fields are kept for the whole job. planned (P, 4) radians or None
     (the targets): every configuration of the job that auto counts, the targets among them;
     a resumed job passes all of its configurations, so it renders what a fresh run renders.
+    interreflection: the strength of the one bounce of diffuse light that the renders of
+    methods "render", "transfer" and "residual" add (:mod:`btftorch.interreflection`; the
+    recovery's, :func:`btftorch.hfs.with_interreflection`); 0: direct light only.
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -197,6 +202,7 @@ def synthesize_btf(
         size=size,
         shadow_method=shadow_method,
         planned=planned,
+        interreflection=interreflection,
     )
     bar = Progress(len(targets), desc="btfsynth", unit="image", enabled=progress)
     keep = write is None or economy
@@ -243,6 +249,7 @@ def _batches(
     size,
     shadow_method,
     planned,
+    interreflection,
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
@@ -255,11 +262,21 @@ def _batches(
         if albedo is None or method != "blockcopy"
         else to_gray(albedo.clamp_min(0))
     )
+    bounce = (
+        Bounce(height, albedo, normals=normals)
+        if interreflection > 0 and method in ("render", "transfer", "residual")
+        else None
+    )
+
+    def modelled(configs: torch.Tensor, **shadowing) -> RenderResult:
+        made = render(height, albedo, configs, brdf=brdf, normals=normals, boundary=boundary, **shadowing)
+        if bounce is None:
+            return made
+        return made._replace(images=made.images + interreflection * bounce.images(configs, made.hit))
+
     known = None
     if method in ("transfer", "residual"):  # the model at every sample and what is read of it, once
-        model = render(height, albedo, sample_configs.to(torch.float32), brdf=brdf, normals=normals, boundary=boundary)
-        known = samples(images, model, sample_configs)
-        del model
+        known = samples(images, modelled(sample_configs.to(torch.float32)), sample_configs)
     # The targets' lights recur across batches (every view of ubo81 has the same 81): their
     # shadow fields are kept for the job, counted over all of its configurations.
     fields = None if height is None else ShadowFields(height, planned=planned.to(torch.float32), boundary=boundary)
@@ -267,7 +284,7 @@ def _batches(
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)
         if method in ("render", "transfer", "residual"):
-            made = render(height, albedo, targets32[index], brdf=brdf, normals=normals, boundary=boundary, **shadowing)
+            made = modelled(targets32[index], **shadowing)
             if method == "render":
                 yield index, made.images
             elif method == "residual":

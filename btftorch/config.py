@@ -274,6 +274,9 @@ class SolverConfig(HfsOptions):
     darkest and of brightest samples left out, integrated) | baseline (plain least squares,
     integrated). The HfsOptions fields (btftorch.hfs_options) with their defaults (init and
     specular as choices), plus the number of held-out lights a synthetic job is scored under.
+    interreflection: a tile's height from shading also tries a model with one bounce of diffuse
+    light between texels and keeps it where it fits the samples better
+    (btftorch.hfs.with_interreflection; false: direct light only, one solve).
     """
 
     init: HfsInit = HfsInit.baseline
@@ -281,6 +284,7 @@ class SolverConfig(HfsOptions):
     method: SolverMethod = SolverMethod.auto
     trim: float = 0.2
     heldout: int = 16
+    interreflection: bool = True
 
 
 @dataclass

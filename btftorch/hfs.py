@@ -28,6 +28,7 @@ from .hfs_model import NORMAL
 from .hfs_options import HfsOptions
 from .hfs_solver import HfsResult, check_finite, solve
 from .integration import integrate_normals, integrate_normals_masked
+from .interreflection import Bounce
 from .io import (
     atomic_write,
     read_albedo,
@@ -57,6 +58,61 @@ log = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------- the stage
+
+
+def interreflected(samples: SampleSet, result: HfsResult) -> tuple[torch.Tensor, torch.Tensor]:
+    """The direct render of the recovery at the samples' configurations and its one bounce
+    of interreflected light (:mod:`btftorch.interreflection`), both (N, C, H, W)."""
+    configs = samples.configs.to(torch.float32)
+    model = render(
+        result.height,
+        result.albedo,
+        configs,
+        brdf=result.brdf,
+        light_intensity=samples.light_intensity,
+        normals=result.normals,
+    )
+    bounced = Bounce(result.height, result.albedo, normals=result.normals).images(configs, model.hit)
+    if samples.light_intensity is not None:
+        bounced = bounced * samples.light_intensity[:, :, None, None].to(bounced)
+    return model.images, bounced
+
+
+def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig) -> HfsResult:
+    """Height from shading again, on the samples less the interreflected light the first
+    recovery predicts; the second recovery is kept (``interreflection`` 1: it models one
+    bounce, as the renders then add it) where its render with the bounce fits the samples
+    better than the first recovery's direct render does. Else the first, unchanged.
+
+    Why: a direct model explains a crevice lit by its neighbours by a brighter albedo and a
+    distorted height. On Mitsuba's stones (BENCHMARKS.md, issue 18) the render of the recovery
+    rises from 28.57 to 30.07 dB (mean squared residual at the samples 0.72 of the first's);
+    a truth of our own direct renderer keeps the first (1.47 of it on a deep tile)."""
+    images = samples.images if samples.mask is None else samples.images * samples.mask
+    direct, bounced = interreflected(samples, result)
+    first = float((images - direct).square().mean())
+    second = solve(
+        (samples.images - bounced).clamp_min(0),
+        samples.configs.to(torch.float32),
+        intensity=samples.light_intensity,
+        mask=samples.mask,
+        periodic=True,
+        opts=solver_options(sc),
+    )
+    direct, bounced = interreflected(samples, second)
+    modelled = float((images - direct - bounced).square().mean())
+    kept = modelled < first
+    log.info(
+        "hfs: with one bounce of interreflection the samples' mean squared residual is %.3g against %.3g direct: %s",
+        modelled,
+        first,
+        "modelled" if kept else "direct light only",
+    )
+    if not kept:
+        return result
+    second.interreflection = 1.0
+    second.warnings = [*result.warnings, *second.warnings]
+    return second
 
 
 def solver_options(sc: SolverConfig) -> HfsOptions:
@@ -108,7 +164,7 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> H
     method = solver_method(sc, capture)
     periodic = capture != "object"
     if method == "hfs":
-        return solve(
+        result = solve(
             samples.images,
             samples.configs.to(torch.float32),
             intensity=samples.light_intensity,
@@ -116,6 +172,7 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> H
             periodic=periodic,
             opts=solver_options(sc),
         )
+        return with_interreflection(samples, result, sc) if sc.interreflection and periodic else result
     if method in ("photometric", "baseline"):
         trim = sc.trim if method == "photometric" else 0.0
         height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic)
@@ -184,6 +241,7 @@ def run(
             "warnings": result.warnings,
             "outlier_share": outliers,
             "brdf": asdict(result.brdf),
+            "interreflection": result.interreflection,
         },
     )
 
@@ -339,4 +397,5 @@ def load_outputs(run_dir: Path) -> HfsResult | None:
         periodic=figures.get("boundary", "periodic") == "periodic",
         method=figures.get("method", "hfs"),
         brdf=Brdf(**figures.get("brdf", {})),
+        interreflection=float(figures.get("interreflection", 0.0)),
     )

@@ -90,7 +90,8 @@ class HfsResult:
     and residual are None where no solve made them (the baseline, a recovery read back).
     normals (3, H, W): per-pixel unit normals where the method made them (photometric), else
     None (the height's own, :meth:`surface_normals`). periodic: the height tiles (else its
-    border is free). method: what made it."""
+    border is free). method: what made it. interreflection: the strength (0: none) of the one
+    bounce of diffuse light the model includes (:func:`btftorch.hfs.with_interreflection`)."""
 
     height: torch.Tensor
     albedo: torch.Tensor
@@ -103,6 +104,7 @@ class HfsResult:
     energy: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     brdf: Brdf = Brdf()
+    interreflection: float = 0.0
 
     def height_normals(self) -> torch.Tensor:
         """Unit normals (3, H, W) of the height (one-sided at a free border)."""

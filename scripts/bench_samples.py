@@ -19,6 +19,7 @@ Run:  cd /work/main && OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_sa
 Smoke test:  ... scripts/bench_samples.py --entries oracle_cracks_diffuse --size 32 --heldout 12
 Writes samples.csv and samples.png in --out (atomic); run folders under --out/runs.
 Two halves run apart (e.g. in two processes):  ... --from-csv A/samples.csv,B/samples.csv --out C
+A new recovery on the same samples and truth:  ... --dataset-from EARLIER_OUT --out NEW
 """
 
 from __future__ import annotations
@@ -84,8 +85,15 @@ def part_entry(entry: str, args, configs_file: Path) -> list[dict]:
     base_dir = runs / "base"
     common = [f"suite={entry}", f"dataset.size=[{args.size},{args.size}]", f"configs={configs_file}"]
     t0 = time.perf_counter()
+    earlier = Path(args.dataset_from) / "runs" / entry / "base" if args.dataset_from else None
     if args.reuse_base and (base_dir / "metrics.json").is_file():
         base = json.loads((base_dir / "metrics.json").read_text())
+    elif earlier is not None:
+        # The same samples and truth (Mitsuba's renders take most of an entry's time), a new
+        # recovery: later jobs read them from this run, so they are linked in.
+        base = run_job([*common, "stages=[hfs]", f"from_run={earlier}"], base_dir)
+        for part in ("samples", "ground_truth"):
+            (base_dir / part).symlink_to((earlier / part).resolve(), target_is_directory=True)
     else:
         base = run_job([*common, "stages=[dataset,hfs]"], base_dir)
     skipped = base.get("stages", {}).get("dataset", {}).get("skipped")
@@ -184,6 +192,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_samples"))
     p.add_argument("--methods", type=names, default=sorted({m for m, _ in METHODS}), help="of METHODS (comma list)")
     p.add_argument("--reuse-base", action="store_true", help="an entry's finished base run in --out is not run again")
+    p.add_argument(
+        "--dataset-from", default="", help="an earlier --out of these entries and size: its samples and truth, hfs anew"
+    )
     p.add_argument("--from-csv", type=names, default=[], help="no runs: join these samples.csv files, chart them")
     args = p.parse_args(argv)
     if args.from_csv:

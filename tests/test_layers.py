@@ -32,6 +32,7 @@ LAYERS: list[tuple[str, set[str]]] = [
             "blockcopy",
             "references",
             "transfer",
+            "interreflection",
             "oracle",
             "relight",
             "photometric",
