@@ -88,9 +88,13 @@ def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig
     distorted height. On Mitsuba's stones (BENCHMARKS.md, issue 18) the render of the recovery
     rises from 28.57 to 30.07 dB (mean squared residual at the samples 0.72 of the first's);
     a truth of our own direct renderer keeps the first (1.47 of it on a deep tile)."""
-    images = samples.images if samples.mask is None else samples.images * samples.mask
+    valid = 1.0 if samples.mask is None else samples.mask.to(samples.images)  # outside a mask is no data
+
+    def misfit(modelled: torch.Tensor) -> float:
+        return float(((samples.images - modelled) * valid).square().mean())
+
     direct, bounced = interreflected(samples, result)
-    first = float((images - direct).square().mean())
+    first = misfit(direct)
     second = solve(
         (samples.images - bounced).clamp_min(0),
         samples.configs.to(torch.float32),
@@ -100,7 +104,7 @@ def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig
         opts=solver_options(sc),
     )
     direct, bounced = interreflected(samples, second)
-    modelled = float((images - direct - bounced).square().mean())
+    modelled = misfit(direct + bounced)
     kept = modelled < first
     log.info(
         "hfs: with one bounce of interreflection the samples' mean squared residual is %.3g against %.3g direct: %s",

@@ -50,13 +50,15 @@ def cosine_directions(normals: torch.Tensor, rays: int, *, seed: int = 0) -> tor
     (torch.Size([1, 16, 3]), True, 1.0)
     """
     k = max(1, int(math.isqrt(rays)))
+    # Drawn on the CPU, whatever the device: the same directions everywhere.
     g = torch.Generator().manual_seed(seed)
-    u1 = (torch.arange(k).repeat_interleave(k) + torch.rand(k * k, generator=g)) / k
-    u2 = (torch.arange(k).repeat(k) + torch.rand(k * k, generator=g)) / k
+    strata = torch.arange(k, device="cpu")
+    u1 = (strata.repeat_interleave(k) + torch.rand(k * k, generator=g, device="cpu")) / k
+    u2 = (strata.repeat(k) + torch.rand(k * k, generator=g, device="cpu")) / k
     r, phi = u1.sqrt(), 2 * math.pi * u2
     local = torch.stack((r * phi.cos(), r * phi.sin(), (1 - u1).clamp_min(0).sqrt()), -1).to(normals)
     # A tangent frame per normal; y is never parallel to a normal of a height map (n_z > 0).
-    y = torch.tensor([0.0, 1.0, 0.0]).to(normals).expand_as(normals)
+    y = torch.tensor([0.0, 1.0, 0.0], device=normals.device, dtype=normals.dtype).expand_as(normals)
     t = torch.nn.functional.normalize(torch.linalg.cross(y, normals), dim=-1)
     b = torch.linalg.cross(normals, t)
     return local[None, :, :1] * t[:, None] + local[None, :, 1:2] * b[:, None] + local[None, :, 2:] * normals[:, None]
