@@ -15,8 +15,9 @@ One bounce of Lambertian light, in texel space:
    as rectified images to add to a render; each light's map made once a job.
 
 Measured against Mitsuba 3 path tracing (BENCHMARKS.md, issue 18), with the true height and
-albedo of the stones entry at 128 x 128: the direct render 29.99 dB, with one bounce 33.48 dB
-(two: 33.50). The surface is taken as periodic (the rays wrap around the tile).
+albedo of the stones entry at 128 x 128: the direct render 29.99 dB, with this bounce 33.43 dB
+(a second bounce added 0.02 dB in a fixed-step trial). The surface is taken as periodic (the
+rays wrap around the tile).
 """
 
 from __future__ import annotations
