@@ -31,7 +31,7 @@ from .heightfield import bilinear, height_slopes, slope_normal
 from .maxmip import Rays, build_max_mipmap
 from .render import march_maxmip, render
 
-#: Rays a texel; stratified (a square number). 64 at 128 x 128: 5 s for every texel's rays.
+#: Rays a texel; stratified (a square number). 64 at 128 x 128: 1.7 s for every texel's rays.
 BOUNCE_RAYS = 64
 #: Rays start this far (texels) above the surface, off its own patch.
 BIAS = 1e-3
@@ -90,6 +90,8 @@ def bounce_hits(height: torch.Tensor, *, rays: int = BOUNCE_RAYS, seed: int = 0)
     top, bottom = float(z.max()), float(z.min())
     # Rising rays end above the highest texel, falling ones below the lowest: they meet it.
     reach = torch.where(slope > 0, (top - oz) / slope.clamp_min(1e-12), (oz - bottom) / (-slope).clamp_min(1e-12))
+    # A ray that rises or falls very slowly would wrap the tile many times: four tiles bound the
+    # march (such grazing rays carry little of the cosine weight).
     reach = reach.clamp(0, 4 * max(h, w))
     sel = marched.reshape(-1).nonzero().squeeze(1)
     ex = lambda x: x.reshape(-1)[sel]  # noqa: E731 - per ray

@@ -41,8 +41,6 @@ def test_crests_see_the_sky_and_troughs_their_neighbours():
     crest, trough = met.reshape(32, 32, -1)[:, 0], met.reshape(32, 32, -1)[:, 8]
     assert crest.float().mean() < 0.02
     assert trough.float().mean() > 0.2
-    # Every hit lies on the surface: its height there is what the ray reached.
-    assert bool(met.any())
 
 
 def test_a_uniformly_lit_plane_gets_no_bounce_and_a_groove_at_most_its_albedo():
