@@ -23,8 +23,9 @@
 The scene's BSDF is Mitsuba's ``roughplastic`` (GGX, int_ior 1.49) in a ``normalmap``: the
 diffuse reflectance is the albedo map, alpha the fitted roughness, and specular_reflectance
 specular / F0 (F0 the plastic's Fresnel reflectance at normal incidence), so at normal
-incidence its lobe is :class:`btftorch.brdf.Brdf`'s, which has no Fresnel term; towards
-grazing angles Mitsuba's lobe is brighter, its diffuse term within a few per cent of Lambert.
+incidence its lobe is :class:`btftorch.brdf.Brdf`'s. Under a fitted clear coat (Brdf.coating,
+the same index 1.49) the lobes agree at every angle; without one, towards grazing angles
+Mitsuba's lobe is brighter, its diffuse term within a few per cent of Lambert.
 """
 
 from __future__ import annotations
@@ -49,8 +50,16 @@ from .io import atomic_write, encode_normals, write_exr, write_height, write_ima
 #: Mitsuba's roughplastic interior and exterior indices of refraction (its defaults).
 INT_IOR = 1.49
 EXT_IOR = 1.000277
-#: Fresnel reflectance of that plastic at normal incidence.
-F0 = ((INT_IOR / EXT_IOR - 1) / (INT_IOR / EXT_IOR + 1)) ** 2
+
+
+def _plastic(brdf) -> tuple[float, float]:
+    """The roughplastic's interior index (the fitted coat's, else INT_IOR) and the
+    specular_reflectance that makes its lobe btftorch's at normal incidence: specular / F0,
+    F0 the plastic's Fresnel reflectance there."""
+    ior = brdf.coating if brdf.coating > 0 else INT_IOR
+    return ior, brdf.specular / ((ior / EXT_IOR - 1) / (ior / EXT_IOR + 1)) ** 2
+
+
 #: The smallest GGX alpha the scene gets: alpha 0 is a delta, and btftorch.brdf takes any
 #: roughness below this as this too.
 MIN_ALPHA = 1e-3
@@ -152,7 +161,9 @@ def _material_json(recovered: HfsResult, files: MaterialExport, disp: Displaceme
         "size": {"width": cols, "height": rows},
         "periodic": recovered.periodic,
         "brdf": {
-            "model": "Lambert + isotropic GGX (Smith shadowing, no Fresnel), btftorch.brdf.Brdf",
+            "model": "Lambert + isotropic GGX (Smith shadowing), btftorch.brdf.Brdf, "
+            + (f"under a clear coat of index {brdf.coating:g} (Fresnel)" if brdf.coating > 0 else "no Fresnel"),
+            "coating_ior": brdf.coating,
             "specular": brdf.specular,
             "roughness_alpha": brdf.roughness,
             "roughness_perceptual": math.sqrt(brdf.roughness),
@@ -193,8 +204,8 @@ def _material_json(recovered: HfsResult, files: MaterialExport, disp: Displaceme
             "scene": files.scene_xml.name,
             "bsdf": "normalmap(roughplastic, distribution ggx)",
             "alpha": max(brdf.roughness, MIN_ALPHA),
-            "int_ior": INT_IOR,
-            "specular_reflectance": brdf.specular / F0,
+            "int_ior": _plastic(brdf)[0],
+            "specular_reflectance": _plastic(brdf)[1],
         },
     }
 
@@ -226,9 +237,10 @@ def _material(parent: ET.Element, recovered: HfsResult, files: MaterialExport, u
     inner = _child(outer, "bsdf", type="roughplastic")
     _child(inner, "string", name="distribution", value="ggx")
     _child(inner, "float", name="alpha", value=_number(max(recovered.brdf.roughness, MIN_ALPHA)))
-    _child(inner, "float", name="int_ior", value=_number(INT_IOR))
+    int_ior, specular_reflectance = _plastic(recovered.brdf)
+    _child(inner, "float", name="int_ior", value=_number(int_ior))
     _child(inner, "float", name="ext_ior", value=_number(EXT_IOR))
-    _child(inner, "float", name="specular_reflectance", value=_number(recovered.brdf.specular / F0))
+    _child(inner, "float", name="specular_reflectance", value=_number(specular_reflectance))
     _bitmap(inner, "diffuse_reflectance", files.albedo_exr.name, uv)
 
 

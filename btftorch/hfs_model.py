@@ -14,7 +14,7 @@ import kornia
 import torch
 import torch.nn.functional as F
 
-from .brdf import MIN_COSINE, MIN_ROUGHNESS, ggx_lobe
+from .brdf import MIN_COSINE, MIN_ROUGHNESS, coating_factors, ggx_lobe
 from .hfs_options import HfsOptions
 from .metrics import normals_from_height
 from .render import render
@@ -29,6 +29,12 @@ LOBE_MIN_RESIDUAL = 0.01
 #: Rougher lobes vary with the normal almost like Lambert does and trade off against the
 #: albedo: fitted to Lambertian images they take large, meaningless values.
 ROUGHNESS_GRID = tuple(round(0.04 * 12.5 ** (i / 9), 4) for i in range(10))
+#: The clear coat's index of refraction that :func:`fit_coat` tries: Mitsuba roughplastic's
+#: default (polypropylene); plastics, lacquers and varnishes lie near it (1.45-1.6).
+COATING_IOR = 1.49
+#: Share of the uncoated lobe's squared residual the coat must remove to be kept: our own
+#: (uncoated) truth must keep the uncoated model.
+COATING_MIN_GAIN = 0.02
 
 
 # ----------------------------------------------------------------------------- energy
@@ -81,20 +87,33 @@ def _dot(n: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class Lobe:
-    """A global GGX lobe in the model: specular on the renderer's scale, views (K, 3) unit."""
+    """A global GGX lobe in the model: specular on the renderer's scale, views (K, 3) unit;
+    coating: the index of a clear coat over it all (:class:`btftorch.brdf.Brdf`) or 0."""
 
     specular: float
     roughness: float
     views: torch.Tensor
+    coating: float = 0.0
 
 
 def shading(z, lights, hits, lobe: Lobe | None = None, periodic: bool = True):
-    """max(0, n . l) (K, H, W) of height z, and the lobe's term per unit specular (or None)."""
+    """max(0, n . l) (K, H, W) of height z, and the lobe's term per unit specular (or None);
+    under a coated lobe both times what the coat lets through and reflects."""
     n = _normal_field(z, lights.shape[0], hits, periodic)
     cos_i = _dot(n, lights)
-    if lobe is None or lobe.specular <= 0:
+    if lobe is None or (lobe.specular <= 0 and lobe.coating <= 0):
         return cos_i.clamp_min(0), None
-    return cos_i.clamp_min(0), ggx_lobe(*_lobe_cosines(n, cos_i, lights, lobe.views), lobe.roughness)
+    cosines = _lobe_cosines(n, cos_i, lights, lobe.views)
+    through, reflected = _coat(cosines, lights, lobe.views, lobe.coating)
+    spec = ggx_lobe(*cosines, lobe.roughness) * reflected if lobe.specular > 0 else None
+    return cos_i.clamp_min(0) * through, spec
+
+
+def _coat(cosines, lights, views, coating: float):
+    """:func:`btftorch.brdf.coating_factors` at the cosines :func:`_lobe_cosines` makes, with
+    the lights' cosines with the half vectors (K, 1, 1)."""
+    cos_lh = (lights * F.normalize(lights + views, dim=-1)).sum(-1)[:, None, None]
+    return coating_factors(cosines[0], cosines[1], cos_lh, coating)
 
 
 def _lobe_cosines(n, cos_i, lights, views):
@@ -173,6 +192,8 @@ CHUNK_ELEMENTS = 2**18
 
 def _lobe_dirs(lights: torch.Tensor, lobe: Lobe | None) -> torch.Tensor:
     """(rows, K, 3): the lights, and with a lobe (specular > 0) the views and half vectors."""
+    if lobe is not None and lobe.coating > 0:
+        raise ValueError("the fused data term has no coat: a coated lobe is fitted on the final height only")
     if lobe is None or lobe.specular <= 0:
         return lights[None]
     views = lobe.views.to(lights.dtype)
@@ -413,21 +434,30 @@ def predict(albedo, e, shade, spec):
     return e[:, :, None, None] * (diffuse if spec is None else diffuse + spec[:, None])
 
 
-def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID, periodic=True) -> Lobe:
+def fit_lobe(
+    images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROUGHNESS_GRID, periodic=True, coating=0.0
+) -> Lobe:
     """The global GGX lobe (specular >= 0, roughness in grid's range) that best explains the images.
 
     For each roughness the albedo per pixel and channel and the one specular are a linear
     least-squares problem: projecting every pixel's samples off its albedo direction leaves a
     1D fit for the specular. The roughness is the best of the grid, refined by a golden-section
-    search. albedo_weights (K, H, W) say which samples count (shadows none).
+    search. albedo_weights (K, H, W) say which samples count (shadows none). coating: the
+    lobe and the diffuse term under a clear coat of this index (0: none).
     No lobe (specular 0) unless the best one removes LOBE_MIN_GAIN of the squared residual.
     """
+    return _fit_lobe(images, e, lights, views, z, albedo_weights, hits, grid, periodic, coating)[0]
+
+
+def _fit_lobe(images, e, lights, views, z, albedo_weights, hits, grid, periodic, coating) -> tuple[Lobe, float]:
+    """:func:`fit_lobe`'s lobe and the weighted squared residual it leaves."""
     with torch.no_grad():
         n = _normal_field(z, lights.shape[0], hits, periodic)
         cos_i = _dot(n, lights)
         # The cosines do not depend on the roughness: made once, not at each of some 30 fits.
         cosines = _lobe_cosines(n, cos_i, lights, views)
-        shade = cos_i.clamp_min(0)
+        through, reflected = _coat(cosines, lights, views, coating)
+        shade = cos_i.clamp_min(0) * through
         diffuse = e[:, :, None, None] * shade[:, None]
         w = albedo_weights[:, None]
         den = (w * diffuse.square()).sum(0).clamp_min(1e-12)
@@ -436,12 +466,13 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
             return x - diffuse * ((w * diffuse * x).sum(0) / den)
 
         obs = off_albedo(images)
+        none = Lobe(0.0, grid[0], views)
         err_none = (w * obs.square()).sum().item()
         if err_none <= (LOBE_MIN_RESIDUAL * images.mean().item()) ** 2 * (w.sum().item() * images.shape[1]):
-            return Lobe(0.0, grid[0], views)  # Lambert explains the images already
+            return none, err_none  # Lambert explains the images already
 
         def fit(roughness: float) -> tuple[float, float]:
-            basis = off_albedo(e[:, :, None, None] * ggx_lobe(*cosines, roughness)[:, None])
+            basis = off_albedo(e[:, :, None, None] * (ggx_lobe(*cosines, roughness) * reflected)[:, None])
             ks = max(0.0, ((w * obs * basis).sum() / (w * basis.square()).sum().clamp_min(1e-12)).item())
             return (w * (obs - ks * basis).square()).sum().item(), ks
 
@@ -463,10 +494,32 @@ def fit_lobe(images, e, lights, views, z, albedo_weights, hits=None, *, grid=ROU
                 f_right = fit(math.exp(right))[0]
         roughness = math.exp((lo + hi) / 2)
         best_err, ks = fit(roughness)
-        best = Lobe(ks, roughness, views)
-        none = Lobe(0.0, grid[0], views)
     # A lobe that barely helps is the model bending to noise or shadow, not a highlight.
-    return best if best_err < (1 - LOBE_MIN_GAIN) * err_none else none
+    if best_err < (1 - LOBE_MIN_GAIN) * err_none:
+        return Lobe(ks, roughness, views, coating), best_err
+    return none, err_none
+
+
+def fit_coat(
+    images, e, lights, views, z, lobe_weights, albedo_weights, hits, prior, mu, *, periodic=True
+) -> tuple[Lobe, torch.Tensor] | None:
+    """The lobe under a clear coat of COATING_IOR, and the albedo (C, H, W) under it, on height
+    z, where they leave COATING_MIN_GAIN less squared residual than the uncoated lobe fitted the
+    same way (:func:`fit_lobe`, lobe_weights (K, H, W): shadows 0); else None.
+
+    The albedo is the data term's closed form (albedo_weights (K, H, W), prior (C, H, W) with
+    weight mu). The height is not solved again: the coat is a final choice of the model.
+    """
+    plain, err_plain = _fit_lobe(images, e, lights, views, z, lobe_weights, hits, ROUGHNESS_GRID, periodic, 0.0)
+    coated, err_coated = _fit_lobe(
+        images, e, lights, views, z, lobe_weights, hits, ROUGHNESS_GRID, periodic, COATING_IOR
+    )
+    if plain.specular <= 0 or coated.specular <= 0 or err_coated >= (1 - COATING_MIN_GAIN) * err_plain:
+        return None
+    with torch.no_grad():
+        shade, spec = shading(z, lights, hits, coated, periodic)
+        albedo = _albedo(_diffuse_part(images, e, coated.specular * spec), e, shade, albedo_weights, prior, mu)
+    return coated, albedo
 
 
 # ----------------------------------------------------------------------------- classification

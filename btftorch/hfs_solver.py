@@ -55,6 +55,7 @@ from .hfs_model import (
     data_moments,
     edge_weights,
     energy_terms,
+    fit_coat,
     fit_lobe,
     predict,
     shading,
@@ -214,6 +215,25 @@ def solve(
         z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
             init, None, images, e, lights, views, configs, valid, periodic, opts
         )[:7]
+    if opts.specular == "fit" and lobe is not None and lobe.specular > 0:
+        hits = _hit_grid(z, configs, periodic)
+        coat = fit_coat(
+            images,
+            e,
+            lights,
+            views,
+            z,
+            ((classes != SHADOW) & (valid > 0.5)).float(),
+            weights * valid,
+            hits,
+            albedo,
+            opts.albedo_prior,
+            periodic=periodic,
+        )
+        if coat is not None:
+            lobe, albedo = coat
+            residual = _residual(images, e, lights, z, albedo, hits, lobe, periodic)
+            log.info("hfs: the lobe fits better under a clear coat of index %.2f", lobe.coating)
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > WARN_OUTLIER_SHARE:
         warnings.append(
@@ -236,7 +256,7 @@ def solve(
         periodic=periodic,
         energy=energy,
         warnings=warnings,
-        brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness),
+        brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness, coating=lobe.coating),
     )
 
 

@@ -71,6 +71,26 @@ def test_agrees_with_btftorch_on_smooth_height():
     assert psnr(mine, ref) > 50
 
 
+def test_the_clear_coat_follows_mitsubas_roughplastic_across_angles():
+    # A flat plane, direct light: Mitsuba's roughplastic over ours, per configuration. Its
+    # diffuse layer differs from ours by one constant (its 1 / eta^2 and internal reflection),
+    # so the coated model's ratio stays nearly constant while the uncoated one's drifts with
+    # the angles (Fresnel darkens grazing views). Averaged over the 16 x 16 texels.
+    from btftorch.brdf import Brdf, fresnel_dielectric
+
+    h, rho = torch.zeros(16, 16), torch.full((1, 16, 16), 0.5)
+    cfg = _cfg([0, 0, 0, 0], [30, 0, 30, 180], [60, 90, 10, 0], [20, 0, 75, 90], [70, 45, 60, 200], [45, 0, 45, 180])
+    theirs = render_mitsuba(h, rho, cfg, bsdf="roughplastic", roughness=0.3, spp=64).mean((1, 2, 3))
+    f0 = fresnel_dielectric(torch.tensor(1.0), 1.49).item()
+    spread = {}
+    for coating in (1.49, 0.0):
+        ours = render(h, rho, cfg, brdf=Brdf(specular=f0, roughness=0.3, coating=coating)).images.mean((1, 2, 3))
+        ratio = theirs / ours
+        spread[coating] = (ratio.std() / ratio.mean()).item()
+    assert spread[1.49] < 0.06  # measured 0.045 (0.122 uncoated): the smooth coat is not the rough one
+    assert spread[1.49] < 0.5 * spread[0.0]
+
+
 def test_periodic_tiling_counts_and_errors():
     h = torch.zeros(8, 8)
     h[0, 0] = 4.0
