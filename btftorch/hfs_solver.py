@@ -215,7 +215,8 @@ def solve(
         z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
             init, None, images, e, lights, views, configs, valid, periodic, opts
         )[:7]
-    if opts.specular == "fit" and lobe is not None and lobe.specular > 0:
+    # The fused data term (large maps) fitted an uncoated lobe: the coat is chosen on its end.
+    if opts.specular == "fit" and lobe is not None and lobe.specular > 0 and lobe.coating == 0:
         hits = _hit_grid(z, configs, periodic)
         coat = fit_coat(
             images,
@@ -387,16 +388,24 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, periodi
     return z, albedo, lobe, classes, weights, energy, cast
 
 
-def _refit(images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True):
+def _refit(
+    images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True, coat=False
+):
     """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
 
+    coat: the lobe may be a coated one (:func:`btftorch.hfs_model.fit_coat`), which the next
+    stages' data term then models (the autograd data term only: the fused one has no coat).
     Returns lobe (or None), albedo, classes, weights, cast shadows (or None).
     """
     cast = cast_shadows(z, configs, periodic=periodic) if opts.cast_shadows else None
     classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast, periodic=periodic)
     if opts.specular != "fit" or not fit:
         return None, albedo, classes, weights, cast
-    lobe = fit_lobe(images, e, lights, views, z, ((classes != SHADOW) & valid).float(), hits, periodic=periodic)
+    lit = ((classes != SHADOW) & valid).float()
+    lobe = fit_lobe(images, e, lights, views, z, lit, hits, periodic=periodic)
+    if coat and lobe.specular > 0:
+        coated = fit_coat(images, e, lights, views, z, lit, weights * valid, hits, albedo, 0.0, periodic=periodic)
+        lobe = lobe if coated is None else coated[0]
     with torch.no_grad():
         albedo = energy_terms(
             z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
@@ -446,7 +455,21 @@ def _solve_level(
         # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
         # each image's overall brightness.
         lobe, _, classes, weights, cast = _refit(
-            images, e, lights, views, configs, z0, rho0, rho0, smooth_w, opts, hits, valid, periodic, bool(z0.std() > 0)
+            images,
+            e,
+            lights,
+            views,
+            configs,
+            z0,
+            rho0,
+            rho0,
+            smooth_w,
+            opts,
+            hits,
+            valid,
+            periodic,
+            bool(z0.std() > 0),
+            coat=not moments,
         )
         lam = opts.smoothness
     for stage in range(opts.stages):
@@ -553,7 +576,20 @@ def _solve_level(
                 )
             else:
                 lobe, albedo, classes, weights, cast = _refit(
-                    images, e, lights, views, configs, z.detach(), albedo, rho0, smooth_w, opts, hits, valid, periodic
+                    images,
+                    e,
+                    lights,
+                    views,
+                    configs,
+                    z.detach(),
+                    albedo,
+                    rho0,
+                    smooth_w,
+                    opts,
+                    hits,
+                    valid,
+                    periodic,
+                    coat=not moments,
                 )
         done = [row for row in energy if row["level"] == level and row["stage"] == stage]
         log.info(

@@ -129,42 +129,60 @@ def test_fit_lobe_recovers_the_renderers_glossy_lobe_and_refuses_one_on_lambert(
     assert hfs_model.fit_lobe(matte, torch.ones(8, 3), lights, views, height, everything).specular == 0
 
 
+# Views and lights up to 70 deg: a clear coat's Fresnel shows at grazing angles.
+GRAZING = torch.deg2rad(
+    torch.tensor(
+        [
+            (t_l, p, t_v, (p + 150 + 40 * i) % 360)
+            for i, (t_l, p, t_v) in enumerate(
+                [
+                    (20, 0, 60),
+                    (40, 60, 10),
+                    (60, 120, 45),
+                    (70, 180, 30),
+                    (30, 240, 70),
+                    (50, 300, 20),
+                    (65, 30, 55),
+                    (45, 210, 65),
+                    (25, 90, 35),
+                    (55, 270, 0),
+                ]
+            )
+        ],
+        dtype=torch.float64,
+    )
+).float()
+
+
+def _glossy(height, coating):
+    brdf = Brdf(specular=0.3, roughness=0.25, coating=coating)
+    return render(height, torch.full((3, *height.shape), 0.4), GRAZING, brdf=brdf, shadows=False).images
+
+
 def test_fit_coat_finds_the_renderers_clear_coat_and_refuses_one_on_uncoated_images():
-    # Views and lights up to 70 deg: the coat's Fresnel shows at grazing angles.
-    rows = [
-        (t_l, p, t_v, (p + 150 + 40 * i) % 360)
-        for i, (t_l, p, t_v) in enumerate(
-            [
-                (20, 0, 60),
-                (40, 60, 10),
-                (60, 120, 45),
-                (70, 180, 30),
-                (30, 240, 70),
-                (50, 300, 20),
-                (65, 30, 55),
-                (45, 210, 65),
-                (25, 90, 35),
-                (55, 270, 0),
-            ]
-        )
-    ]
-    cfgs = torch.deg2rad(torch.tensor(rows, dtype=torch.float64)).float()
     height = sinusoid(amplitude=1.5)
     albedo = torch.full((3, 32, 32), 0.4)
-    lights, views = photometric.light_matrix(cfgs), config_directions(cfgs.double())[1].float()
-    hits = hfs_solver._hit_grid(height, cfgs)
-    everything, e = torch.ones(len(rows), 32, 32), torch.ones(len(rows), 3)
-
-    def images(coating):
-        brdf = Brdf(specular=0.3, roughness=0.25, coating=coating)
-        return render(height, albedo, cfgs, brdf=brdf, shadows=False).images
-
-    lobe, fitted = hfs_model.fit_coat(images(1.49), e, lights, views, height, everything, everything, hits, albedo, 0.0)
+    lights, views = photometric.light_matrix(GRAZING), config_directions(GRAZING.double())[1].float()
+    hits = hfs_solver._hit_grid(height, GRAZING)
+    everything, e = torch.ones(len(GRAZING), 32, 32), torch.ones(len(GRAZING), 3)
+    coated = _glossy(height, 1.49)
+    lobe, fitted = hfs_model.fit_coat(coated, e, lights, views, height, everything, everything, hits, albedo, 0.0)
     assert lobe.coating == hfs_model.COATING_IOR
     assert lobe.specular == pytest.approx(0.3, rel=0.1)
     assert lobe.roughness == pytest.approx(0.25, rel=0.15)
     assert fitted.mean().item() == pytest.approx(0.4, rel=0.02)
-    assert hfs_model.fit_coat(images(0.0), e, lights, views, height, everything, everything, hits, albedo, 0.0) is None
+    bare = _glossy(height, 0.0)
+    assert hfs_model.fit_coat(bare, e, lights, views, height, everything, everything, hits, albedo, 0.0) is None
+
+
+def test_solve_models_the_coat_it_finds_and_recovers_the_height_under_it():
+    height = sinusoid(amplitude=1.5)
+    truth = normals_from_height(height)
+    coated = hfs_solver.solve(_glossy(height, 1.49), GRAZING)
+    assert coated.brdf.coating == hfs_model.COATING_IOR
+    # Measured 0.18 deg; the uncoated model's solve of the same images 1.62 deg.
+    assert normal_error_stats(normals_from_height(coated.height), truth)["normal_mean_deg"] < 0.5
+    assert hfs_solver.solve(_glossy(height, 0.0), GRAZING).brdf.coating == 0
 
 
 def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
