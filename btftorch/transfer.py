@@ -29,9 +29,9 @@ that sees the point with weights broad in configuration distance (:data:`RESIDUA
 what no single lobe says but every sample shows alike (interreflection filling crevices, a
 BSDF that is not ours, a smooth gain) is kept, while one sample's noise is averaged away.
 A narrow extra weight at distance 0 (:data:`EXACT_SCALE`) reproduces a captured sample.
-Measured against the independent truth (BENCHMARKS.md, issue 18): above the render on 7 of 8
-entries (+0.2 to +2.4 dB; 0.07 dB below on glossy bumps), where the nearest-sample transfer
-fell up to 9 dB below it.
+Measured against the independent truth (BENCHMARKS.md, issue 18, with the clear coat and the
+bounce in the model): above the render on all 8 entries (+0.1 to +2.3 dB), where the
+nearest-sample transfer fell up to 9 dB below it.
 """
 
 from __future__ import annotations
