@@ -442,6 +442,27 @@ def _solve_level(
     """
     z = z0.clone().requires_grad_(True)
     hits = _hit_grid(z0, configs, periodic)
+
+    def refit(z_now, albedo_now, fit=True):
+        """_refit at the stage's current hits; a coat only where the data term can model it."""
+        return _refit(
+            images,
+            e,
+            lights,
+            views,
+            configs,
+            z_now,
+            albedo_now,
+            rho0,
+            smooth_w,
+            opts,
+            hits,
+            valid,
+            periodic,
+            fit,
+            coat=not moments,
+        )
+
     if short:
         lam, lobe, cast = short["lam"], short["lobe"], short["cast"]
         valid_f = valid.float()
@@ -454,23 +475,7 @@ def _solve_level(
     else:
         # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
         # each image's overall brightness.
-        lobe, _, classes, weights, cast = _refit(
-            images,
-            e,
-            lights,
-            views,
-            configs,
-            z0,
-            rho0,
-            rho0,
-            smooth_w,
-            opts,
-            hits,
-            valid,
-            periodic,
-            bool(z0.std() > 0),
-            coat=not moments,
-        )
+        lobe, _, classes, weights, cast = refit(z0, rho0, bool(z0.std() > 0))
         lam = opts.smoothness
     for stage in range(opts.stages):
         w_all = weights * valid
@@ -575,22 +580,7 @@ def _solve_level(
                     cast,
                 )
             else:
-                lobe, albedo, classes, weights, cast = _refit(
-                    images,
-                    e,
-                    lights,
-                    views,
-                    configs,
-                    z.detach(),
-                    albedo,
-                    rho0,
-                    smooth_w,
-                    opts,
-                    hits,
-                    valid,
-                    periodic,
-                    coat=not moments,
-                )
+                lobe, albedo, classes, weights, cast = refit(z.detach(), albedo)
         done = [row for row in energy if row["level"] == level and row["stage"] == stage]
         log.info(
             "hfs %d x %d, stage %d of %d: %d L-BFGS iterations, energy %.5g, %.0f%% of the samples outliers",
