@@ -193,7 +193,7 @@ CHUNK_ELEMENTS = 2**18
 def _lobe_dirs(lights: torch.Tensor, lobe: Lobe | None) -> torch.Tensor:
     """(rows, K, 3): the lights, and with a lobe (specular > 0) the views and half vectors."""
     if lobe is not None and lobe.coating > 0:
-        raise ValueError("the fused data term has no coat: a coated lobe is fitted on the final height only")
+        raise ValueError("the fused data term has no coat: a coated lobe needs the autograd data term")
     if lobe is None or lobe.specular <= 0:
         return lights[None]
     views = lobe.views.to(lights.dtype)
@@ -508,7 +508,7 @@ def fit_coat(
     same way (:func:`fit_lobe`, lobe_weights (K, H, W): shadows 0); else None.
 
     The albedo is the data term's closed form (albedo_weights (K, H, W), prior (C, H, W) with
-    weight mu). The height is not solved again: the coat is a final choice of the model.
+    weight mu). The height is the caller's: the solver's next stages solve it under the coat.
     """
     plain, err_plain = _fit_lobe(images, e, lights, views, z, lobe_weights, hits, ROUGHNESS_GRID, periodic, 0.0)
     coated, err_coated = _fit_lobe(

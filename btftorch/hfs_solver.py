@@ -404,7 +404,9 @@ def _refit(
     lit = ((classes != SHADOW) & valid).float()
     lobe = fit_lobe(images, e, lights, views, z, lit, hits, periodic=periodic)
     if coat and lobe.specular > 0:
-        coated = fit_coat(images, e, lights, views, z, lit, weights * valid, hits, albedo, 0.0, periodic=periodic)
+        coated = fit_coat(
+            images, e, lights, views, z, lit, weights * valid, hits, albedo, opts.albedo_prior, periodic=periodic
+        )
         lobe = lobe if coated is None else coated[0]
     with torch.no_grad():
         albedo = energy_terms(

@@ -661,36 +661,37 @@ def test_configurations_sharing_a_view_render_as_they_do_one_by_one(options):
         assert torch.equal(getattr(together, field), torch.cat([getattr(a, field)[1:] for a in alone]))
 
 
+def _fresnel(c: float, n: float) -> float:
+    """Unpolarised Fresnel reflectance from air into index n at incidence cosine c (textbook)."""
+    t = math.sqrt(1 - (1 - c * c) / n**2)
+    return 0.5 * (((c - n * t) / (c + n * t)) ** 2 + ((n * c - t) / (n * c + t)) ** 2)
+
+
 def test_a_clear_coat_keeps_normal_incidence_and_follows_fresnel_at_grazing_angles():
     # Analytic: a flat white plane, albedo 1, under a coat of index 1.5 (F(1) = 0.04).
-    from btftorch.brdf import coating_factors, fresnel_dielectric
+    from btftorch.brdf import fresnel_dielectric
 
     assert fresnel_dielectric(torch.tensor(1.0), 1.5).item() == pytest.approx(0.04, abs=1e-6)
     assert fresnel_dielectric(torch.tensor(1e-4), 1.5).item() == pytest.approx(1.0, abs=1e-3)
-    # Brewster's angle: the p-polarised half vanishes, F = rs^2 / 2.
-    brewster = math.cos(math.atan(1.5))
-    cos_t = math.sqrt(1 - (1 - brewster**2) / 1.5**2)
-    rs = (brewster - 1.5 * cos_t) / (brewster + 1.5 * cos_t)
-    assert fresnel_dielectric(torch.tensor(brewster), 1.5).item() == pytest.approx(rs**2 / 2, rel=1e-5)
+    brewster = math.cos(math.atan(1.5))  # the p-polarised half vanishes there
+    assert fresnel_dielectric(torch.tensor(brewster), 1.5).item() == pytest.approx(_fresnel(brewster, 1.5), rel=1e-5)
     height, albedo = torch.zeros(8, 8), torch.ones(1, 8, 8)
     coat, plain = Brdf(coating=1.5), Brdf()
-    overhead = cfg((0.0, 0.0, 0.0, 0.0))
-    assert render(height, albedo, overhead, brdf=coat).images == pytest.approx(1.0, abs=1e-6)
-    # Light at 60 deg, view at 75 deg: the diffuse term times T(cos 60) T(cos 75) / T(1)^2.
+    assert render(height, albedo, cfg((0.0, 0.0, 0.0, 0.0)), brdf=coat).images == pytest.approx(1.0, abs=1e-6)
+    # Light at 60 deg, view at 75 deg: the diffuse term times T(cos 60) T(cos 75) / T(1)^2, T = 1 - F.
     oblique = cfg((60.0, 0.0, 75.0, 180.0))
-    through = coating_factors(torch.tensor(0.5), torch.tensor(math.cos(math.radians(75))), torch.tensor(1.0), 1.5)[
-        0
-    ].item()
+    cos_v = math.cos(math.radians(75))
+    through = (1 - _fresnel(0.5, 1.5)) * (1 - _fresnel(cos_v, 1.5)) / 0.96**2
     assert through < 0.8
     coated, bare = (render(height, albedo, oblique, brdf=b).images for b in (coat, plain))
     assert coated == pytest.approx(through * bare, rel=1e-5)
-    # The lobe: times F(l . h) / F(1), at least 1 and growing toward grazing.
+    # The lobe: times F(l . h) / F(1), above 1 toward grazing.
+    light = torch.tensor([math.sin(math.radians(60)), 0.0, 0.5])
+    view = torch.tensor([-math.sin(math.radians(75)), 0.0, cos_v])
+    cos_lh = float(torch.nn.functional.normalize(light + view, dim=0) @ light)
+    reflected = _fresnel(cos_lh, 1.5) / 0.04
+    assert reflected > 1
     glossy = [
         render(height, 0 * albedo, oblique, brdf=Brdf(specular=0.3, roughness=0.3, coating=c)).images for c in (1.5, 0)
     ]
-    light = torch.tensor([math.sin(math.radians(60)), 0.0, 0.5])
-    view = torch.tensor([-math.sin(math.radians(75)), 0.0, math.cos(math.radians(75))])
-    cos_lh = float(torch.nn.functional.normalize(light + view, dim=0) @ light)
-    ratio = fresnel_dielectric(torch.tensor(cos_lh), 1.5).item() / 0.04
-    assert ratio > 1
-    assert glossy[0] == pytest.approx(ratio * glossy[1], rel=1e-4)
+    assert glossy[0] == pytest.approx(reflected * glossy[1], rel=1e-4)
