@@ -215,8 +215,9 @@ def solve(
         z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
             init, None, images, e, lights, views, configs, valid, periodic, opts
         )[:7]
-    # The fused data term (large maps) fitted an uncoated lobe: the coat is chosen on its end.
-    if opts.specular == "fit" and lobe is not None and lobe.specular > 0 and lobe.coating == 0:
+    # The coat is chosen on the final height, where the recovery is at its best: chosen at an
+    # early stage it bent the height of our own uncoated glossy truth (normal error +16-23 %).
+    if opts.specular == "fit" and lobe is not None and lobe.specular > 0:
         hits = _hit_grid(z, configs, periodic)
         coat = fit_coat(
             images,
@@ -235,6 +236,18 @@ def solve(
             lobe, albedo = coat
             residual = _residual(images, e, lights, z, albedo, hits, lobe, periodic)
             log.info("hfs: the lobe fits better under a clear coat of index %.2f", lobe.coating)
+            # The height under the coat: solved again with a coated lobe at every refit, where
+            # the data term can model it (not the fused one of large maps).
+            again = (
+                None
+                if fine
+                else _solve_decided(
+                    init, None, images, e, lights, views, configs, valid, periodic, opts, coating=lobe.coating
+                )[:7]
+            )
+            if again is not None and again[2] is not None and again[2].specular > 0:
+                z, albedo, lobe, classes, weights, energy, residual = again
+                log.info("hfs: the height solved again under the coat")
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > WARN_OUTLIER_SHARE:
         warnings.append(
@@ -274,7 +287,7 @@ def _fine_levels(h: int, w: int, opts: HfsOptions) -> int:
     return fine
 
 
-def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, moments=False):
+def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, moments=False, coating=0.0):
     """The full schedule from start init (its height and albedo prior `given`, or None to make
     them), then, if a glossy lobe is found or the fit is poor, from a flat start on a pyramid:
     the one that explains the lit samples better is kept.
@@ -283,7 +296,19 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
     the name of the start kept."""
     h, w = images.shape[-2:]
     first = _solve_from(
-        init, _levels(h, w, opts.levels), images, e, lights, views, configs, valid, periodic, opts, given, moments
+        init,
+        _levels(h, w, opts.levels),
+        images,
+        e,
+        lights,
+        views,
+        configs,
+        valid,
+        periodic,
+        opts,
+        given,
+        moments,
+        coating,
     )
     z, albedo, lobe, classes = first[:4]
     residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
@@ -308,6 +333,7 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
             periodic,
             opts,
             moments=moments,
+            coating=coating,
         )
         hits = _hit_grid(other[0], configs, periodic)
         other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
@@ -368,7 +394,9 @@ def _solve_large(init, fine, images, e, lights, views, configs, valid, periodic,
     return z, albedo, lobe, classes, weights, energy, residual
 
 
-def _solve_from(start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, moments=False):
+def _solve_from(
+    start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, moments=False, coating=0.0
+):
     """Coarse to fine from a named start (its height and albedo prior `given`, or None to make
     them); returns z, albedo, lobe, classes, weights, energy rows, cast shadows (or None)."""
     z, rho0 = _start(start, images, lights, e, valid, periodic) if given is None else given
@@ -383,18 +411,32 @@ def _solve_from(start, levels, images, e, lights, views, configs, valid, periodi
             z = _up_height(z, im.shape[-2:], periodic)
         smooth_w = edge_weights(im, opts.edge_sigma)
         z, albedo, lobe, classes, weights, cast, _ = _solve_level(
-            im, e, lights, views, configs, z, rho, va > 0.5, periodic, smooth_w, opts, level, energy, moments=moments
+            im,
+            e,
+            lights,
+            views,
+            configs,
+            z,
+            rho,
+            va > 0.5,
+            periodic,
+            smooth_w,
+            opts,
+            level,
+            energy,
+            moments=moments,
+            coating=coating,
         )
     return z, albedo, lobe, classes, weights, energy, cast
 
 
 def _refit(
-    images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True, coat=False
+    images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True, coating=0.0
 ):
     """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
 
-    coat: the lobe may be a coated one (:func:`btftorch.hfs_model.fit_coat`), which the next
-    stages' data term then models (the autograd data term only: the fused one has no coat).
+    coating: the lobe's clear coat (:class:`btftorch.brdf.Brdf`; 0: none), which the next
+    stages' data term then models.
     Returns lobe (or None), albedo, classes, weights, cast shadows (or None).
     """
     cast = cast_shadows(z, configs, periodic=periodic) if opts.cast_shadows else None
@@ -402,12 +444,7 @@ def _refit(
     if opts.specular != "fit" or not fit:
         return None, albedo, classes, weights, cast
     lit = ((classes != SHADOW) & valid).float()
-    lobe = fit_lobe(images, e, lights, views, z, lit, hits, periodic=periodic)
-    if coat and lobe.specular > 0:
-        coated = fit_coat(
-            images, e, lights, views, z, lit, weights * valid, hits, albedo, opts.albedo_prior, periodic=periodic
-        )
-        lobe = lobe if coated is None else coated[0]
+    lobe = fit_lobe(images, e, lights, views, z, lit, hits, periodic=periodic, coating=coating)
     with torch.no_grad():
         albedo = energy_terms(
             z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
@@ -432,7 +469,22 @@ def _keep_lobe(images, e, lights, z, albedo, rho0, smooth_w, opts, configs, hits
 
 
 def _solve_level(
-    images, e, lights, views, configs, z0, rho0, valid, periodic, smooth_w, opts, level, energy, moments=False, **short
+    images,
+    e,
+    lights,
+    views,
+    configs,
+    z0,
+    rho0,
+    valid,
+    periodic,
+    smooth_w,
+    opts,
+    level,
+    energy,
+    moments=False,
+    coating=0.0,
+    **short,
 ):
     """Continuation stages at one pyramid level; appends to energy.
 
@@ -446,7 +498,7 @@ def _solve_level(
     hits = _hit_grid(z0, configs, periodic)
 
     def refit(z_now, albedo_now, fit=True):
-        """_refit at the stage's current hits; a coat only where the data term can model it."""
+        """_refit at the stage's current hits, with the solve's coat."""
         return _refit(
             images,
             e,
@@ -462,7 +514,7 @@ def _solve_level(
             valid,
             periodic,
             fit,
-            coat=not moments,
+            coating=coating,
         )
 
     if short:
