@@ -29,7 +29,7 @@ import torch
 from .brdf import Brdf
 from .heightfield import bilinear, height_slopes, slope_normal
 from .maxmip import Rays, build_max_mipmap
-from .render import march_maxmip, render
+from .render import light_keys, march_maxmip, render
 
 #: Rays a texel; stratified (a square number). 64 at 128 x 128: 1.7 s for every texel's rays.
 BOUNCE_RAYS = 64
@@ -164,7 +164,7 @@ class Bounce:
     def images(self, configs: torch.Tensor, view_hits: torch.Tensor) -> torch.Tensor:
         """The interreflected light (N, C, H, W) of rectified images at configs (N, 4) radians
         whose view rays hit the surface at view_hits (N, 3, H, W) (a render's ``hit``)."""
-        keys = [(float(t), float(p)) for t, p in configs[:, :2].to(torch.float32).tolist()]
+        keys = light_keys(configs)
         new = list(dict.fromkeys(k for k in keys if k not in self._maps))
         if new:
             lights = torch.tensor(new, dtype=torch.float32, device=self.height.device)

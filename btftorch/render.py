@@ -339,7 +339,7 @@ def render(
         shadow_fields.check(height.to(torch.float32), boundary, interpolation)
     by_field = torch.zeros(configs.shape[0], dtype=torch.bool, device=configs.device)
     if shadows and shadow_method != "march":
-        keys = _light_keys(configs)
+        keys = light_keys(configs)
         if shadow_fields is None:
             shadow_fields = ShadowFields(height, boundary=boundary, interpolation=interpolation)
         chosen = set(keys) if shadow_method == "field" else shadow_fields.chosen(keys)
@@ -526,7 +526,7 @@ def _shadow_test(pyr, march, omega_l, hit_u, hit_v, hit_z, z_top, bias: float, o
     return in_shadow, steps
 
 
-def _light_keys(configs: torch.Tensor) -> list[tuple[float, float]]:
+def light_keys(configs: torch.Tensor) -> list[tuple[float, float]]:
     """Each configuration's light (theta_l, phi_l) as float32 values: the name its field is kept under."""
     return [tuple(x) for x in configs[:, :2].to(torch.float32).tolist()]
 
@@ -630,7 +630,7 @@ class ShadowFields:
         self.height = height.detach().to(torch.float32).clone()
         self.boundary, self.interpolation = boundary, interpolation
         self.supersample, self.max_bytes = int(supersample), max_bytes
-        self.uses = None if planned is None else Counter(_light_keys(planned))
+        self.uses = None if planned is None else Counter(light_keys(planned))
         self._kept: dict[tuple[float, float], tuple[int, torch.Tensor]] = {}
         self._bytes = 0
 

@@ -99,7 +99,7 @@ def agreement(args) -> list[dict]:
             p = args.size * args.size
             hit = exact.hit.reshape(len(configs), 3, p)
             _, undecided = R._field_shadow(
-                R.ShadowFields(truth.height), R._light_keys(configs), omega_l, hit[:, 0], hit[:, 1],
+                R.ShadowFields(truth.height), R.light_keys(configs), omega_l, hit[:, 0], hit[:, 1],
                 scale=1, margin=0, bias=R.shadow_bias(), chunk=R.DEFAULT_CHUNK, compiled=False,
             )  # fmt: skip
             marched.append(float(undecided.float().mean()))
