@@ -97,7 +97,9 @@ def test_hfs_beats_the_baseline_on_the_default_material_and_needs_the_dataset(tm
 
 
 def test_same_config_gives_the_same_samples(tmp_path):
-    cfg = app.to_config(_compose(TINY + ["output.ground_truth=false", "output.contact_sheet=false"]))
+    cfg = app.to_config(
+        _compose(TINY + ["stages=[dataset]", "output.ground_truth=false", "output.contact_sheet=false"])
+    )
     pipeline.run(cfg, tmp_path / "a")
     pipeline.run(cfg, tmp_path / "b")
     a, b = read_sampleset(tmp_path / "a" / "samples"), read_sampleset(tmp_path / "b" / "samples")
@@ -128,7 +130,7 @@ def test_folder_dataset_reads_captures(tmp_path):
     images = torch.rand(3, 3, 16, 16)
     configs = torch.deg2rad(torch.tensor([[30.0, 0, 0, 0], [45, 90, 0, 0], [60, 200, 0, 0]], dtype=torch.float64))
     write_sampleset(tmp_path / "caps", SampleSet(images=images, configs=configs))
-    cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}"]))
+    cfg = app.to_config(_compose(["dataset=folder", f"dataset.path={tmp_path / 'caps'}", "stages=[dataset]"]))
     metrics = pipeline.run(cfg, tmp_path / "run")
     assert metrics["stages"]["dataset"]["samples"] == 3
     assert (tmp_path / "run" / "contact_sheet.png").is_file()
@@ -292,7 +294,7 @@ def test_cli_mistyped_key_fails_without_traceback(tmp_path, run_cli):
 
 
 def test_runs_started_together_get_their_own_folders(tmp_path):
-    args = TINY + ["output.ground_truth=false", "output.contact_sheet=false"]
+    args = TINY + ["stages=[dataset]", "output.ground_truth=false", "output.contact_sheet=false"]
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     procs = [
         subprocess.Popen(
@@ -315,7 +317,7 @@ def test_user_conf_folder_joins_the_search_path(tmp_path, run_cli):
     exp.mkdir(parents=True)
     (exp / "tiny.yaml").write_text(
         "# @package _global_\ndataset:\n  size: [16, 16]\n  samples:\n"
-        "    count: 3\noutput:\n  ground_truth: false\n  contact_sheet: false\n"
+        "    count: 3\nstages: [dataset]\noutput:\n  ground_truth: false\n  contact_sheet: false\n"
     )
     res = run_cli("+experiment=tiny", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
@@ -323,7 +325,9 @@ def test_user_conf_folder_joins_the_search_path(tmp_path, run_cli):
 
 
 def test_log_lines_appear_once(tmp_path, run_cli):
-    res = run_cli(*TINY, "output.ground_truth=false", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path)
+    res = run_cli(
+        *TINY, "stages=[dataset]", "output.ground_truth=false", f"hydra.run.dir={tmp_path / 'r'}", cwd=tmp_path
+    )
     assert res.returncode == 0
     out = res.stdout + res.stderr
     assert out.count("stage dataset done") == 1
