@@ -102,6 +102,7 @@ def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig
         mask=samples.mask,
         periodic=True,
         opts=solver_options(sc),
+        coating=result.brdf.coating,  # the same material: its coat was chosen once
     )
     direct, bounced = interreflected(samples, second)
     modelled = misfit(direct + bounced)

@@ -178,6 +178,7 @@ def solve(
     mask: torch.Tensor | None = None,
     periodic: bool = True,
     opts: HfsOptions = HfsOptions(),
+    coating: float | None = None,
 ) -> HfsResult:
     """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
 
@@ -186,7 +187,11 @@ def solve(
     border, its cast shadows see the border extended outward, and the start integrates the
     normals inside the mask. Deterministic (no random choice).
     With opts.specular="fit" a global GGX lobe joins the model (:func:`fit_lobe`, refitted
-    between stages); it is returned as result.brdf.
+    between stages); it is returned as result.brdf. coating: None to choose the lobe's clear
+    coat on the final height (and then solve again under it); else the coat to solve under from
+    the start (0: none), as a second solve of the same material takes the first one's (the
+    bounce's, :func:`btftorch.hfs.with_interreflection`). Large maps on the fused data term,
+    which cannot model a coat, always choose.
     """
     k, c, h, w = images.shape
     if configs.shape != (k, 4):
@@ -207,17 +212,18 @@ def solve(
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
     fine = _fine_levels(h, w, opts)
+    known = coating is not None and not fine and opts.specular == "fit"
     if fine:
         z, albedo, lobe, classes, weights, energy, residual = _solve_large(
             init, fine, images, e, lights, views, configs, valid, periodic, opts
         )
     else:
         z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
-            init, None, images, e, lights, views, configs, valid, periodic, opts
+            init, None, images, e, lights, views, configs, valid, periodic, opts, coating=coating if known else 0.0
         )[:7]
     # The coat is chosen on the final height, where the recovery is at its best: chosen at an
     # early stage it bent the height of our own uncoated glossy truth (normal error +16-23 %).
-    if opts.specular == "fit" and lobe is not None and lobe.specular > 0:
+    if not known and opts.specular == "fit" and lobe is not None and lobe.specular > 0:
         hits = _hit_grid(z, configs, periodic)
         coat = fit_coat(
             images,

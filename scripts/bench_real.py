@@ -21,7 +21,9 @@ Parts (--part, default all):
   render, + 2 dB for the pipeline (issue 17); the pipeline's BTF (auto) + 1 dB over the best
   of blend, render and PTM (issue 18). Writes rti.csv (rti_K.csv for K lights other than 8)
   and rti_per_image_K.csv (each held-out image's PSNR for PTM and the transfer, its light's
-  elevation and the distance to the nearest sample light).
+  elevation and the distance to the nearest sample light). Where the error is, per method: the
+  share of the squared error in the worst 1 % of (pixel, held-out image) pairs, the share of
+  those the prediction is darker than the capture, and the PSNR were they exact.
 - tradeoff: DiLiGenT pot2, 8 spread lights, downsample 1, 2, 4 (datasets.folder_dataset):
   photometric (the default on an object) and hfs with max_iter 10 and 40; mean angular error of
   the written normals against the downsampled measured normals, and the time of hfs.recover.
@@ -85,6 +87,9 @@ RTI_FIELDS = [
     "solver",
     "samples_target_db",
     "samples_met",
+    "worst_share",
+    "worst_darker",
+    "psnr_without_worst_db",
 ]
 PER_IMAGE_FIELDS = ["item", "method", "theta_l_deg", "nearest_sample", "psnr_db", "share"]
 TRADEOFF_FIELDS = ["object", "downsample", "size", "lights", "seed", "method", "max_iter", "mean_deg", "median_deg"]
@@ -109,9 +114,26 @@ def errors(normals: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> di
     return dict(mean_deg=err.mean().item(), median_deg=err.median().item(), pixels=int(mask.sum()))
 
 
+#: The worst share of (pixel, held-out image) pairs whose part of the squared error is reported.
+WORST = 0.01
+
+
 def score(predicted: torch.Tensor, captured: torch.Tensor) -> dict:
+    """PSNR and SSIM after the gain; and where the error is: the share of the squared error in
+    the WORST 1 % of (pixel, image) pairs, the share of those the prediction is darker than the
+    capture (a glint it missed), and the PSNR were they exact."""
     predicted = gained(predicted.float(), captured).clamp(0, 1)
-    return dict(psnr_db=psnr(predicted, captured), ssim=ssim(predicted, captured))
+    difference = (predicted - captured).mean(1).flatten()
+    error = (predicted - captured).square().mean(1).flatten()
+    worst = error.argsort(descending=True)[: max(1, int(WORST * error.numel()))]
+    rest = error.sum() - error[worst].sum()
+    return dict(
+        psnr_db=psnr(predicted, captured),
+        ssim=ssim(predicted, captured),
+        worst_share=float(error[worst].sum() / error.sum().clamp_min(1e-20)),
+        worst_darker=float((difference[worst] < 0).float().mean()),
+        psnr_without_worst_db=float(10 * torch.log10(error.numel() / rest.clamp_min(1e-20))),
+    )
 
 
 def timed(fn, *a, **kw):
@@ -260,14 +282,14 @@ def part_rti(args) -> list[dict]:
     rows = []
     per_image: list[list[dict]] = []
     out = Path(args.out)
-    header = "item   method    lights  heldout  psnr_db  ssim    target_db  met  missed_db  time_s"
+    header = "item   method    lights  heldout  psnr_db  ssim    target_db  met  missed_db  time_s  worst1%  darker"
     print(header)
 
     def show(r):
         target = f"{r['target_db']:9.2f}  {r['met']:3s}  {r['missed_by_db']:9.2f}" if "target_db" in r else " " * 26
         print(
             f"{r['item']:6s} {r['method']:9s} {r['lights']:6d}  {r['heldout']:7d}  {r['psnr_db']:7.2f}  "
-            f"{r['ssim']:.4f}  {target}  {r['time_s']:6.2f}",
+            f"{r['ssim']:.4f}  {target}  {r['time_s']:6.2f}  {r['worst_share']:7.2f}  {r['worst_darker']:6.2f}",
             flush=True,
         )
 

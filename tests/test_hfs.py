@@ -185,6 +185,17 @@ def test_solve_models_the_coat_it_finds_and_recovers_the_height_under_it():
     assert hfs_solver.solve(_glossy(height, 0.0), GRAZING).brdf.coating == 0
 
 
+def test_a_coat_given_to_the_solve_is_taken_not_chosen():
+    height = sinusoid(amplitude=1.5)
+    images = _glossy(height, 1.49)
+    # The bounce's second solve takes the first's choice: one solve, the height as good.
+    given = hfs_solver.solve(images, GRAZING, coating=hfs_model.COATING_IOR)
+    assert given.brdf.coating == hfs_model.COATING_IOR
+    error = normal_error_stats(normals_from_height(given.height), normals_from_height(height))["normal_mean_deg"]
+    assert error < 0.5
+    assert hfs_solver.solve(images, GRAZING, coating=0.0).brdf.coating == 0  # no coat: none chosen
+
+
 def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
     height = sinusoid(amplitude=1.5)
     images = render(height, torch.full((3, 32, 32), 0.4), EIGHT, brdf=Brdf(specular=0.3, roughness=0.25)).images
