@@ -55,7 +55,7 @@ def test_mistyped_key_and_wrong_type_fail_at_composition():
 
 
 def test_pipeline_without_hydra_writes_samples_ground_truth_and_sheet(tmp_path):
-    cfg = app.to_config(_compose(TINY))
+    cfg = app.to_config(_compose([*TINY, "stages=[dataset,hfs]"]))  # the stages it looks at
     metrics = pipeline.run(cfg, tmp_path)
     samples = read_sampleset(tmp_path / "samples")
     assert len(samples) == 5 and samples.images.shape[-2:] == (32, 32)
