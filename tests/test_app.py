@@ -117,6 +117,7 @@ def test_heightmap_dataset_renders_a_users_surface(tmp_path):
                 f"dataset.height={tmp_path / 'height.exr'}",
                 "dataset.samples.count=4",
                 "configs=ubo81:729",
+                "stages=[dataset]",  # its samples and truth are the dataset stage's
             ]
         )
     )
