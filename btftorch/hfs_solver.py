@@ -119,6 +119,30 @@ class HfsResult:
 # ----------------------------------------------------------------------------- solver
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """What one pyramid level of a solve fits: images (K, C, H, W) under lights (K, 3) of
+    intensity e (K, C), seen from views (K, 3) at configs (K, 4) radians; valid (H, W) the
+    mask as a float (a coarser level's is the finer one's average); periodic: the surface tiles."""
+
+    images: torch.Tensor
+    e: torch.Tensor
+    lights: torch.Tensor
+    views: torch.Tensor
+    configs: torch.Tensor
+    valid: torch.Tensor
+    periodic: bool
+
+    @property
+    def inside(self) -> torch.Tensor:
+        """The texels (H, W) bool whose samples are data."""
+        return self.valid > 0.5
+
+    def down(self) -> _Problem:
+        """The next coarser level: images and mask averaged over 2 x 2 texels."""
+        return replace(self, images=_down(self.images), valid=_down(self.valid))
+
+
 def _hit_grid(z: torch.Tensor, configs: torch.Tensor, periodic: bool = True) -> torch.Tensor | None:
     """Grid-sample coordinates (K, H, W, 2) of each rectified pixel's hit on height z, padded by 2."""
     if (configs[:, 2] == 0).all():
@@ -151,14 +175,14 @@ def _levels(h: int, w: int, wanted: int) -> int:
     return levels
 
 
-def _start(name: str, images, lights, e, valid, periodic: bool = True):
+def _start(name: str, p: _Problem):
     """Initial height (H, W) and albedo prior (C, H, W) of a named start; on a free boundary
-    the normals are integrated inside the mask `valid` (H, W) with a free edge."""
+    the normals are integrated inside the mask with a free edge."""
     if name == "flat":
-        return images.new_zeros(images.shape[-2:]), images.mean(0) / e.mean(0)[:, None, None]
+        return p.images.new_zeros(p.images.shape[-2:]), p.images.mean(0) / p.e.mean(0)[:, None, None]
     trim = ROBUST_TRIM if name == "robust" else 0.0
-    n0, rho0 = photometric_stereo(images, lights, e, drop_dark=trim, drop_bright=trim)
-    z0 = integrate_normals(n0) if periodic else integrate_normals_masked(n0, valid > 0.5)
+    n0, rho0 = photometric_stereo(p.images, p.lights, p.e, drop_dark=trim, drop_bright=trim)
+    z0 = integrate_normals(n0) if p.periodic else integrate_normals_masked(n0, p.inside)
     check_finite(z0, f"the {name} start (least-squares normals, integrated)")
     return z0, rho0
 
@@ -211,15 +235,14 @@ def solve(
     if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
+    problem = _Problem(images, e, lights, views, configs, valid, periodic)
     fine = _fine_levels(h, w, opts)
     known = coating is not None and not fine and opts.specular == "fit"
     if fine:
-        z, albedo, lobe, classes, weights, energy, residual = _solve_large(
-            init, fine, images, e, lights, views, configs, valid, periodic, opts
-        )
+        z, albedo, lobe, classes, weights, energy, residual = _solve_large(init, fine, problem, opts)
     else:
         z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
-            init, None, images, e, lights, views, configs, valid, periodic, opts, coating=coating if known else 0.0
+            init, None, problem, opts, coating=coating if known else 0.0
         )[:7]
     # The coat is chosen on the final height, where the recovery is at its best: chosen at an
     # early stage it bent the height of our own uncoated glossy truth (normal error +16-23 %).
@@ -240,17 +263,11 @@ def solve(
         )
         if coat is not None:
             lobe, albedo = coat
-            residual = _residual(images, e, lights, z, albedo, hits, lobe, periodic)
+            residual = _residual(problem, z, albedo, hits, lobe)
             log.info("hfs: the lobe fits better under a clear coat of index %.2f", lobe.coating)
             # The height under the coat: solved again with a coated lobe at every refit, where
             # the data term can model it (not the fused one of large maps).
-            again = (
-                None
-                if fine
-                else _solve_decided(
-                    init, None, images, e, lights, views, configs, valid, periodic, opts, coating=lobe.coating
-                )[:7]
-            )
+            again = None if fine else _solve_decided(init, None, problem, opts, coating=lobe.coating)[:7]
             if again is not None and again[2] is not None and again[2].specular > 0:
                 z, albedo, lobe, classes, weights, energy, residual = again
                 log.info("hfs: the height solved again under the coat")
@@ -293,33 +310,19 @@ def _fine_levels(h: int, w: int, opts: HfsOptions) -> int:
     return fine
 
 
-def _solve_decided(init, given, images, e, lights, views, configs, valid, periodic, opts, moments=False, coating=0.0):
+def _solve_decided(init, given, p: _Problem, opts, moments=False, coating=0.0):
     """The full schedule from start init (its height and albedo prior `given`, or None to make
     them), then, if a glossy lobe is found or the fit is poor, from a flat start on a pyramid:
     the one that explains the lit samples better is kept.
 
     Returns z, albedo, lobe, classes, weights, energy, residual, cast shadows (or None), and
     the name of the start kept."""
-    h, w = images.shape[-2:]
-    first = _solve_from(
-        init,
-        _levels(h, w, opts.levels),
-        images,
-        e,
-        lights,
-        views,
-        configs,
-        valid,
-        periodic,
-        opts,
-        given,
-        moments,
-        coating,
-    )
+    h, w = p.images.shape[-2:]
+    first = _solve_from(init, _levels(h, w, opts.levels), p, opts, given, moments, coating)
     z, albedo, lobe, classes = first[:4]
-    residual = _residual(images, e, lights, z, albedo, _hit_grid(z, configs, periodic), lobe, periodic)
-    lit = (classes != SHADOW) & (valid > 0.5)
-    rel = (residual[lit].square().mean().sqrt() / images.mean().clamp_min(1e-8)).item()
+    residual = _residual(p, z, albedo, _hit_grid(z, p.configs, p.periodic), lobe)
+    lit = (classes != SHADOW) & p.inside
+    rel = (residual[lit].square().mean().sqrt() / p.images.mean().clamp_min(1e-8)).item()
     glossy = lobe is not None and lobe.specular > 0
     won = init
     if opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
@@ -328,21 +331,10 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
         # pyramid often does better. Keep whichever explains the samples that neither
         # solution calls shadow better.
         other = _solve_from(
-            "flat",
-            _levels(h, w, max(opts.levels, GLOSSY_LEVELS)),
-            images,
-            e,
-            lights,
-            views,
-            configs,
-            valid,
-            periodic,
-            opts,
-            moments=moments,
-            coating=coating,
+            "flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), p, opts, moments=moments, coating=coating
         )
-        hits = _hit_grid(other[0], configs, periodic)
-        other_residual = _residual(images, e, lights, *other[:2], hits, other[2], periodic)
+        hits = _hit_grid(other[0], p.configs, p.periodic)
+        other_residual = _residual(p, *other[:2], hits, other[2])
         common = lit & (other[3] != SHADOW)
         mine, theirs = residual[common].square().mean().item(), other_residual[common].square().mean().item()
         log.info("residual from the %s start %.4g, from a flat start %.4g", init, mine, theirs)
@@ -352,146 +344,120 @@ def _solve_decided(init, given, images, e, lights, views, configs, valid, period
     return z, albedo, lobe, classes, weights, energy, residual, cast, won
 
 
-def _solve_large(init, fine, images, e, lights, views, configs, valid, periodic, opts):
+def _solve_large(init, fine, p: _Problem, opts):
     """The size-aware schedule (see HfsOptions): the full schedule `fine` pyramid levels down,
     then each finer level from its start plus the upsampled correction, a short schedule.
 
     Returns z, albedo, lobe, classes, weights, energy, residual."""
-    pyramid = [(images, valid, *_start(init, images, lights, e, valid, periodic))]
+    pyramid = [(p, *_start(init, p))]
     for _ in range(fine):
-        im, va, z0, rho = pyramid[-1]
-        pyramid.append((_down(im), _down(va), _down(z0[None])[0] / 2, _down(rho)))
-    im, va, z0, rho = pyramid[fine]
+        finer, z0, rho = pyramid[-1]
+        pyramid.append((finer.down(), _down(z0[None])[0] / 2, _down(rho)))
+    coarse, z0, rho = pyramid[fine]
     z, albedo, lobe, classes, weights, energy, _, cast, won = _solve_decided(
-        init, (z0, rho), im, e, lights, views, configs, va, periodic, opts, moments=True
+        init, (z0, rho), coarse, opts, moments=True
     )
     for row in energy:
         row["level"] += fine
-    log.info("hfs: the %s start kept at %d x %d; %d finer levels", won, im.shape[-1], im.shape[-2], fine)
+    log.info(
+        "hfs: the %s start kept at %d x %d; %d finer levels",
+        won,
+        coarse.images.shape[-1],
+        coarse.images.shape[-2],
+        fine,
+    )
     # The full schedule's last fine_stages smoothness weights.
     lam = opts.smoothness * opts.smoothness_decay ** max(0, opts.stages - opts.fine_stages)
     short = replace(opts, stages=opts.fine_stages, max_iter=opts.fine_max_iter)
     for level in range(fine - 1, -1, -1):
-        im, va, z0, rho = pyramid[level]
+        at, z0, rho = pyramid[level]
+        size = at.images.shape[-2:]
         # The start at this level keeps its own high frequencies; the coarser solve corrects
         # its low ones (a flat start's solution is a correction of the baseline's too).
-        z = z0 + _up_height(z - pyramid[level + 1][2], im.shape[-2:], periodic)
+        z = z0 + _up_height(z - pyramid[level + 1][1], size, p.periodic)
         if cast is not None:
-            cast = F.interpolate(cast[None].float(), size=im.shape[-2:], mode="nearest")[0] > 0.5
+            cast = F.interpolate(cast[None].float(), size=size, mode="nearest")[0] > 0.5
+        smooth_w = edge_weights(at.images, opts.edge_sigma)
         z, albedo, lobe, classes, weights, cast, hits = _solve_level(
-            im,
-            e,
-            lights,
-            views,
-            configs,
-            z,
-            rho,
-            va > 0.5,
-            periodic,
-            edge_weights(im, opts.edge_sigma),
-            short,
-            level,
-            energy,
-            lam=lam,
-            lobe=lobe,
-            cast=cast,
+            at, z, rho, smooth_w, short, level, energy, lam=lam, lobe=lobe, cast=cast
         )
-    residual = _residual(images, e, lights, z, albedo, hits, lobe, periodic)
+    residual = _residual(p, z, albedo, hits, lobe)
     return z, albedo, lobe, classes, weights, energy, residual
 
 
-def _solve_from(
-    start, levels, images, e, lights, views, configs, valid, periodic, opts, given=None, moments=False, coating=0.0
-):
+def _solve_from(start, levels, p: _Problem, opts, given=None, moments=False, coating=0.0):
     """Coarse to fine from a named start (its height and albedo prior `given`, or None to make
     them); returns z, albedo, lobe, classes, weights, energy rows, cast shadows (or None)."""
-    z, rho0 = _start(start, images, lights, e, valid, periodic) if given is None else given
-    pyramid = [(images, valid, rho0)]
+    z, rho0 = _start(start, p) if given is None else given
+    pyramid = [(p, rho0)]
     for _ in range(levels - 1):
-        pyramid.append(tuple(_down(x) for x in pyramid[-1]))
+        finer, rho = pyramid[-1]
+        pyramid.append((finer.down(), _down(rho)))
         z = _down(z[None])[0] / 2
     energy: list = []
     for level in range(levels - 1, -1, -1):
-        im, va, rho = pyramid[level]
-        if z.shape != im.shape[-2:]:
-            z = _up_height(z, im.shape[-2:], periodic)
-        smooth_w = edge_weights(im, opts.edge_sigma)
+        at, rho = pyramid[level]
+        if z.shape != at.images.shape[-2:]:
+            z = _up_height(z, at.images.shape[-2:], p.periodic)
+        smooth_w = edge_weights(at.images, opts.edge_sigma)
         z, albedo, lobe, classes, weights, cast, _ = _solve_level(
-            im,
-            e,
-            lights,
-            views,
-            configs,
-            z,
-            rho,
-            va > 0.5,
-            periodic,
-            smooth_w,
-            opts,
-            level,
-            energy,
-            moments=moments,
-            coating=coating,
+            at, z, rho, smooth_w, opts, level, energy, moments=moments, coating=coating
         )
     return z, albedo, lobe, classes, weights, energy, cast
 
 
-def _refit(
-    images, e, lights, views, configs, z, albedo, rho0, smooth_w, opts, hits, valid, periodic, fit=True, coating=0.0
-):
+def _refit(p: _Problem, z, albedo, rho0, smooth_w, opts, hits, fit=True, coating=0.0):
     """Between stages: the lobe (if fitted) from non-shadow samples, then the albedo and classes under it.
 
     coating: the lobe's clear coat (:class:`btftorch.brdf.Brdf`; 0: none), which the next
     stages' data term then models.
     Returns lobe (or None), albedo, classes, weights, cast shadows (or None).
     """
-    cast = cast_shadows(z, configs, periodic=periodic) if opts.cast_shadows else None
-    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, cast=cast, periodic=periodic)
+    cast = cast_shadows(z, p.configs, periodic=p.periodic) if opts.cast_shadows else None
+    classes, weights = classify(
+        p.images, p.e, p.lights, z, albedo, opts, p.configs, hits, cast=cast, periodic=p.periodic
+    )
     if opts.specular != "fit" or not fit:
         return None, albedo, classes, weights, cast
-    lit = ((classes != SHADOW) & valid).float()
-    lobe = fit_lobe(images, e, lights, views, z, lit, hits, periodic=periodic, coating=coating)
+    lit = ((classes != SHADOW) & p.inside).float()
+    lobe = fit_lobe(p.images, p.e, p.lights, p.views, z, lit, hits, periodic=p.periodic, coating=coating)
     with torch.no_grad():
         albedo = energy_terms(
-            z, images, e, lights, weights * valid, rho0, opts.albedo_prior, smooth_w, 0.0, hits, lobe, periodic=periodic
+            z,
+            p.images,
+            p.e,
+            p.lights,
+            weights * p.inside,
+            rho0,
+            opts.albedo_prior,
+            smooth_w,
+            0.0,
+            hits,
+            lobe,
+            periodic=p.periodic,
         )[2]
-    classes, weights = classify(images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic)
+    classes, weights = classify(
+        p.images, p.e, p.lights, z, albedo, opts, p.configs, hits, lobe, cast, periodic=p.periodic
+    )
     return lobe, albedo, classes, weights, cast
 
 
-def _keep_lobe(images, e, lights, z, albedo, rho0, smooth_w, opts, configs, hits, valid, periodic, lobe, cast):
+def _keep_lobe(p: _Problem, z, albedo, rho0, smooth_w, opts, hits, lobe, cast):
     """Between stages of a short schedule: classes under the kept lobe and cast shadows, then
     the albedo under them from the sums the next stage's data term needs (made here once).
     Returns albedo, classes, weights, those sums (:func:`btftorch.hfs_model.data_moments`)."""
     classes, weights = classify(
-        images, e, lights, z, albedo, opts, configs, hits, lobe, cast, periodic=periodic, fast=True
+        p.images, p.e, p.lights, z, albedo, opts, p.configs, hits, lobe, cast, periodic=p.periodic, fast=True
     )
-    m = data_moments(images, e, weights * valid, rho0, opts.albedo_prior)
+    m = data_moments(p.images, p.e, weights * p.inside, rho0, opts.albedo_prior)
     with torch.no_grad():
         albedo = energy_terms(
-            z, images, e, lights, None, rho0, None, smooth_w, 0.0, hits, lobe, periodic=periodic, moments=m
+            z, p.images, p.e, p.lights, None, rho0, None, smooth_w, 0.0, hits, lobe, periodic=p.periodic, moments=m
         )[2]
     return albedo, classes, weights, m
 
 
-def _solve_level(
-    images,
-    e,
-    lights,
-    views,
-    configs,
-    z0,
-    rho0,
-    valid,
-    periodic,
-    smooth_w,
-    opts,
-    level,
-    energy,
-    moments=False,
-    coating=0.0,
-    **short,
-):
+def _solve_level(p: _Problem, z0, rho0, smooth_w, opts, level, energy, moments=False, coating=0.0, **short):
     """Continuation stages at one pyramid level; appends to energy.
 
     moments: the data term from per-stage sums (:func:`btftorch.hfs_model.data_moments`).
@@ -501,44 +467,23 @@ def _solve_level(
     Returns z, albedo, lobe (or None), classes, weights, cast shadows (or None), hits.
     """
     z = z0.clone().requires_grad_(True)
-    hits = _hit_grid(z0, configs, periodic)
+    hits = _hit_grid(z0, p.configs, p.periodic)
 
     def refit(z_now, albedo_now, fit=True):
         """_refit at the stage's current hits, with the solve's coat."""
-        return _refit(
-            images,
-            e,
-            lights,
-            views,
-            configs,
-            z_now,
-            albedo_now,
-            rho0,
-            smooth_w,
-            opts,
-            hits,
-            valid,
-            periodic,
-            fit,
-            coating=coating,
-        )
+        return _refit(p, z_now, albedo_now, rho0, smooth_w, opts, hits, fit, coating=coating)
 
     if short:
         lam, lobe, cast = short["lam"], short["lobe"], short["cast"]
-        valid_f = valid.float()
-        albedo = _keep_lobe(
-            images, e, lights, z0, rho0, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
-        )[0]
-        albedo, classes, weights, m = _keep_lobe(
-            images, e, lights, z0, albedo, rho0, smooth_w, opts, configs, hits, valid_f, periodic, lobe, cast
-        )
+        albedo = _keep_lobe(p, z0, rho0, rho0, smooth_w, opts, hits, lobe, cast)[0]
+        albedo, classes, weights, m = _keep_lobe(p, z0, albedo, rho0, smooth_w, opts, hits, lobe, cast)
     else:
         # Not on a flat start: with every normal up, a lobe of the light direction alone "explains"
         # each image's overall brightness.
         lobe, _, classes, weights, cast = refit(z0, rho0, bool(z0.std() > 0))
         lam = opts.smoothness
     for stage in range(opts.stages):
-        w_all = weights * valid
+        w_all = weights * p.inside
         # One iteration a call, so every accepted step is logged; max_eval must be given, or
         # torch derives 1 from max_iter and the line search never searches.
         optimizer = torch.optim.LBFGS(
@@ -556,7 +501,7 @@ def _solve_level(
         # evaluations instead of paying a forward and backward pass twice per iteration.
         recent: list = []
         if not short:
-            m = data_moments(images, e, w_all, rho0, opts.albedo_prior) if moments else None
+            m = data_moments(p.images, p.e, w_all, rho0, opts.albedo_prior) if moments else None
 
         def remembered():
             return next((r for r in recent if torch.equal(r[0], z)), None)
@@ -565,9 +510,9 @@ def _solve_level(
             """The stage's energy terms at z, with the hits and sums the stage has now."""
             return energy_terms(
                 z,
-                images,
-                e,
-                lights,
+                p.images,
+                p.e,
+                p.lights,
                 w_all,
                 rho0,
                 opts.albedo_prior,
@@ -575,7 +520,7 @@ def _solve_level(
                 lam,
                 hits,
                 lobe,
-                periodic=periodic,
+                periodic=p.periodic,
                 moments=m,
             )
 
@@ -620,25 +565,10 @@ def _solve_level(
         check_finite(z.detach(), f"level {level}, stage {stage} (after {len(energy)} iterations in all)")
         with torch.no_grad():
             if not short or stage < opts.stages - 1:
-                hits = _hit_grid(z.detach(), configs, periodic)
+                hits = _hit_grid(z.detach(), p.configs, p.periodic)
             _, _, albedo = terms()
             if short:
-                albedo, classes, weights, m = _keep_lobe(
-                    images,
-                    e,
-                    lights,
-                    z.detach(),
-                    albedo,
-                    rho0,
-                    smooth_w,
-                    opts,
-                    configs,
-                    hits,
-                    valid,
-                    periodic,
-                    lobe,
-                    cast,
-                )
+                albedo, classes, weights, m = _keep_lobe(p, z.detach(), albedo, rho0, smooth_w, opts, hits, lobe, cast)
             else:
                 lobe, albedo, classes, weights, cast = refit(z.detach(), albedo)
         done = [row for row in energy if row["level"] == level and row["stage"] == stage]
@@ -656,8 +586,9 @@ def _solve_level(
     return z.detach(), albedo.detach(), lobe, classes, weights, cast, hits
 
 
-def _residual(images, e, lights, z, albedo, hits, lobe, periodic=True):
+def _residual(p: _Problem, z, albedo, hits, lobe):
+    """RMS over channels (K, H, W) of what the model at height z leaves of the images."""
     with torch.no_grad():
-        shade, spec = shading(z, lights, hits, lobe, periodic)
-        pred = predict(albedo, e, shade, None if spec is None else lobe.specular * spec)
-        return (images - pred).square().mean(1).sqrt()
+        shade, spec = shading(z, p.lights, hits, lobe, p.periodic)
+        pred = predict(albedo, p.e, shade, None if spec is None else lobe.specular * spec)
+        return (p.images - pred).square().mean(1).sqrt()
