@@ -53,6 +53,13 @@ AUTO_CANDIDATES = (
 #: ... and on an object capture (one fixed view), the registered transfer too: measured there
 #: (BENCHMARKS.md, real captures) 1.2-2.8 dB above the render.
 OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
+#: The registered samples (issue 18's method) in the form each capture kind measured best:
+#: the residual on tiles (every synthetic and independent-truth entry), the transfer on
+#: objects (5 of the 6 RTI runs; within 0.2 dB of the best on the sixth). auto keeps it unless
+#: another candidate predicts the held-out samples better by more than their noise: on the
+#: RTI captures a single split's winner differed from it on 8 of 24 splits, 1-2.4 dB worse on
+#: the lights held out of every stage on most of those (BENCHMARKS.md, auto on objects).
+AUTO_DEFAULT = {"tile": ("residual", "template"), "object": ("transfer", "template")}
 #: Fewest samples method auto chooses from: one held out, and the solver's 3 to refit without it.
 AUTO_MIN_SAMPLES = 4
 #: Floor of the mean squared error of a PSNR: an exact prediction scores 120 dB, not infinity.
@@ -66,12 +73,16 @@ def select_method(
     truth_configs: torch.Tensor,
     *,
     candidates: tuple[tuple[str, str], ...] = AUTO_CANDIDATES,
+    default: tuple[str, str] | None = None,
     mode: str = "reconstruct",
     **options,
 ) -> tuple[tuple[str, str], dict[str, float]]:
     """The (method, shading) that best predicts held-out samples truth (H, C, H', W') at
     truth_configs (H, 4) radians from the kept ones, images (N, C, H', W') at configs (N, 4):
-    the highest PSNR (dB, peak 1) wins.
+    the highest PSNR (dB, peak 1) wins, except over `default` (one of the candidates, or
+    None): that stays unless the winner's squared error is lower by more than one standard
+    error of the difference over the held-out images (paired; one image has none, so the
+    default stays), as a few held-out samples do not tell near ties apart.
 
     options: those of :func:`synthesize_btf` (height, albedo, brdf, k, ...). For a fair choice
     the height and albedo must be recovered WITHOUT the held-out samples (see
@@ -84,15 +95,40 @@ def select_method(
         pool = [c for c in pool if c[0] not in ("transfer", "residual")]
     options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False}
     scores: dict[str, float] = {}
+    per_image: dict[tuple[str, str], torch.Tensor] = {}
     for method, shading in pool:
         predicted = synthesize_btf(truth_configs, images, configs, method=method, shading=shading, **options)[0]
-        mse = (predicted.clamp(0, 1) - truth.clamp(0, 1)).square().mean().clamp_min(_MSE_FLOOR)
-        scores[f"{method}/{shading}"] = float(10 * torch.log10(1 / mse))
+        per_image[method, shading] = (predicted.clamp(0, 1) - truth.clamp(0, 1)).square().flatten(1).mean(1).double()
+        scores[f"{method}/{shading}"] = float(
+            10 * torch.log10(1 / per_image[method, shading].mean().clamp_min(_MSE_FLOOR))
+        )
     best = max(pool, key=lambda c: scores[f"{c[0]}/{c[1]}"])
+    kept = ""
+    if default in per_image and best != default and not clearly_better(per_image[best], per_image[default]):
+        best, kept = default, f"; {'/'.join(default)} kept: within one standard error of the winner"
     log.info(
-        "btfsynth auto: %s (held-out PSNR %s)", "/".join(best), ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items())
+        "btfsynth auto: %s (held-out PSNR %s%s)",
+        "/".join(best),
+        ", ".join(f"{k} {v:.2f} dB" for k, v in scores.items()),
+        kept,
     )
     return best, scores
+
+
+def clearly_better(errors: torch.Tensor, than: torch.Tensor) -> bool:
+    """Whether the squared errors (H,) of one prediction of H held-out images are lower than
+    those of another, `than`, by more than one standard error of their paired difference (a
+    single image has none: never).
+
+    >>> clearly_better(torch.tensor([1.0, 1.0, 1.0]), torch.tensor([2.0, 2.1, 1.9]))
+    True
+    >>> clearly_better(torch.tensor([2.0, 1.0]), torch.tensor([1.0, 3.0]))  # better by 0.5 +- 1.5
+    False
+    """
+    gain = (than - errors).double()
+    if len(gain) < 2:
+        return False
+    return bool(gain.mean() > gain.std() / math.sqrt(len(gain)))
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -157,7 +193,15 @@ def choose_method(
         "periodic": periodic,
     }
     candidates = OBJECT_CANDIDATES if capture == "object" else AUTO_CANDIDATES
-    return select_method(kept.images, kept.configs, images[held], samples.configs[held], candidates=candidates, **trial)
+    return select_method(
+        kept.images,
+        kept.configs,
+        images[held],
+        samples.configs[held],
+        candidates=candidates,
+        default=AUTO_DEFAULT[capture],
+        **trial,
+    )
 
 
 @dataclass

@@ -143,7 +143,7 @@ def predict(
         fit = hfs_solver.solve(samples[keep], configs[keep].float(), opts=hfs_opts or hfs.HfsOptions())
         trial = {**options, "height": fit.height, "albedo": fit.albedo, "brdf": fit.brdf}
         (method, shading), _ = btfsynth.select_method(
-            samples[keep], configs[keep], samples[held], configs[held], **trial
+            samples[keep], configs[keep], samples[held], configs[held], default=btfsynth.AUTO_DEFAULT["tile"], **trial
         )
         chosen = f"{method}/{shading}"
     else:

@@ -306,3 +306,22 @@ def test_the_score_read_from_the_truth_folder_is_the_score_in_memory(tmp_path, m
     }
     assert got.keys() == want.keys()
     assert all(got[k] == pytest.approx(want[k], rel=1e-9) for k in want)
+
+
+def test_auto_leaves_its_default_only_for_a_clear_winner(stones):
+    """A flat height explains no shading, so its render (the default here) loses clearly to the
+    dense samples' copies over several held-out images; over one image nothing is clear."""
+    albedo = torch.full((3, 48, 48), 0.5)
+    dense = torch.deg2rad(
+        torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)], dtype=torch.float64)
+    )
+    images = render(stones, albedo, dense.float()).images
+    options = dict(k=2, isotropic=False, block_sizes=(8, 4), height=torch.zeros(48, 48), albedo=albedo)
+    render_default = ("render", "template")
+    for count, kept in ((3, False), (1, True)):
+        keep, held = configsets.holdout_split(dense, count)
+        choice, scores = btfsynth.select_method(
+            images[keep], dense[keep], images[held], dense[held], default=render_default, **options
+        )
+        assert scores["render/template"] < max(scores.values()) - 3
+        assert (choice == render_default) == kept

@@ -75,7 +75,8 @@ TINY: dict[str, str] = {
     "btftorch --multirun +experiment=families hydra/launcher=joblib": f"dataset.family=stones {SAMPLES} {ONE_WORKER}",
     "btftorch --multirun +experiment=families hydra/launcher=submitit_slurm": SLURM,
     "btftorch --multirun +experiment=suite hydra/launcher=joblib": SUITE,
-    "btftorch --multirun 'suite=glob(*_glossy*)'": f"suite=stones_glossy preset=fast {SYNTH} {ONE_WORKER}",
+    # composes the glob and the presets; the stages' run is the suite command's above
+    "btftorch --multirun 'suite=glob(*_glossy*)'": f"suite=stones_glossy preset=fast {SAMPLES} {ONE_WORKER}",
     "btftorch --multirun +experiment=suite hydra/launcher=submitit_slurm": SLURM,
     # run for the loop's first value (noise): one of its levels, at preset fast
     "btftorch --multirun +experiment=stability_$f": f"dataset.noise=0.01 preset=fast {SYNTH} {ONE_WORKER}",
