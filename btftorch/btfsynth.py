@@ -55,10 +55,11 @@ AUTO_CANDIDATES = (
 OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
 #: The registered samples (issue 18's method) in the form each capture kind measured best:
 #: the residual on tiles (every synthetic and independent-truth entry), the transfer on
-#: objects (5 of the 6 RTI runs; within 0.2 dB of the best on the sixth). auto keeps it unless
-#: another candidate predicts the held-out samples better by more than their noise: on the
-#: RTI captures a single split's winner differed from it on 8 of 24 splits, 1-2.4 dB worse on
-#: the lights held out of every stage on most of those (BENCHMARKS.md, auto on objects).
+#: objects (the best candidate on 4 of the 6 RTI runs, 0.2 dB below the blend on the other 2).
+#: auto keeps it unless another candidate predicts the held-out samples better by more than
+#: their noise: on 24 splits of the RTI samples the plain winner was another candidate on 7,
+#: and 0.8-2.9 dB worse than the transfer on the lights held out of every stage on each
+#: (BENCHMARKS.md, "auto on object captures").
 AUTO_DEFAULT = {"tile": ("residual", "template"), "object": ("transfer", "template")}
 #: Fewest samples method auto chooses from: one held out, and the solver's 3 to refit without it.
 AUTO_MIN_SAMPLES = 4
@@ -295,9 +296,13 @@ def run(
         method, shading = "blockcopy", "reference"
         figures["auto_rule"] = "synthesize mode: blockcopy with verbatim (reference) shading"
     if method == "auto" and todo.any():
-        (method, shading), figures["auto_scores_db"] = choose_method(
-            samples, bc, solver, options, capture=inputs.capture
-        )
+        (method, shading), scores = choose_method(samples, bc, solver, options, capture=inputs.capture)
+        figures["auto_scores_db"] = scores
+        winner = max(scores, key=scores.get)
+        if winner != f"{method}/{shading}":
+            figures["auto_kept"] = (
+                f"{method}/{shading} kept over {winner}: within one standard error of the held-out samples"
+            )
         figures["time_select_s"] = time.perf_counter() - t0
     elif method == "auto":  # nothing left to make: the earlier run's choice stands
         meta = (

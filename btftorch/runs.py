@@ -319,7 +319,8 @@ def _btfsynth_line(synth: dict) -> str:
     chosen = ""
     if synth.get("auto_scores_db"):
         scores = ", ".join(f"{k} {v:.2f}" for k, v in synth["auto_scores_db"].items())
-        chosen = f" (auto's choice by held-out samples, PSNR dB: {scores})"
+        kept = f"; {synth['auto_kept']}" if synth.get("auto_kept") else ""
+        chosen = f" (auto's choice by held-out samples, PSNR dB: {scores}{kept})"
     elif synth.get("auto_rule") or synth.get("auto_skipped"):
         chosen = f" (auto: {synth.get('auto_rule') or synth.get('auto_skipped')})"
     took = f"{synth.get('time_s', 0):.1f} s"

@@ -219,7 +219,12 @@ def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
     job = _btf_job("dataset.size=[40,48]", "btfsynth.method=auto", "btfsynth.holdout=3", "btfsynth.select_crop=24")
     chosen = pipeline.run(job, tmp_path)["stages"]["btfsynth"]
     assert fitted == [(40, 48), (24, 24)]  # the hfs stage's whole fit, then auto's refit on the crop
-    assert f"{chosen['method']}/{chosen['shading']}" == max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get)
+    best, choice = (
+        max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get),
+        f"{chosen['method']}/{chosen['shading']}",
+    )
+    # the best held-out score, or the registered samples kept within the noise (and said so)
+    assert choice == best or (choice == "/".join(btfsynth.AUTO_DEFAULT["tile"]) and best in chosen["auto_kept"])
     with pytest.raises(pipeline.BtfInputError, match="select_crop"):
         pipeline.run(_btf_job("btfsynth.method=auto", "btfsynth.select_crop=8"), tmp_path / "bad")
 
@@ -565,6 +570,7 @@ def test_btfsynth_auto_picks_a_method_and_rotation_of_anisotropic_data_is_an_err
     page = (tmp_path / "auto" / "summary.md").read_text()
     assert f"- btfsynth: {chosen['method']}/{chosen['shading']} (auto's choice by held-out samples" in page
     assert all(f"{k} {v:.2f}" in page for k, v in chosen["auto_scores_db"].items())
+    assert chosen.get("auto_kept", "") in page
     assert f"PSNR {chosen['accuracy']['psnr_db']:.2f} dB" in page
     # The BTF auto wrote is the chosen method's, image for image.
     fixed = _btf_job(f"btfsynth.method={chosen['method']}", f"btfsynth.shading={chosen['shading']}")

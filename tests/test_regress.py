@@ -463,8 +463,8 @@ def test_every_suite_entry_composes_with_the_schema():
     assert len(SUITE) >= 20
     cfgs = _compose_all([[f"suite={s}"] for s in SUITE] + [[f"suite={s}", "preset=best"] for s in SUITE])
     kinds = {"synthetic": config.SyntheticDataset, "heightmap": config.HeightmapDataset, "folder": config.FolderDataset}
-    for name, cfg in zip(SUITE + SUITE, cfgs):
-        plain = app.to_config(cfg)
+    plains = [app.to_config(cfg) for cfg in cfgs]
+    for name, plain in zip(SUITE + SUITE, plains):
         assert plain.suite.entry == name and plain.suite.family and plain.suite.note
         assert isinstance(plain.dataset, kinds[plain.dataset.kind])
         assert plain.stages and set(plain.stages) <= set(pipeline.STAGES) and plain.stages[0] == "dataset"
@@ -478,9 +478,9 @@ def test_every_suite_entry_composes_with_the_schema():
         else:
             assert plain.suite.requires == [ds.path] and ds.path.endswith(name)
             assert plain.solver.method == "auto" and plain.dataset.capture == "auto"  # recognised as objects
-    families = {app.to_config(c).dataset.family for c in cfgs if c.dataset.kind == "synthetic"}
+    families = {p.dataset.family for p in plains if p.dataset.kind == "synthetic"}
     assert families == {"stones", "bumps", "cracks", "weave", "grooves"}
-    assert {app.to_config(c).dataset.kind for c in cfgs} == {"synthetic", "heightmap", "folder"}
+    assert {p.dataset.kind for p in plains} == {"synthetic", "heightmap", "folder"}
 
 
 def test_each_stability_sweep_varies_one_charted_factor_that_composes():
