@@ -57,9 +57,9 @@ OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
 #: the residual on tiles (every synthetic and independent-truth entry), the transfer on
 #: objects (the best candidate on 4 of the 6 RTI runs, 0.2 dB below the blend on the other 2).
 #: auto keeps it unless another candidate predicts the held-out samples better by more than
-#: their noise: on 24 splits of the RTI samples the plain winner was another candidate on 7,
-#: and 0.8-2.9 dB worse than the transfer on the lights held out of every stage on each
-#: (BENCHMARKS.md, "auto on object captures").
+#: their noise: on 30 splits of the RTI samples the plain winner was another candidate on 8,
+#: each 0.8-2.9 dB worse than the transfer on the lights held out of every stage; auto's
+#: choice is on 2 (BENCHMARKS.md, "auto on object captures").
 AUTO_DEFAULT = {"tile": ("residual", "template"), "object": ("transfer", "template")}
 #: Fewest samples method auto chooses from: one held out, and the solver's 3 to refit without it.
 AUTO_MIN_SAMPLES = 4
