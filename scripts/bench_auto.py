@@ -26,6 +26,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import resource  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -158,7 +159,8 @@ def main(argv=None) -> None:
                 f"{kind}: mean loss {sum(losses) / len(losses):+.2f} dB over {len(losses)} splits, "
                 f"{sum(x < -0.25 for x in losses)} more than 0.25 dB below the best candidate"
             )
-    print(f"wrote {out}/truth.csv, splits.csv, splits.png")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"wrote {out}/truth.csv, splits.csv, splits.png; peak RSS {peak:.0f} MiB")
 
 
 def chart(rows: list[dict], path: Path) -> None:
