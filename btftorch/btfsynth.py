@@ -54,7 +54,8 @@ AUTO_CANDIDATES = (
 #: (BENCHMARKS.md, real captures) 1.2-2.8 dB above the render.
 OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
 #: The registered samples (issue 18's method) in the form each capture kind measured best:
-#: the residual on tiles (every synthetic and independent-truth entry), the transfer on
+#: the residual on tiles (auto's pick on the 20 synthetic family tiles and the 8 independent-truth
+#: entries; heightmap_dimples had the render 0.04 dB ahead of it), the transfer on
 #: objects (the best candidate on 4 of the 6 RTI runs, 0.2 dB below the blend on the other 2).
 #: auto keeps it unless another candidate predicts the held-out samples better by more than
 #: their noise: on 30 splits of the RTI samples the plain winner was another candidate on 8,

@@ -41,7 +41,7 @@ from bench_real import gained, spread  # noqa: E402
 
 from btftorch import btfsynth, hfs  # noqa: E402
 from btftorch.btfsynth_methods import synthesize_btf  # noqa: E402
-from btftorch.config import SolverConfig  # noqa: E402
+from btftorch.config import BtfsynthConfig, SolverConfig  # noqa: E402
 from btftorch.configsets import auto_holdout, holdout_split  # noqa: E402
 from btftorch.samplesets import read_sampleset  # noqa: E402
 
@@ -91,7 +91,7 @@ def _surface(fit) -> dict:
 
 def splits(count: int) -> list[tuple[str, torch.Tensor]]:
     """The product's split of `count` samples and every interleaved fold of its size."""
-    held = holdout_split(torch.zeros(count, 4), auto_holdout(4, count, capture="object"))[1]
+    held = holdout_split(torch.zeros(count, 4), auto_holdout(BtfsynthConfig().holdout, count, capture="object"))[1]
     folds = count // len(held)
     return [("product", held)] + [(f"fold {f}", torch.arange(f, count, folds)) for f in range(folds)]
 
