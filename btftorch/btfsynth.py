@@ -160,13 +160,22 @@ def synthesis_options(bc: BtfsynthConfig) -> dict:
 
 
 def choose_method(
-    samples: SampleSet, bc: BtfsynthConfig, solver: SolverConfig, options: dict, *, capture: str = "tile"
+    samples: SampleSet,
+    bc: BtfsynthConfig,
+    solver: SolverConfig,
+    options: dict,
+    *,
+    capture: str = "tile",
+    recovered: hfs_solver.HfsResult | None = None,
 ) -> tuple[tuple[str, str], dict]:
     """btfsynth.method=auto: hold out :func:`auto_holdout` samples, recover the height from the
     others with the same solver, and take the candidate that predicts the held-out ones best
     (reconstruct mode; a new surface has no held-out truth and follows a fixed rule). All of
     it on the central btfsynth.select_crop texels, where the sample is larger. options: the
-    keywords of :func:`synthesize_btf` for the whole surface."""
+    keywords of :func:`synthesize_btf` for the whole surface. recovered: the job's recovery
+    from all the samples, whose model (coat, start, interreflection) the refit takes: the
+    candidates are judged with the model the BTF is made with, and the refit does not choose
+    it again (None: the refit chooses)."""
     # The solver needs 3 samples of its own.
     keep, held = holdout_split(samples.configs, auto_holdout(bc.holdout, len(samples), capture=capture))
     images, mask, periodic = samples.images, samples.mask, options["periodic"]
@@ -184,7 +193,7 @@ def choose_method(
     kept = SampleSet(images=images, configs=samples.configs, light_intensity=samples.light_intensity, mask=mask).subset(
         keep
     )
-    fit = hfs.recover(kept, solver, capture=capture)
+    fit = hfs.recover(kept, solver, capture=capture, like=recovered)
     trial = {
         **options,
         "height": fit.height,
@@ -297,7 +306,9 @@ def run(
         method, shading = "blockcopy", "reference"
         figures["auto_rule"] = "synthesize mode: blockcopy with verbatim (reference) shading"
     if method == "auto" and todo.any():
-        (method, shading), scores = choose_method(samples, bc, solver, options, capture=inputs.capture)
+        (method, shading), scores = choose_method(
+            samples, bc, solver, options, capture=inputs.capture, recovered=recovered
+        )
         figures["auto_scores_db"] = scores
         winner = max(scores, key=scores.get)
         if winner != f"{method}/{shading}":

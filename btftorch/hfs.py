@@ -78,11 +78,15 @@ def interreflected(samples: SampleSet, result: HfsResult) -> tuple[torch.Tensor,
     return model.images, bounced
 
 
-def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig) -> HfsResult:
+def with_interreflection(
+    samples: SampleSet, result: HfsResult, sc: SolverConfig, *, decided: bool = False
+) -> HfsResult:
     """Height from shading again, on the samples less the interreflected light the first
-    recovery predicts; the second recovery is kept (``interreflection`` 1: it models one
-    bounce, as the renders then add it) where its render with the bounce fits the samples
-    better than the first recovery's direct render does. Else the first, unchanged.
+    recovery predicts, under the first's coat and from its start; the second recovery is kept
+    (``interreflection`` 1: it models one bounce, as the renders then add it) where its render
+    with the bounce fits the samples better than the first recovery's direct render does, or
+    always when `decided` (an earlier recovery of the same material kept it). Else the first,
+    unchanged.
 
     Why: a direct model explains a crevice lit by its neighbours by a brighter albedo and a
     distorted height. On Mitsuba's stones (BENCHMARKS.md, issue 18) the render of the recovery
@@ -102,11 +106,13 @@ def with_interreflection(samples: SampleSet, result: HfsResult, sc: SolverConfig
         mask=samples.mask,
         periodic=True,
         opts=solver_options(sc),
-        coating=result.brdf.coating,  # the same material: its coat was chosen once
+        # the same material: its coat and start were chosen once
+        coating=result.brdf.coating,
+        start=result.start or None,
     )
     direct, bounced = interreflected(samples, second)
     modelled = misfit(direct + bounced)
-    kept = modelled < first
+    kept = decided or modelled < first
     log.info(
         "hfs: with one bounce of interreflection the samples' mean squared residual is %.3g against %.3g direct: %s",
         modelled,
@@ -163,9 +169,12 @@ def per_pixel(samples: SampleSet, *, trim: float, periodic: bool) -> tuple[torch
     return height, albedo, normals
 
 
-def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> HfsResult:
+def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like: HfsResult | None = None) -> HfsResult:
     """Height, albedo (and per-pixel normals) of a sample set by the configured solver
-    (:func:`solver_method`); capture: object (the height's border is free) or tile (periodic)."""
+    (:func:`solver_method`); capture: object (the height's border is free) or tile (periodic).
+    like: an earlier recovery of the same material (btfsynth auto's refit on a part of the
+    samples), whose choices of model height from shading takes instead of making them again:
+    its clear coat, its start and whether it models the interreflection; None: choose."""
     method = solver_method(sc, capture)
     periodic = capture != "object"
     if method == "hfs":
@@ -176,8 +185,12 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile") -> H
             mask=samples.mask,
             periodic=periodic,
             opts=solver_options(sc),
+            coating=None if like is None else like.brdf.coating,
+            start=None if like is None else like.start or None,
         )
-        return with_interreflection(samples, result, sc) if sc.interreflection and periodic else result
+        if not (sc.interreflection and periodic) or (like is not None and not like.interreflection):
+            return result
+        return with_interreflection(samples, result, sc, decided=like is not None)
     if method in ("photometric", "baseline"):
         trim = sc.trim if method == "photometric" else 0.0
         height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic)
@@ -247,6 +260,7 @@ def run(
             "outlier_share": outliers,
             "brdf": asdict(result.brdf),
             "interreflection": result.interreflection,
+            "start": result.start,
         },
     )
 
@@ -403,4 +417,5 @@ def load_outputs(run_dir: Path) -> HfsResult | None:
         method=figures.get("method", "hfs"),
         brdf=Brdf(**figures.get("brdf", {})),
         interreflection=float(figures.get("interreflection", 0.0)),
+        start=figures.get("start", ""),
     )

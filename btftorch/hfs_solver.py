@@ -92,7 +92,8 @@ class HfsResult:
     normals (3, H, W): per-pixel unit normals where the method made them (photometric), else
     None (the height's own, :meth:`surface_normals`). periodic: the height tiles (else its
     border is free). method: what made it. interreflection: the strength (0: none) of the one
-    bounce of diffuse light the model includes (:func:`btftorch.hfs.with_interreflection`)."""
+    bounce of diffuse light the model includes (:func:`btftorch.hfs.with_interreflection`).
+    start: the start the solve kept (baseline, robust or flat; "" where no solve made it)."""
 
     height: torch.Tensor
     albedo: torch.Tensor
@@ -106,6 +107,7 @@ class HfsResult:
     warnings: list = field(default_factory=list)
     brdf: Brdf = Brdf()
     interreflection: float = 0.0
+    start: str = ""
 
     def height_normals(self) -> torch.Tensor:
         """Unit normals (3, H, W) of the height (one-sided at a free border)."""
@@ -203,6 +205,7 @@ def solve(
     periodic: bool = True,
     opts: HfsOptions = HfsOptions(),
     coating: float | None = None,
+    start: str | None = None,
 ) -> HfsResult:
     """Height (H, W) and albedo (C, H, W) from images (K, C, H, W) under configs (K, 4) radians.
 
@@ -215,7 +218,9 @@ def solve(
     coat on the final height (and then solve again under it); else the coat to solve under from
     the start (0: none), as a second solve of the same material takes the first one's (the
     bounce's, :func:`btftorch.hfs.with_interreflection`). Large maps on the fused data term,
-    which cannot model a coat, always choose.
+    which cannot model a coat, always choose. start: None to start from opts.init and try a flat
+    start beside it where a glossy lobe is found (the better one is kept, result.start); else
+    the start to solve from alone, as a solve of the same material takes an earlier one's.
     """
     k, c, h, w = images.shape
     if configs.shape != (k, 4):
@@ -231,7 +236,10 @@ def solve(
     images = images.to(torch.float32)
     valid = (torch.ones(h, w, dtype=torch.bool, device=images.device) if mask is None else mask).to(torch.float32)
 
-    init = opts.init
+    init = opts.init if start is None else start
+    # A flat start given in place of the user's is the alternative an earlier solve kept
+    # (below): it climbs that alternative's pyramid again.
+    flat_pyramid = init == "flat" and opts.init != "flat"
     if init != "flat" and warnings:
         init = "flat"
         warnings.append("starting from a flat height: the baseline needs non-coplanar lights")
@@ -239,11 +247,20 @@ def solve(
     fine = _fine_levels(h, w, opts)
     known = coating is not None and not fine and opts.specular == "fit"
     if fine:
-        z, albedo, lobe, classes, weights, energy, residual = _solve_large(init, fine, problem, opts)
+        z, albedo, lobe, classes, weights, energy, residual, won = _solve_large(
+            init, fine, problem, opts, alternative=start is None, flat_pyramid=flat_pyramid
+        )
     else:
-        z, albedo, lobe, classes, weights, energy, residual = _solve_decided(
-            init, None, problem, opts, coating=coating if known else 0.0
-        )[:7]
+        *kept, won = _solve_decided(
+            init,
+            None,
+            problem,
+            opts,
+            coating=coating if known else 0.0,
+            alternative=start is None,
+            flat_pyramid=flat_pyramid,
+        )
+        z, albedo, lobe, classes, weights, energy, residual = kept[:7]
     # The coat is chosen on the final height, where the recovery is at its best: chosen at an
     # early stage it bent the height of our own uncoated glossy truth (normal error +16-23 %).
     if not known and opts.specular == "fit" and lobe is not None and lobe.specular > 0:
@@ -266,10 +283,24 @@ def solve(
             residual = _residual(problem, z, albedo, hits, lobe)
             log.info("hfs: the lobe fits better under a clear coat of index %.2f", lobe.coating)
             # The height under the coat: solved again with a coated lobe at every refit, where
-            # the data term can model it (not the fused one of large maps).
-            again = None if fine else _solve_decided(init, None, problem, opts, coating=lobe.coating)[:7]
+            # the data term can model it (not the fused one of large maps); its start is chosen
+            # again, under the model that is kept.
+            again = (
+                None
+                if fine
+                else _solve_decided(
+                    init,
+                    None,
+                    problem,
+                    opts,
+                    coating=lobe.coating,
+                    alternative=start is None,
+                    flat_pyramid=flat_pyramid,
+                )
+            )
             if again is not None and again[2] is not None and again[2].specular > 0:
-                z, albedo, lobe, classes, weights, energy, residual = again
+                z, albedo, lobe, classes, weights, energy, residual = again[:7]
+                won = again[8]
                 log.info("hfs: the height solved again under the coat")
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > WARN_OUTLIER_SHARE:
@@ -294,6 +325,7 @@ def solve(
         energy=energy,
         warnings=warnings,
         brdf=Brdf() if lobe is None else Brdf(specular=lobe.specular, roughness=lobe.roughness, coating=lobe.coating),
+        start=won,
     )
 
 
@@ -310,29 +342,31 @@ def _fine_levels(h: int, w: int, opts: HfsOptions) -> int:
     return fine
 
 
-def _solve_decided(init, given, p: _Problem, opts, moments=False, coating=0.0):
+def _solve_decided(init, given, p: _Problem, opts, moments=False, coating=0.0, alternative=True, flat_pyramid=False):
     """The full schedule from start init (its height and albedo prior `given`, or None to make
-    them), then, if a glossy lobe is found or the fit is poor, from a flat start on a pyramid:
-    the one that explains the lit samples better is kept.
+    them; on the flat alternative's pyramid where `flat_pyramid`), then, with `alternative`
+    and if a glossy lobe is found or the fit is poor, from a flat start on a pyramid: the one
+    that explains the lit samples better is kept.
 
     Returns z, albedo, lobe, classes, weights, energy, residual, cast shadows (or None), and
     the name of the start kept."""
     h, w = p.images.shape[-2:]
-    first = _solve_from(init, _levels(h, w, opts.levels), p, opts, given, moments, coating)
+    flat_levels = max(opts.levels, GLOSSY_LEVELS)
+    first = _solve_from(
+        init, _levels(h, w, flat_levels if flat_pyramid else opts.levels), p, opts, given, moments, coating
+    )
     z, albedo, lobe, classes = first[:4]
     residual = _residual(p, z, albedo, _hit_grid(z, p.configs, p.periodic), lobe)
     lit = (classes != SHADOW) & p.inside
     rel = (residual[lit].square().mean().sqrt() / p.images.mean().clamp_min(1e-8)).item()
     glossy = lobe is not None and lobe.specular > 0
     won = init
-    if opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
+    if alternative and opts.specular == "fit" and init != "flat" and (glossy or rel > GLOSSY_RESIDUAL):
         # A glossy lobe bends the baseline's normals toward the half vectors, a basin the
         # descent does not leave (it may even hide the lobe); a flat start climbing the
         # pyramid often does better. Keep whichever explains the samples that neither
         # solution calls shadow better.
-        other = _solve_from(
-            "flat", _levels(h, w, max(opts.levels, GLOSSY_LEVELS)), p, opts, moments=moments, coating=coating
-        )
+        other = _solve_from("flat", _levels(h, w, flat_levels), p, opts, moments=moments, coating=coating)
         hits = _hit_grid(other[0], p.configs, p.periodic)
         other_residual = _residual(p, *other[:2], hits, other[2])
         common = lit & (other[3] != SHADOW)
@@ -344,18 +378,19 @@ def _solve_decided(init, given, p: _Problem, opts, moments=False, coating=0.0):
     return z, albedo, lobe, classes, weights, energy, residual, cast, won
 
 
-def _solve_large(init, fine, p: _Problem, opts):
-    """The size-aware schedule (see HfsOptions): the full schedule `fine` pyramid levels down,
-    then each finer level from its start plus the upsampled correction, a short schedule.
+def _solve_large(init, fine, p: _Problem, opts, alternative=True, flat_pyramid=False):
+    """The size-aware schedule (see HfsOptions): the full schedule `fine` pyramid levels down
+    (:func:`_solve_decided`, `alternative` and `flat_pyramid` as there), then each finer level
+    from its start plus the upsampled correction, a short schedule.
 
-    Returns z, albedo, lobe, classes, weights, energy, residual."""
+    Returns z, albedo, lobe, classes, weights, energy, residual, the start kept."""
     pyramid = [(p, *_start(init, p))]
     for _ in range(fine):
         finer, z0, rho = pyramid[-1]
         pyramid.append((finer.down(), _down(z0[None])[0] / 2, _down(rho)))
     coarse, z0, rho = pyramid[fine]
     z, albedo, lobe, classes, weights, energy, _, cast, won = _solve_decided(
-        init, (z0, rho), coarse, opts, moments=True
+        init, (z0, rho), coarse, opts, moments=True, alternative=alternative, flat_pyramid=flat_pyramid
     )
     for row in energy:
         row["level"] += fine
@@ -382,7 +417,7 @@ def _solve_large(init, fine, p: _Problem, opts):
             at, z, rho, smooth_w, short, level, energy, lam=lam, lobe=lobe, cast=cast
         )
     residual = _residual(p, z, albedo, hits, lobe)
-    return z, albedo, lobe, classes, weights, energy, residual
+    return z, albedo, lobe, classes, weights, energy, residual, won
 
 
 def _solve_from(start, levels, p: _Problem, opts, given=None, moments=False, coating=0.0):

@@ -215,10 +215,13 @@ def test_folder_dataset_downsamples_by_block_averages(tmp_path):
 def test_auto_refits_on_the_central_crop(tmp_path, monkeypatch):
     fitted = []
     recover = hfs.recover
-    monkeypatch.setattr(hfs, "recover", lambda s, sc, **kw: fitted.append(s.images.shape[-2:]) or recover(s, sc, **kw))
+    monkeypatch.setattr(
+        hfs, "recover", lambda s, sc, **kw: fitted.append((s.images.shape[-2:], "like" in kw)) or recover(s, sc, **kw)
+    )
     job = _btf_job("dataset.size=[40,48]", "btfsynth.method=auto", "btfsynth.holdout=3", "btfsynth.select_crop=24")
     chosen = pipeline.run(job, tmp_path)["stages"]["btfsynth"]
-    assert fitted == [(40, 48), (24, 24)]  # the hfs stage's whole fit, then auto's refit on the crop
+    # the hfs stage's whole fit, then auto's refit on the crop, which takes the whole fit's model
+    assert fitted == [((40, 48), False), ((24, 24), True)]
     best, choice = (
         max(chosen["auto_scores_db"], key=chosen["auto_scores_db"].get),
         f"{chosen['method']}/{chosen['shading']}",

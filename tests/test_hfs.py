@@ -196,6 +196,30 @@ def test_a_coat_given_to_the_solve_is_taken_not_chosen():
     assert hfs_solver.solve(images, GRAZING, coating=0.0).brdf.coating == 0  # no coat: none chosen
 
 
+def test_a_start_given_to_the_solve_is_the_only_one_solved_and_gives_that_starts_height(monkeypatch):
+    height = sinusoid(amplitude=1.5)
+    images = render(height, torch.full((3, 32, 32), 0.4), EIGHT, brdf=Brdf(specular=0.3, roughness=0.25)).images
+    solved = {}
+    solve_from = hfs_solver._solve_from
+
+    def recording(start, *args, **kwargs):
+        solved[start] = solve_from(start, *args, **kwargs)[0]
+        return solve_from(start, *args, **kwargs)
+
+    monkeypatch.setattr(hfs_solver, "_solve_from", recording)
+    chosen = hfs_solver.solve(images, EIGHT)
+    # A glossy lobe is found, so the flat start (on its own pyramid) is tried beside the baseline.
+    assert set(solved) == {"baseline", "flat"} and chosen.start in solved
+    assert torch.equal(chosen.height, solved[chosen.start] - solved[chosen.start].mean())
+    tried = dict(solved)
+    for start in ("baseline", "flat"):
+        solved.clear()
+        given = hfs_solver.solve(images, EIGHT, start=start)
+        # One solve, the same as that start's in the choice above (the flat one on its pyramid).
+        assert list(solved) == [start] and given.start == start
+        assert torch.equal(given.height, tried[start] - tried[start].mean())
+
+
 def test_solve_with_the_lobe_beats_the_lambertian_model_on_glossy_images():
     height = sinusoid(amplitude=1.5)
     images = render(height, torch.full((3, 32, 32), 0.4), EIGHT, brdf=Brdf(specular=0.3, roughness=0.25)).images

@@ -105,6 +105,27 @@ def test_the_hfs_stage_models_the_interreflection_its_samples_show():
     assert height_rmse(on.height, height) < height_rmse(off.height, height)
 
 
+def test_a_recovery_like_an_earlier_one_takes_its_model_instead_of_choosing(monkeypatch):
+    height, albedo, configs = _tile()
+    made = render(height, albedo, configs)
+    bounced = interreflection.Bounce(height, albedo).images(configs, made.hit)
+    samples = SampleSet(images=made.images + bounced, configs=configs.double())
+    sc = SolverConfig(method="hfs", max_iter=10)
+    whole = hfs.recover(samples, sc, capture="tile")
+    assert whole.interreflection == 1.0 and whole.start == "baseline"
+    calls = []
+    solve = hfs.solve
+    monkeypatch.setattr(hfs, "solve", lambda *a, **kw: calls.append(kw) or solve(*a, **kw))
+    part = samples.subset(torch.arange(10))
+    # btfsynth auto's refit: the bounce is modelled without the test, from the kept start and coat.
+    refit = hfs.recover(part, sc, capture="tile", like=whole)
+    assert refit.interreflection == 1.0 and len(calls) == 2
+    assert all(kw["start"] == "baseline" and kw["coating"] == 0.0 for kw in calls)
+    calls.clear()
+    direct = hfs.recover(part, sc, capture="tile", like=hfs.HfsResult(height, albedo, start="baseline"))
+    assert direct.interreflection == 0.0 and len(calls) == 1  # an earlier choice of direct light only
+
+
 def test_the_btfsynth_render_adds_the_recoverys_interreflection():
     height, albedo, configs = _tile(16)
     targets = lit_from((30, 45), (50, 200))
