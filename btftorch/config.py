@@ -317,8 +317,9 @@ class BtfsynthConfig:
     configs: the wanted configurations (as the top-level `configs`; None: those). mode:
     reconstruct (the captured surface, from the hfs stage's height) | synthesize (the new
     surface of the heightsynth stage). method: auto (the best of btfsynth.AUTO_CANDIDATES at
-    predicting left-out samples, `holdout` of them; btfsynth.AUTO_DEFAULT unless beaten by more
-    than the noise) | blockcopy | nearest | blend | render | transfer | residual.
+    predicting left-out samples, `holdout` of them, from a height recovered from the others with
+    the hfs stage's model; btfsynth.AUTO_DEFAULT unless beaten by more than the noise) |
+    blockcopy | nearest | blend | render | transfer | residual.
     select_crop: auto fits and scores on the central crop of at most this many texels a side
     of a tile (None: the whole sample; an object capture is always scored whole).
     rotate: rotate references to the target (None: when the material is isotropic).

@@ -82,11 +82,11 @@ def with_interreflection(
     samples: SampleSet, result: HfsResult, sc: SolverConfig, *, decided: bool = False
 ) -> HfsResult:
     """Height from shading again, on the samples less the interreflected light the first
-    recovery predicts, under the first's coat and from its start; the second recovery is kept
-    (``interreflection`` 1: it models one bounce, as the renders then add it) where its render
-    with the bounce fits the samples better than the first recovery's direct render does, or
-    always when `decided` (an earlier recovery of the same material kept it). Else the first,
-    unchanged.
+    recovery predicts, under the first's coat; the second recovery is kept (``interreflection``
+    1: it models one bounce, as the renders then add it) where its render with the bounce fits
+    the samples better than the first recovery's direct render does. Else the first, unchanged.
+    decided: an earlier recovery of the same material kept the bounce (``result`` took its
+    start): kept without the test, from that start. Otherwise the start is chosen again.
 
     Why: a direct model explains a crevice lit by its neighbours by a brighter albedo and a
     distorted height. On Mitsuba's stones (BENCHMARKS.md, issue 18) the render of the recovery
@@ -106,9 +106,11 @@ def with_interreflection(
         mask=samples.mask,
         periodic=True,
         opts=solver_options(sc),
-        # the same material: its coat and start were chosen once
-        coating=result.brdf.coating,
-        start=result.start or None,
+        coating=result.brdf.coating,  # the same material: its coat was chosen once
+        # The samples less the bounce may climb best from another start than the samples did
+        # (oracle_cracks_fast: from the first's start alone the bounce model lost, median
+        # normal error +57 %).
+        start=(result.start or None) if decided else None,
     )
     direct, bounced = interreflected(samples, second)
     modelled = misfit(direct + bounced)
