@@ -203,8 +203,9 @@ def test_a_start_given_to_the_solve_is_the_only_one_solved_and_gives_that_starts
     solve_from = hfs_solver._solve_from
 
     def recording(start, *args, **kwargs):
-        solved[start] = solve_from(start, *args, **kwargs)[0]
-        return solve_from(start, *args, **kwargs)
+        out = solve_from(start, *args, **kwargs)
+        solved[start] = out[0]
+        return out
 
     monkeypatch.setattr(hfs_solver, "_solve_from", recording)
     chosen = hfs_solver.solve(images, EIGHT)
