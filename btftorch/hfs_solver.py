@@ -251,7 +251,7 @@ def solve(
             init, fine, problem, opts, alternative=start is None, flat_pyramid=flat_pyramid
         )
     else:
-        *kept, won = _solve_decided(
+        z, albedo, lobe, classes, weights, energy, residual, _, won = _solve_decided(
             init,
             None,
             problem,
@@ -260,7 +260,6 @@ def solve(
             alternative=start is None,
             flat_pyramid=flat_pyramid,
         )
-        z, albedo, lobe, classes, weights, energy, residual = kept[:7]
     # The coat is chosen on the final height, where the recovery is at its best: chosen at an
     # early stage it bent the height of our own uncoated glossy truth (normal error +16-23 %).
     if not known and opts.specular == "fit" and lobe is not None and lobe.specular > 0:
@@ -299,8 +298,7 @@ def solve(
                 )
             )
             if again is not None and again[2] is not None and again[2].specular > 0:
-                z, albedo, lobe, classes, weights, energy, residual = again[:7]
-                won = again[8]
+                z, albedo, lobe, classes, weights, energy, residual, _, won = again
                 log.info("hfs: the height solved again under the coat")
     outliers = (classes != NORMAL).float().mean().item()
     if outliers > WARN_OUTLIER_SHARE:

@@ -127,7 +127,6 @@ def main(argv=None) -> None:
                 keep = torch.tensor([i for i in range(lights) if i not in set(out_of.tolist())])
                 kept = samples.subset(keep)
                 fit = hfs.recover(kept, SolverConfig(), capture="object")
-                options = {k: v for k, v in _surface(fit).items() if k != "progress"}
                 choice, scores = btfsynth.select_method(
                     kept.images,
                     kept.configs,
@@ -135,7 +134,7 @@ def main(argv=None) -> None:
                     samples.configs[out_of],
                     candidates=btfsynth.OBJECT_CANDIDATES,
                     default=btfsynth.AUTO_DEFAULT["object"],
-                    **options,
+                    **_surface(fit),
                 )
                 plain, auto = max(scores, key=scores.get), "/".join(choice)
                 row = dict(item=item, lights=lights, split=name, held=" ".join(map(str, out_of.tolist())))
