@@ -58,9 +58,10 @@ def contact_sheet(
 
     At most `max_images` are shown, evenly spread over the set.
     """
-    fig, panels = _sheet(configs_deg, images.shape[0], max_images=max_images, columns=columns, title=title)
-    for ax, i in panels:
-        ax.imshow(display(images[i]).numpy(), interpolation="nearest")
+    pick = _spread(images.shape[0], max_images)
+    tiles = torch.stack([display(images[i]) for i in pick])
+    fig, ax, canvas = _sheet(tiles, configs_deg[pick], fill=1.0, columns=columns, title=title)
+    ax.imshow(canvas.numpy(), interpolation="nearest")
     return _save(fig, path)
 
 
@@ -78,37 +79,59 @@ def map_sheet(
 ) -> Figure:
     """A contact sheet of one scalar map per sample (N, H, W) on one colour scale [vmin, vmax], with one colorbar
     labelled `label` (the quantity and its unit): a gray sheet hides what white stands for."""
-    fig, panels = _sheet(
-        configs_deg, maps.shape[0], max_images=max_images, columns=columns, title=title, colorbar_in=0.8
+    pick = _spread(maps.shape[0], max_images)
+    fig, ax, canvas = _sheet(
+        maps[pick].float(), configs_deg[pick], fill=float("nan"), columns=columns, title=title, colorbar_in=0.8
     )
-    for ax, i in panels:
-        shown = ax.imshow(maps[i].numpy(), cmap="magma", vmin=vmin, vmax=vmax, interpolation="nearest")
-    fig.colorbar(shown, ax=[ax for ax, _ in panels], label=label, shrink=0.8)
+    shown = ax.imshow(canvas.numpy(), cmap="magma", vmin=vmin, vmax=vmax, interpolation="nearest")
+    fig.colorbar(shown, ax=ax, label=label, shrink=0.8, fraction=0.8 / fig.get_figwidth(), pad=0.01)
     return _save(fig, path)
 
 
+def _spread(count: int, most: int) -> list[int]:
+    """Up to `most` indices evenly spread over `count` samples, the first and the last among them."""
+    return torch.linspace(0, count - 1, min(count, most)).round().long().unique().tolist()
+
+
+#: A contact sheet's panel: the band above each tile for its label, as a fraction of the tile's height, and the gap
+#: between tiles, as a fraction of its width.
+_LABEL_BAND = 0.16
+_GAP = 0.06
+#: Inches of a contact sheet's figure above and below its panels: its title, and the key as its caption.
+_SHEET_MARGIN_IN = 0.3
+
+
 def _sheet(
-    configs_deg: torch.Tensor, count: int, *, max_images: int, columns: int | None, title: str, colorbar_in: float = 0.0
-) -> tuple[Figure, list]:
-    """The empty grid of a contact sheet: a figure, and (axes, sample index) for up to `max_images` samples evenly
-    spread over `count`, each axes titled with its angles; the key is the figure's caption. colorbar_in: inches
-    of width kept for a colorbar."""
-    pick = torch.linspace(0, count - 1, min(count, max_images)).round().long().unique().tolist()
-    columns = columns or min(8, len(pick))
-    rows = math.ceil(len(pick) / columns)
-    fig, axes = plt.subplots(
-        rows, columns, figsize=(1.7 * columns + colorbar_in, 1.95 * rows + 0.6), squeeze=False, layout="constrained"
-    )
-    for ax in axes.flat[len(pick) :]:
-        ax.remove()  # an empty cell of the last row
-    panels = list(zip(axes.flat, pick))
-    for ax, i in panels:
-        ax.set_title(sheet_label(configs_deg[i]), fontsize=7)
-        ax.axis("off")
+    tiles: torch.Tensor,
+    configs_deg: torch.Tensor,
+    *,
+    fill: float,
+    columns: int | None,
+    title: str,
+    colorbar_in: float = 0.0,
+) -> tuple[Figure, object, torch.Tensor]:
+    """A contact sheet's figure, its one axes and the canvas to show there: the tiles (N, H, W[, 3]) on a grid,
+    `fill` between them, each labelled with its angles (N, 4 degrees) in a band above it; the key is the figure's
+    caption. One picture and N labels draw in a tenth of the time of N axes under a layout engine.
+    colorbar_in: inches of width kept for a colorbar."""
+    count, height, width = tiles.shape[:3]
+    columns = columns or min(8, count)
+    rows = math.ceil(count / columns)
+    band, gap = math.ceil(_LABEL_BAND * height), math.ceil(_GAP * width)
+    canvas = torch.full((rows * (band + height), columns * (width + gap) - gap, *tiles.shape[3:]), fill)
+    fig = plt.figure(figsize=(1.7 * columns + colorbar_in, 1.95 * rows + 2 * _SHEET_MARGIN_IN))
+    margin = _SHEET_MARGIN_IN / fig.get_figheight()
+    ax = fig.add_axes((0.01, margin, 0.98, 1 - 2 * margin))
+    for k in range(count):
+        row, column = divmod(k, columns)
+        top, left = row * (band + height) + band, column * (width + gap)
+        canvas[top : top + height, left : left + width] = tiles[k]
+        ax.text(left + width / 2, top - 0.2 * band, sheet_label(configs_deg[k]), fontsize=7, ha="center", va="bottom")
+    ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=_TITLE_SIZE)
     fig.supxlabel(SHEET_KEY, fontsize=7)
-    return fig, panels
+    return fig, ax, canvas
 
 
 def energy_plot(path: str | os.PathLike, energy: list[dict]) -> Figure:
@@ -175,7 +198,8 @@ def _save(fig: Figure, path: str | os.PathLike, *, title: str = "", title_size: 
     if title:
         fig.suptitle(title, fontsize=title_size)
     with atomic_write(path) as tmp:
-        fig.savefig(tmp, dpi=_DPI, format="png")
+        # zlib's fastest level: a third of the time of its default, for files about 10 % larger.
+        fig.savefig(tmp, dpi=_DPI, format="png", pil_kwargs={"compress_level": 1})
     plt.close(fig)
     return fig
 

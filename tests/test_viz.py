@@ -28,6 +28,12 @@ def maps(fig) -> list:
     return [ax for ax in fig.axes if ax.images]
 
 
+def sheet_labels(fig) -> list[tuple[str, float, float]]:
+    """A contact sheet's panel labels: (text, x, y) in the pixels of its one picture, in drawing order."""
+    (ax,) = maps(fig)
+    return [(t.get_text(), *t.get_position()) for t in ax.texts]
+
+
 def colorbars(fig) -> list:
     """The colorbars of a figure, in drawing order."""
     bars = [im.colorbar for ax in fig.axes for im in ax.images if im.colorbar is not None]
@@ -53,8 +59,14 @@ def test_contact_sheet_lays_out_labelled_images_on_a_grid_with_the_key_as_captio
     assert_size(tmp_path / "sheet.png", 1.7 * columns, 1.95 * rows + 0.6)
     assert fig.get_supxlabel() == viz.SHEET_KEY
     assert "light theta/phi" in viz.SHEET_KEY and "view theta/phi" in viz.SHEET_KEY and "degrees" in viz.SHEET_KEY
-    titles = [ax.get_title() for ax in maps(fig)]
-    assert titles == [f"L 45/{10 * i}  V 30/0" for i in range(count)]
+    labels = sheet_labels(fig)
+    assert [text for text, _, _ in labels] == [f"L 45/{10 * i}  V 30/0" for i in range(count)]
+    # row by row: `columns` places across, each label above its own 16 x 16 tile
+    xs, ys = sorted({x for _, x, _ in labels}), sorted({y for _, _, y in labels})
+    assert len(xs) == columns and len(ys) == rows
+    assert all(b - a > 16 for a, b in zip(xs, xs[1:])) and all(b - a > 16 for a, b in zip(ys, ys[1:]))
+    shown = maps(fig)[0].images[0].get_array()
+    assert shown.shape[:2] == (rows * (16 + 3), columns * (16 + 1) - 1)  # 3 rows of label band, 1 column of gap
     assert colorbars(fig) == []  # pictures, not maps: no scale to read
 
 
@@ -68,7 +80,7 @@ def test_contact_sheet_shows_at_most_max_images_spread_over_the_set(tmp_path):
     configs = torch.zeros(100, 4)
     configs[:, 0] = torch.arange(100.0)
     fig = viz.contact_sheet(tmp_path / "sheet.png", images, configs, max_images=2, columns=2)
-    assert [ax.get_title() for ax in maps(fig)] == ["L 0/0  V 0/0", "L 99/0  V 0/0"]
+    assert [text for text, _, _ in sheet_labels(fig)] == ["L 0/0  V 0/0", "L 99/0  V 0/0"]
     picture = read_image(tmp_path / "sheet.png", srgb=False)[:3]
     half = picture.shape[-1] // 2
     # both panels white: the two shown are the first and the last, not the first two
@@ -86,8 +98,12 @@ def test_map_sheet_draws_every_map_on_the_given_scale_with_one_labelled_colorbar
     assert_size(tmp_path / "weights.png", 1.7 * 3 + 0.8, 1.95 * 2 + 0.6)
     (bar,) = colorbars(fig)
     assert bar.ax.get_ylabel() == "weight (0-1)"
-    assert [ax.images[0].get_clim() for ax in maps(fig)] == [(0.0, 1.0)] * 6  # not stretched to each map's range
-    assert fig.get_supxlabel() == viz.SHEET_KEY and maps(fig)[1].get_title() == "L 30/20  V 0/0"
+    (shown,) = maps(fig)[0].images
+    assert shown.get_clim() == (0.0, 1.0)  # not stretched to the maps' range
+    values = torch.as_tensor(shown.get_array().filled(float("nan")))
+    assert sorted(values[~values.isnan()].unique().tolist()) == [0.25, 1.0]  # the maps as they are; blank between
+    assert (values == 0.25).sum() == 64 and (values == 1.0).sum() == 5 * 64
+    assert fig.get_supxlabel() == viz.SHEET_KEY and sheet_labels(fig)[1][0] == "L 30/20  V 0/0"
 
 
 def test_height_panels_share_one_height_scale_with_a_colorbar_in_texels(tmp_path):
