@@ -201,6 +201,7 @@ def choose_method(
         "brdf": fit.brdf,
         "normals": fit.normals,
         "interreflection": fit.interreflection,
+        "light_distance": fit.light_distance,
         "periodic": periodic,
     }
     candidates = OBJECT_CANDIDATES if capture == "object" else AUTO_CANDIDATES
@@ -281,6 +282,7 @@ def run(
         brdf=recovered.brdf,
         normals=recovered.normals if bc.mode == "reconstruct" else None,
         interreflection=recovered.interreflection,
+        light_distance=recovered.light_distance if bc.mode == "reconstruct" else math.inf,
         isotropic=inputs.isotropic,
         periodic=periodic,
         **synthesis_options(bc),

@@ -24,6 +24,7 @@ job uses is chosen in :mod:`btftorch.btfsynth` (the stage).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 
 import torch
@@ -31,7 +32,10 @@ import torch
 from .blockcopy import block_copy, to_gray
 from .brdf import Brdf
 from .errors import BtfInputError
+from .geometry import config_directions
 from .interreflection import Bounce
+from .metrics import normals_from_height
+from .photometric import near_light_ratio
 from .progress import Progress
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
 from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
@@ -94,6 +98,7 @@ def synthesize_btf(
     shadow_method: str = "auto",
     planned: torch.Tensor | None = None,
     interreflection: float = 0.0,
+    light_distance: float = math.inf,
 ) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
@@ -131,6 +136,8 @@ def synthesize_btf(
     interreflection: the strength of the one bounce of diffuse light that the renders of
     methods "render", "transfer" and "residual" add (:mod:`btftorch.interreflection`; the
     recovery's, :func:`btftorch.hfs.with_interreflection`); 0: direct light only.
+    light_distance: texels from the image centre to the lights of those renders (an object
+    capture's, the recovery's; :func:`btftorch.photometric.near_light_ratio`); inf: distant.
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -203,6 +210,7 @@ def synthesize_btf(
         shadow_method=shadow_method,
         planned=planned,
         interreflection=interreflection,
+        light_distance=light_distance,
     )
     bar = Progress(len(targets), desc="btfsynth", unit="image", enabled=progress)
     keep = write is None or economy
@@ -250,6 +258,7 @@ def _batches(
     shadow_method,
     planned,
     interreflection,
+    light_distance,
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """(indices (b,), images (b, C, H, W)) of the targets, batch by batch."""
     targets32 = targets.to(torch.float32)
@@ -268,8 +277,15 @@ def _batches(
         else None
     )
 
+    shading_normals = None
+    if not math.isinf(light_distance) and method in ("render", "transfer", "residual"):
+        shading_normals = normals if normals is not None else normals_from_height(height, periodic=periodic)
+
     def modelled(configs: torch.Tensor, **shadowing) -> RenderResult:
         made = render(height, albedo, configs, brdf=brdf, normals=normals, boundary=boundary, **shadowing)
+        if shading_normals is not None:
+            lights = config_directions(configs.double())[0].to(shading_normals)
+            made = made._replace(images=made.images * near_light_ratio(shading_normals, lights, light_distance))
         if bounce is None:
             return made
         return made._replace(images=made.images + interreflection * bounce.images(configs, made.hit))

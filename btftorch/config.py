@@ -277,6 +277,11 @@ class SolverConfig(HfsOptions):
     interreflection: a tile's height from shading also tries a model with one bounce of diffuse
     light between texels and keeps it where it fits the samples better
     (btftorch.hfs.with_interreflection; false: direct light only, one solve).
+    light_distance: the lights of the per-pixel solvers, in texels from the image centre (an RTI
+    dome's radius): auto (photometric on an object capture: the distance its samples say best,
+    btftorch.photometric.choose_light_distance, distant unless it clearly fits better; otherwise
+    distant) | inf (distant, as the calibration file says) | a number. Height from shading
+    models distant lights.
     """
 
     init: HfsInit = HfsInit.baseline
@@ -285,6 +290,7 @@ class SolverConfig(HfsOptions):
     trim: float = 0.2
     heldout: int = 16
     interreflection: bool = True
+    light_distance: str = "auto"
 
 
 @dataclass

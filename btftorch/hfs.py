@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -24,6 +25,7 @@ from .configsets import random_configs
 from .conventions import to_device
 from .datasets import GroundTruth, render_options
 from .errors import BtfInputError
+from .geometry import light_vectors
 from .hfs_model import NORMAL
 from .hfs_options import HfsOptions
 from .hfs_solver import HfsResult, check_finite, solve
@@ -40,7 +42,7 @@ from .io import (
     write_normal_maps,
 )
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
-from .photometric import light_matrix, photometric_stereo
+from .photometric import choose_light_distance, light_matrix, photometric_stereo
 from .render import render
 from .samplesets import SampleSet
 from .viz import (
@@ -145,14 +147,17 @@ def solver_method(sc: SolverConfig, capture: str) -> str:
     return "photometric" if capture == "object" else "hfs"
 
 
-def per_pixel(samples: SampleSet, *, trim: float, periodic: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def per_pixel(
+    samples: SampleSet, *, trim: float, periodic: bool, light_distance: float = math.inf
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(height, albedo, normals) by per-pixel photometric stereo leaving out each pixel's
     `trim` share of darkest and of brightest samples, the normals integrated (Frankot-
     Chellappa on a tile, a free boundary inside the mask otherwise); height zero-mean (over
-    the mask); outside the mask everything is zero."""
+    the mask); outside the mask everything is zero. light_distance: texels from the image
+    centre to the lights (inf: distant; :func:`btftorch.geometry.light_vectors`)."""
     if (samples.configs[:, 2] > 0).any():
         log.warning("per-pixel photometric stereo treats every sample as seen from the normal (theta_v = 0)")
-    lights = light_matrix(samples.configs.to(torch.float32))
+    lights = light_vectors(light_matrix(samples.configs), tuple(samples.images.shape[-2:]), light_distance)
     normals, albedo = photometric_stereo(
         samples.images, lights, samples.light_intensity, drop_dark=trim, drop_bright=trim
     )
@@ -179,6 +184,8 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
     its clear coat, its start and whether it models the interreflection; None: choose."""
     method = solver_method(sc, capture)
     periodic = capture != "object"
+    if method == "hfs" and sc.light_distance not in ("auto", "inf"):
+        log.warning("solver.light_distance=%s: height from shading models distant lights", sc.light_distance)
     if method == "hfs":
         result = solve(
             samples.images,
@@ -195,15 +202,43 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
         return with_interreflection(samples, result, sc, decided=like is not None)
     if method in ("photometric", "baseline"):
         trim = sc.trim if method == "photometric" else 0.0
-        height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic)
+        # The baseline is plain least squares under the calibrated lights unless told otherwise.
+        setting = "inf" if method == "baseline" and sc.light_distance == "auto" else sc.light_distance
+        distance = light_distance(samples, setting, capture=capture) if like is None else like.light_distance
+        height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic, light_distance=distance)
         return HfsResult(
             height=height,
             albedo=albedo,
             normals=normals if method == "photometric" else None,
             periodic=periodic,
             method=method,
+            light_distance=distance,
         )
     raise BtfInputError(f"solver.method must be auto, hfs, photometric or baseline; got '{sc.method}'")
+
+
+def light_distance(samples: SampleSet, setting: str, *, capture: str) -> float:
+    """The lights' distance (texels from the image centre; inf: distant) that
+    solver.light_distance (auto, inf or a number) gives the samples of a capture: under auto
+    an object capture's is chosen by its samples (:func:`btftorch.photometric.choose_light_distance`),
+    a tile's lights are distant."""
+    if setting == "auto":
+        if capture != "object":
+            return math.inf
+        images = samples.images
+        if samples.light_intensity is not None:
+            images = images / samples.light_intensity[:, :, None, None].to(images).clamp_min(1e-12)
+        distance, errors = choose_light_distance(images, light_matrix(samples.configs), mask=samples.mask)
+        if errors:
+            side = max(images.shape[-2:])
+            log.info(
+                "hfs: lights %s (solver.light_distance=auto: leave-one-out error %.3g, distant %.3g)",
+                "distant" if math.isinf(distance) else f"at {distance:.0f} texels ({distance / side:.1f} image sides)",
+                errors[distance],
+                errors[math.inf],
+            )
+        return distance
+    return float(setting)
 
 
 #: Above this side the log names the size-aware schedule (solver.fine_schedule_above_texels).
@@ -263,6 +298,8 @@ def run(
             "brdf": asdict(result.brdf),
             "interreflection": result.interreflection,
             "start": result.start,
+            # JSON has no infinity: distant lights are null
+            "light_distance": None if math.isinf(result.light_distance) else result.light_distance,
         },
     )
 
@@ -420,4 +457,5 @@ def load_outputs(run_dir: Path) -> HfsResult | None:
         brdf=Brdf(**figures.get("brdf", {})),
         interreflection=float(figures.get("interreflection", 0.0)),
         start=figures.get("start", ""),
+        light_distance=math.inf if figures.get("light_distance") is None else float(figures["light_distance"]),
     )

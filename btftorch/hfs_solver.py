@@ -93,7 +93,9 @@ class HfsResult:
     None (the height's own, :meth:`surface_normals`). periodic: the height tiles (else its
     border is free). method: what made it. interreflection: the strength (0: none) of the one
     bounce of diffuse light the model includes (:func:`btftorch.hfs.with_interreflection`).
-    start: the start the solve kept (baseline, robust or flat; "" where no solve made it)."""
+    start: the start the solve kept (baseline, robust or flat; "" where no solve made it).
+    light_distance: texels from the image centre to the lights the recovery modelled (inf:
+    distant; :func:`btftorch.geometry.light_vectors`)."""
 
     height: torch.Tensor
     albedo: torch.Tensor
@@ -108,6 +110,7 @@ class HfsResult:
     brdf: Brdf = Brdf()
     interreflection: float = 0.0
     start: str = ""
+    light_distance: float = math.inf
 
     def height_normals(self) -> torch.Tensor:
         """Unit normals (3, H, W) of the height (one-sided at a free border)."""

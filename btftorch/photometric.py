@@ -1,14 +1,17 @@
 """Per-pixel photometric stereo (Woodham 1980): normals and albedo from images under known
-distant lights, each pixel on its own, and the baseline height a user would pick from them
-(least squares, then Frankot-Chellappa integration).
+lights, each pixel on its own, and the baseline height a user would pick from them (least
+squares, then Frankot-Chellappa integration); and the lights' distance an object capture's
+samples say (:func:`choose_light_distance`: a dome's lights are near).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .errors import BtfInputError
-from .geometry import config_directions
+from .geometry import config_directions, light_vectors
 from .integration import MIN_NZ, integrate_normals
 
 #: Lights whose (K, 3) matrix has a smaller ratio of least to largest singular value are
@@ -54,7 +57,8 @@ def photometric_stereo(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares normals (3, H, W) and albedo (C, H, W) (Woodham).
 
-    images (K, C, H, W); lights (K, 3) unit; intensity (K, C) or None. The normal comes from
+    images (K, C, H, W); lights (K, 3) unit, or (K, 3, H, W) per pixel (:func:`light_vectors`
+    of near lights: direction times falloff); intensity (K, C) or None. The normal comes from
     the channel mean, the albedo per channel. With the defaults every sample counts (the
     baseline, no outlier handling); drop_dark / drop_bright leave out that share of each
     pixel's darkest / brightest samples (shadows, highlights), keeping at least 3. weights
@@ -68,8 +72,9 @@ def photometric_stereo(
     >>> torch.allclose(normals[:, 0, 0], n, atol=1e-5), round(albedo.item(), 5)
     (True, 0.5)
     """
-    check_lights(lights, regularised=False)
     k, c, h, w = images.shape
+    per_pixel = lights.ndim == 4
+    check_lights(lights[:, :, h // 2, w // 2] if per_pixel else lights, regularised=False)
     e = images.new_ones(k, c) if intensity is None else intensity
     gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
     n_dark = min(int(drop_dark * k), k - 3)
@@ -78,15 +83,15 @@ def photometric_stereo(
     keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
     if weights is not None:
         keep = keep * weights.reshape(k, -1).double()
-    lk = lights.double()
+    lk = (lights if per_pixel else lights[:, :, None, None]).double().expand(k, 3, h, w).reshape(k, 3, -1)
     # Per-pixel normal equations: each pixel may keep a different subset of lights.
-    ata = torch.einsum("kp,ki,kj->pij", keep, lk, lk)
-    atb = torch.einsum("kp,ki,kp->pi", keep, lk, gray.double())
+    ata = torch.einsum("kp,kip,kjp->pij", keep, lk, lk)
+    atb = torch.einsum("kp,kip,kp->pi", keep, lk, gray.double())
     g = torch.linalg.solve(ata, atb).T.float()  # (3, HW)
     n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
     n = torch.where(n[2:3] > MIN_NZ, n, n.new_tensor([[0.0], [0.0], [1.0]]))
     n = n / n.norm(dim=0, keepdim=True)
-    shading = (lights @ n).clamp_min(0) * keep.float()
+    shading = (lk.float() * n[None]).sum(1).clamp_min(0) * keep.float()
     flat = images.reshape(k, c, -1)
     albedo = (flat * e[:, :, None] * shading[:, None]).sum(0) / ((e[:, :, None] * shading[:, None]) ** 2).sum(
         0
@@ -100,3 +105,80 @@ def baseline(
     """The baseline a user would pick: LS photometric stereo + Frankot-Chellappa. (height, albedo)."""
     n, albedo = photometric_stereo(images, light_matrix(configs), intensity)
     return integrate_normals(n), albedo
+
+
+#: The light distances :func:`choose_light_distance` tries, in image sides (the larger of H, W):
+#: from distant to twice the side (RTI domes measured at about 6).
+LIGHT_DISTANCES = (math.inf, 32.0, 22.6, 16.0, 11.3, 8.0, 5.7, 4.0, 2.8, 2.0)
+#: A finite distance is taken only if it lowers the leave-one-out error by this share: distant
+#: lights are what a calibration file says, and a few lights' error is noisy.
+LIGHT_DISTANCE_GAIN = 0.02
+#: At most this many texels judge the distance (a regular subsample).
+LIGHT_DISTANCE_TEXELS = 1 << 15
+#: Fewer lights leave too few degrees of freedom over the 3 of a normal to judge a distance by.
+LIGHT_DISTANCE_MIN_LIGHTS = 6
+
+
+def leave_one_out_error(images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None) -> float:
+    """The mean squared error of predicting each image (K, C, H, W) (channel mean) from the
+    others by per-pixel least squares under lights (K, 3, H, W) (:func:`light_vectors`), after
+    one least-squares gain per image (an exposure or a lamp's power is not the geometry), no
+    sample left out as an outlier; mask (H, W) bool: the pixels counted. Closed form: the
+    residual of the fit to all K, divided by 1 - its leverage."""
+    k = images.shape[0]
+    gray = images.mean(1).reshape(k, -1).double()
+    a = lights.double().reshape(k, 3, -1)  # (K, 3, P)
+    if mask is not None:
+        a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
+    inverse = torch.linalg.inv(torch.einsum("kip,kjp->pij", a, a))  # (P, 3, 3)
+    fit = torch.einsum("pij,kjp,kp->ip", inverse, a, gray)  # (3, P)
+    residual = gray - torch.einsum("kip,ip->kp", a, fit)
+    leverage = torch.einsum("kip,pij,kjp->kp", a, inverse, a)
+    predicted = gray - residual / (1 - leverage).clamp_min(1e-3)
+    gain = (predicted * gray).sum(1, keepdim=True) / predicted.square().sum(1, keepdim=True).clamp_min(1e-20)
+    return float((gain * predicted - gray).square().mean())
+
+
+def choose_light_distance(
+    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None
+) -> tuple[float, dict[float, float]]:
+    """The distance (texels from the image centre) of an object capture's lights that its
+    images (K, C, H, W) under unit lights (K, 3) say best: the one of LIGHT_DISTANCES (times the
+    larger image side) of least :func:`leave_one_out_error`, where it beats distant lights by
+    LIGHT_DISTANCE_GAIN and is not the nearest tried; inf (distant) otherwise or with fewer than
+    LIGHT_DISTANCE_MIN_LIGHTS.
+    Returns it and each tried distance's error."""
+    k, _, h, w = images.shape
+    if k < LIGHT_DISTANCE_MIN_LIGHTS:
+        return math.inf, {}
+    # The light field is smooth: every stride-th texel judges it as well as all (and in a
+    # tenth of the time on a 487 x 439 capture).
+    stride = max(1, math.ceil(math.sqrt(h * w / LIGHT_DISTANCE_TEXELS)))
+    every = (..., slice(None, None, stride), slice(None, None, stride))
+    errors = {}
+    for factor in LIGHT_DISTANCES:
+        field = light_vectors(lights, (h, w), factor * max(h, w))[every]
+        errors[factor * max(h, w)] = leave_one_out_error(
+            images[every], field, mask=None if mask is None else mask[every]
+        )
+    best = min(errors, key=errors.get)
+    # An error still falling at the nearest distance tried locates no light: the lights' change
+    # across the field explains something else there (DiLiGenT pot2, whose calibrated distant
+    # lights lost 1.2 deg of normal error at twice the side).
+    located = best != LIGHT_DISTANCES[-1] * max(h, w)
+    clearly = errors[best] < (1 - LIGHT_DISTANCE_GAIN) * errors[math.inf]
+    return (best if located and clearly else math.inf), errors
+
+
+def near_light_ratio(normals: torch.Tensor, lights: torch.Tensor, distance: float) -> torch.Tensor | None:
+    """(K, 1, H, W): the Lambertian shading of normals (3, H, W) under lights (K, 3) unit at
+    `distance` texels (:func:`light_vectors`) over their shading as distant lights, to scale a
+    render of distant lights into one of near lights (its cast shadows stay the distant
+    lights'); 1 where the distant light grazes the normal (the render is dark there anyway),
+    at most 4. None for distant lights: nothing to scale."""
+    if math.isinf(distance):
+        return None
+    near = (light_vectors(lights, tuple(normals.shape[-2:]), distance) * normals[None]).sum(1).clamp_min(0)
+    far = torch.einsum("ki,ihw->khw", lights, normals)
+    ratio = torch.where(far > 0.05, near / far.clamp_min(0.05), torch.ones_like(far)).clamp(0, 4)
+    return ratio[:, None]

@@ -83,6 +83,7 @@ def _surface(fit) -> dict:
         brdf=fit.brdf,
         normals=fit.normals,
         interreflection=fit.interreflection,
+        light_distance=fit.light_distance,
         periodic=False,
         rotate=False,
         progress=False,

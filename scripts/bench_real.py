@@ -61,7 +61,7 @@ from btftorch.config import SolverConfig  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
 from btftorch.io import read_normal_map  # noqa: E402
 from btftorch.metrics import angular_error, psnr, ssim  # noqa: E402
-from btftorch.photometric import light_matrix, photometric_stereo  # noqa: E402
+from btftorch.photometric import light_matrix, near_light_ratio, photometric_stereo  # noqa: E402
 from btftorch.render import render  # noqa: E402
 from btftorch.samplesets import read_sampleset  # noqa: E402
 
@@ -85,6 +85,7 @@ RTI_FIELDS = [
     "pipeline_ssim",
     "pipeline_method",
     "solver",
+    "light_distance",
     "samples_target_db",
     "samples_met",
     "worst_share",
@@ -322,20 +323,22 @@ def part_rti(args) -> list[dict]:
             return row
 
         rec, t_rec = timed(hfs.recover, s.subset(chosen), SolverConfig(), capture="object")
-        predicted, t_render = timed(
-            lambda: (
-                render(
-                    rec.height,
-                    rec.albedo,
-                    s.configs[held].float(),
-                    brdf=rec.brdf,
-                    boundary="clamp",
-                    normals=rec.surface_normals(),
-                ).images
-            )
-        )
+
+        def rendered():
+            images = render(
+                rec.height,
+                rec.albedo,
+                s.configs[held].float(),
+                brdf=rec.brdf,
+                boundary="clamp",
+                normals=rec.surface_normals(),
+            ).images
+            near = near_light_ratio(rec.surface_normals(), lights[held], rec.light_distance)
+            return images if near is None else images * near
+
+        predicted, t_render = timed(rendered)
         row = dict(base, method="render", **score(predicted, captured), time_s=t_rec + t_render)
-        row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method)
+        row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method, light_distance=rec.light_distance)
         mine.append(judged(row, 1.0))
         predicted, t_transfer = timed(
             lambda: btfsynth_methods.synthesize_btf(
@@ -346,13 +349,14 @@ def part_rti(args) -> list[dict]:
                 albedo=rec.albedo,
                 brdf=rec.brdf,
                 normals=rec.normals,
+                light_distance=rec.light_distance,
                 method="transfer",
                 periodic=False,
                 rotate=False,
             )[0]
         )
         row = dict(base, method="transfer", **score(predicted, captured), time_s=t_rec + t_transfer)
-        row.update(time_recover_s=t_rec, time_render_s=t_transfer, solver=rec.method)
+        row.update(time_recover_s=t_rec, time_render_s=t_transfer, solver=rec.method, light_distance=rec.light_distance)
         mine.append(judged(row, 1.0))
         per_image.append(per_image_rows(item, "transfer", predicted, captured, lights[held], lights[chosen]))
         predicted, t_blend = timed(
@@ -375,6 +379,7 @@ def part_rti(args) -> list[dict]:
                 str(stages.get("btfsynth", {}).get(k)) for k in ("method", "shading") if k in stages.get("btfsynth", {})
             ),
             solver=stages.get("hfs", {}).get("method"),
+            light_distance=stages.get("hfs", {}).get("light_distance"),
         )
         mine.append(judged(row, 2.0))
         # Issue 18's target: the product's BTF (auto) 1 dB above the best of blend, render and PTM.

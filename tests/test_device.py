@@ -94,14 +94,18 @@ def test_hfs_scores_on_its_inputs_device(material):
 @pytest.mark.parametrize(
     ("method", "mode"),
     [(m, "reconstruct") for m in ("nearest", "blend", "render", "transfer", "residual", "blockcopy")]
-    + [("blockcopy", "synthesize"), ("render", "synthesize")],
+    + [("blockcopy", "synthesize"), ("render", "synthesize"), ("transfer", "near lights")],
 )
 def test_synthesize_btf_makes_every_tensor_on_its_inputs_device(material, targets, method, mode):
     _, samples, recovered = material
     height, albedo = recovered.height, recovered.albedo
     if mode == "synthesize":  # a new surface of another size
         height, albedo = height[:16, :20].contiguous(), albedo[:, :16, :20].contiguous()
-    kwargs = dict(height=height, albedo=albedo, method=method, mode=mode, block_sizes=(8, 4), search_radius=4)
+    kwargs = dict(height=height, albedo=albedo, method=method, block_sizes=(8, 4), search_radius=4)
+    if mode == "near lights":  # an RTI dome's: the model's renders scaled texel by texel
+        kwargs["light_distance"] = 100.0
+    else:
+        kwargs["mode"] = mode
     with factories_on_meta():
         images, refs, _ = synthesize_btf(targets, samples.images, samples.configs, **kwargs)
     _on_cpu(images, refs.distance)

@@ -195,6 +195,7 @@ def test_a_diligent_folder_with_no_setting_but_lights_is_an_object_scored_agains
     ds, solved = metrics["stages"]["dataset"], metrics["stages"]["hfs"]
     assert ds["capture"] == "object" and ds["samples"] == 8 and ds["heldout_captures"] == 4
     assert solved["method"] == "photometric" and solved["boundary"] == "free" and solved["normals"] == "per pixel"
+    assert solved["light_distance"] is None  # rendered under distant lights: nothing locates a nearer one
     accuracy = solved["accuracy"]
     assert accuracy["normal_mean_deg"] < 1.5, accuracy
     assert accuracy["normal_pixels"] == int(_dome()[2].sum())
