@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from .io import atomic_write, linear_to_srgb  # noqa: E402
@@ -109,10 +110,10 @@ def _sheet(
     columns: int | None,
     title: str,
     colorbar_in: float = 0.0,
-) -> tuple[Figure, object, torch.Tensor]:
+) -> tuple[Figure, Axes, torch.Tensor]:
     """A contact sheet's figure, its one axes and the canvas to show there: the tiles (N, H, W[, 3]) on a grid,
     `fill` between them, each labelled with its angles (N, 4 degrees) in a band above it; the key is the figure's
-    caption. One picture and N labels draw in a tenth of the time of N axes under a layout engine.
+    caption. One picture and N labels draw in a fifth of the time of N axes under a layout engine.
     colorbar_in: inches of width kept for a colorbar."""
     count, height, width = tiles.shape[:3]
     columns = columns or min(8, count)
