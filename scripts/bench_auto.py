@@ -117,7 +117,8 @@ def main(argv=None) -> None:
             chosen = spread(captures.configs, lights, args.seed)
             samples = captures.subset(chosen)
             held = captures.subset(torch.tensor([i for i in range(len(captures)) if i not in set(chosen.tolist())]))
-            truth = truth_scores(samples, held, hfs.recover(samples, SolverConfig(), capture="object"))
+            recovered = hfs.recover(samples, SolverConfig(), capture="object")
+            truth = truth_scores(samples, held, recovered)
             best = max(v[0] for v in truth.values())
             for candidate, (value, seconds) in truth.items():
                 truth_rows.append(dict(item=item, lights=lights, candidate=candidate, psnr_db=value, time_s=seconds))
@@ -127,7 +128,8 @@ def main(argv=None) -> None:
             for name, out_of in splits(lights):
                 keep = torch.tensor([i for i in range(lights) if i not in set(out_of.tolist())])
                 kept = samples.subset(keep)
-                fit = hfs.recover(kept, SolverConfig(), capture="object")
+                # as btfsynth.choose_method refits: with the whole recovery's model (its lights' distance)
+                fit = hfs.recover(kept, SolverConfig(), capture="object", like=recovered)
                 choice, scores = btfsynth.select_method(
                     kept.images,
                     kept.configs,
