@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from . import __version__, hfs, hfs_solver
-from .btfsynth_methods import synthesize_btf
+from .btfsynth_methods import MODELLED, REGISTERED, synthesize_btf
 from .config import BtfsynthConfig, SolverConfig
 from .configsets import auto_holdout, holdout_split, parse_configs
 from .conventions import to_device
@@ -50,18 +50,23 @@ AUTO_CANDIDATES = (
     ("render", "template"),
     ("residual", "template"),
 )
-#: ... and on an object capture (one fixed view), the registered transfer too: measured there
-#: (BENCHMARKS.md, real captures) 1.2-2.8 dB above the render.
-OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("transfer", "template"))
+#: ... and on an object capture (one fixed view), the hybrid too: the mean of the residual and
+#: the nearest-sample transfer, measured there above both on all 6 RTI runs (BENCHMARKS.md,
+#: "Kriged residuals"). The transfer alone is not offered: it is half of the hybrid, and
+#: the one or two held-out samples of a sparse dome judged it "clearly" better by the small
+#: steady difference of two near-equal predictions (item7 from 8 lights: 0.16 dB on the split,
+#: 0.58 dB worse on the lights held out of every stage).
+OBJECT_CANDIDATES = (*AUTO_CANDIDATES, ("hybrid", "template"))
 #: The registered samples (issue 18's method) in the form each capture kind measured best:
 #: the residual on tiles (auto's pick on the 20 synthetic family tiles and the 8 independent-truth
-#: entries; heightmap_dimples had the render 0.04 dB ahead of it), the transfer on
-#: objects (the best candidate on 4 of the 6 RTI runs, 0.2 dB below the blend on the other 2).
+#: entries; heightmap_dimples had the render 0.04 dB ahead of it), the hybrid on objects
+#: (the mean of the transfer and the residual: above the transfer, the best candidate before
+#: it, on all 6 RTI runs; BENCHMARKS.md, "Kriged residuals").
 #: auto keeps it unless another candidate predicts the held-out samples better by more than
 #: their noise: on 30 splits of the RTI samples the plain winner was another candidate on 8,
 #: each 0.8-2.9 dB worse than the transfer on the lights held out of every stage; auto's
 #: choice is on 2 (BENCHMARKS.md, "auto on object captures").
-AUTO_DEFAULT = {"tile": ("residual", "template"), "object": ("transfer", "template")}
+AUTO_DEFAULT = {"tile": ("residual", "template"), "object": ("hybrid", "template")}
 #: Fewest samples method auto chooses from: one held out, and the solver's 3 to refit without it.
 AUTO_MIN_SAMPLES = 4
 #: Floor of the mean squared error of a PSNR: an exact prediction scores 120 dB, not infinity.
@@ -94,7 +99,7 @@ def select_method(
     """
     pool = [c for c in candidates if mode == "reconstruct" or c[0] in ("blockcopy", "render")]
     if options.get("height") is None or options.get("albedo") is None:
-        pool = [c for c in pool if c[0] not in ("transfer", "residual")]
+        pool = [c for c in pool if c[0] not in REGISTERED]
     options = {**options, "k": min(options.get("k", 3), len(images)), "progress": False}
     scores: dict[str, float] = {}
     per_image: dict[tuple[str, str], torch.Tensor] = {}
@@ -329,9 +334,7 @@ def run(
     if todo.any():
         positions = todo.nonzero().squeeze(1)
         pixels = (
-            math.prod(height.shape)
-            if method in ("blockcopy", "render", "transfer", "residual")
-            else samples.images[0, 0].numel()
+            math.prod(height.shape) if method == "blockcopy" or method in MODELLED else samples.images[0, 0].numel()
         )
         disk = int(todo.sum()) * samples.images.shape[1] * pixels * (2 if bc.half else 4)  # bytes: half or float32
         log.info("btfsynth: %d images by %s/%s, about %.2f GB on disk", int(todo.sum()), method, shading, disk / 1e9)
@@ -357,11 +360,7 @@ def run(
     elapsed = time.perf_counter() - t0
     figures["time_synthesis_s"] = elapsed
     figures["time_per_image_s"] = elapsed / max(1, int(todo.sum()))
-    size = (
-        tuple(height.shape)
-        if method in ("blockcopy", "render", "transfer", "residual")
-        else tuple(samples.images.shape[-2:])
-    )
+    size = tuple(height.shape) if method == "blockcopy" or method in MODELLED else tuple(samples.images.shape[-2:])
     return BtfsynthOutputs(names, wanted, bc.mode, method, shading, options, (samples.images.shape[1], *size), figures)
 
 

@@ -18,7 +18,7 @@ For each target configuration C1 (the paper's step 4, after Liu, Yu & Shum 2001)
 Baselines of the same group: ``nearest`` (the warped nearest sample), ``blend`` (the
 weighted warped references, no template) and ``render`` (the recovered height and albedo
 rendered with the fitted BRDF); and the methods that register the samples through the
-recovered geometry, ``transfer`` and ``residual`` (:mod:`btftorch.transfer`). Which method a
+recovered geometry, ``transfer``, ``residual`` and their mean ``hybrid`` (:mod:`btftorch.transfer`). Which method a
 job uses is chosen in :mod:`btftorch.btfsynth` (the stage).
 """
 
@@ -41,9 +41,14 @@ from .references import References, canonical_configs, check_coverage, check_tar
 from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
 from .transfer import coverage_of, residual, samples, transfer, transfer_weights
 
-__all__ = ["METHODS", "MODES", "SHADINGS", "shade_by_template", "synthesize_btf"]
+__all__ = ["METHODS", "MODELLED", "MODES", "REGISTERED", "SHADINGS", "shade_by_template", "synthesize_btf"]
 
-METHODS = ("blockcopy", "nearest", "blend", "render", "transfer", "residual")
+METHODS = ("blockcopy", "nearest", "blend", "render", "transfer", "residual", "hybrid")
+#: The methods that register the captured samples through the recovered geometry.
+REGISTERED = ("transfer", "residual", "hybrid")
+#: The methods whose images are renders of the recovery (height, albedo, lobe), alone or with
+#: the registered samples.
+MODELLED = ("render", *REGISTERED)
 MODES = ("reconstruct", "synthesize")
 SHADINGS = ("template", "reference")
 
@@ -103,14 +108,14 @@ def synthesize_btf(
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
     images (N, C, H', W') with configs (N, 4) radians; height (H, W) texels (for the template,
-    and for methods "render", "transfer" and "residual" with albedo (C, H, W)); brdf: the material's
+    and for the :data:`MODELLED` methods with albedo (C, H, W)); brdf: the material's
     fitted lobe, used by the template and the render; normals (3, H, W): per-pixel normals
     that shade the template and the render in place of the height's (the height still casts
     the shadows). Methods: "blockcopy" (the paper), "nearest", "blend", "render", "transfer"
     (the samples registered through the recovered geometry, :mod:`btftorch.transfer`; its
     references are never rotated: registration needs the same surface point), "residual"
-    (the render plus the registered samples' residuals, averaged over all of them:
-    :func:`btftorch.transfer.residual`).
+    (the render plus the registered samples' residuals, kriged over all of them:
+    :func:`btftorch.transfer.residual`), "hybrid" (the mean of the two).
 
     mode: "reconstruct" (the captured surface: height and samples the same size, H' = H) or
     "synthesize" (a new surface, any size; blockcopy and render only; blocks are searched
@@ -134,7 +139,7 @@ def synthesize_btf(
     (the targets): every configuration of the job that auto counts, the targets among them;
     a resumed job passes all of its configurations, so it renders what a fresh run renders.
     interreflection: the strength of the one bounce of diffuse light that the renders of
-    methods "render", "transfer" and "residual" add (:mod:`btftorch.interreflection`; the
+    the :data:`MODELLED` methods add (:mod:`btftorch.interreflection`; the
     recovery's, :func:`btftorch.hfs.with_interreflection`); 0: direct light only.
     light_distance: texels from the image centre to the lights of those renders (an object
     capture's, the recovery's; :func:`btftorch.photometric.near_light_ratio`); inf: distant.
@@ -157,8 +162,8 @@ def synthesize_btf(
         )
     check_targets(targets)
     n, c, h, w = images.shape
-    needs_height = method in ("blockcopy", "render", "transfer", "residual")
-    registered = method in ("transfer", "residual")  # samples registered through the geometry
+    needs_height = method == "blockcopy" or method in MODELLED
+    registered = method in REGISTERED
     if needs_height and height is None:
         raise BtfInputError(f"btfsynth.method={method} needs a height map (run the hfs stage first)")
     if mode == "reconstruct" and needs_height and tuple(height.shape) != (h, w):
@@ -173,7 +178,7 @@ def synthesize_btf(
             f"btfsynth.method={method} copies the captured surface and cannot make a new one: "
             "use blockcopy or render in synthesize mode"
         )
-    if method in ("render", "transfer", "residual") and albedo is None:
+    if method in MODELLED and albedo is None:
         raise BtfInputError(f"btfsynth.method={method} needs the recovered albedo (run the hfs stage first)")
     size = tuple(height.shape) if needs_height else (h, w)
     if mode == "synthesize":
@@ -185,7 +190,7 @@ def synthesize_btf(
     refs = reference_set(
         made,
         configs,
-        k=n if method == "residual" else min(k + 1, n) if method == "transfer" else 1 if method == "nearest" else k,
+        k={"residual": n, "hybrid": n, "transfer": min(k + 1, n), "nearest": 1}.get(method, k),
         isotropic=rotate and not registered,
     )
     warnings = [m for m in [check_coverage(refs, max_distance=max_distance)] if m]
@@ -200,6 +205,7 @@ def synthesize_btf(
         sample_configs=configs,
         max_distance=max_distance,
         method=method,
+        k=k,
         periodic=periodic,
         block_sizes=block_sizes,
         search_radius=search_radius,
@@ -248,6 +254,7 @@ def _batches(
     sample_configs,
     max_distance,
     method,
+    k,
     periodic,
     block_sizes,
     search_radius,
@@ -271,14 +278,10 @@ def _batches(
         if albedo is None or method != "blockcopy"
         else to_gray(albedo.clamp_min(0))
     )
-    bounce = (
-        Bounce(height, albedo, normals=normals)
-        if interreflection > 0 and method in ("render", "transfer", "residual")
-        else None
-    )
+    bounce = Bounce(height, albedo, normals=normals) if interreflection > 0 and method in MODELLED else None
 
     shading_normals = None
-    if not math.isinf(light_distance) and method in ("render", "transfer", "residual"):
+    if not math.isinf(light_distance) and method in MODELLED:
         shading_normals = normals if normals is not None else normals_from_height(height, periodic=periodic)
 
     def modelled(configs: torch.Tensor, **shadowing) -> RenderResult:
@@ -291,7 +294,7 @@ def _batches(
         return made._replace(images=made.images + interreflection * bounce.images(configs, made.hit))
 
     known = None
-    if method in ("transfer", "residual"):  # the model at every sample and what is read of it, once
+    if method in REGISTERED:  # the model at every sample and what is read of it, once
         known = samples(images, modelled(sample_configs.to(torch.float32)), sample_configs)
     # The targets' lights recur across batches (every view of ubo81 has the same 81): their
     # shadow fields are kept for the job, counted over all of its configurations.
@@ -299,34 +302,28 @@ def _batches(
     shadowing = {"shadow_method": shadow_method, "shadow_fields": fields}
     for start in range(0, len(targets), batch):
         index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)
-        if method in ("render", "transfer", "residual"):
+        if method in MODELLED:
             made = modelled(targets32[index], **shadowing)
             if method == "render":
                 yield index, made.images
-            elif method == "residual":
-                # every sample is a reference: its distance in the order of the samples
-                order = refs.index[index].argsort(dim=1)
-                yield (
-                    index,
-                    residual(made, refs.distance[index].gather(1, order), known, periodic=periodic),
-                )
             else:
-                coverage = coverage_of(refs.distance[index, 0], max_distance)
-                # k + 1 references were found: the last only tapers the weights.
-                distance = refs.distance[index]
-                if distance.shape[1] == 1:
-                    distance = torch.cat((distance, 2 * distance + 1), 1)
-                yield (
-                    index,
-                    transfer(
-                        made,
-                        refs.index[index, : distance.shape[1] - 1],
-                        transfer_weights(distance),
-                        coverage,
-                        known,
-                        periodic=periodic,
-                    ),
-                )
+                parts = []
+                if method in ("transfer", "hybrid"):
+                    coverage = coverage_of(refs.distance[index, 0], max_distance)
+                    # k + 1 references: the last only tapers the weights.
+                    distance = refs.distance[index, : k + 1]
+                    if distance.shape[1] == 1:
+                        distance = torch.cat((distance, 2 * distance + 1), 1)
+                    nearest = refs.index[index, : distance.shape[1] - 1]
+                    parts.append(
+                        transfer(made, nearest, transfer_weights(distance), coverage, known, periodic=periodic)
+                    )
+                if method in ("residual", "hybrid"):
+                    # every sample is a reference: its distance in the order of the samples
+                    order = refs.index[index].argsort(dim=1)
+                    parts.append(residual(made, refs.distance[index].gather(1, order), known, periodic=periodic))
+                # hybrid: the mean of the two, whose errors on real captures are partly independent
+                yield index, sum(parts) / len(parts)
             continue
         templates = glossy = None
         if method == "blockcopy":

@@ -121,6 +121,7 @@ class BtfsynthMethod(Choice):
     render = "render"
     transfer = "transfer"
     residual = "residual"
+    hybrid = "hybrid"
 
 
 class Shading(Choice):

@@ -265,6 +265,7 @@ SECONDS_PER_TEXEL = {
     "render": 8.5e-6,
     "transfer": 7e-6,
     "residual": 20e-6,
+    "hybrid": 27e-6,
 }
 CAST_SECONDS_PER_PIXEL = 35e-6
 LOOKUP_SECONDS_PER_PIXEL = 2e-6

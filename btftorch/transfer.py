@@ -24,14 +24,16 @@ At a captured configuration the nearest reference is that sample with all the we
 point is the pixel itself and the change is 1: the sample is reproduced.
 
 :func:`residual` (btfsynth.method=residual) registers the samples the same way but carries
-what the model misses as an additive residual, captured - model, averaged over every sample
-that sees the point with weights broad in configuration distance (:data:`RESIDUAL_SCALE`):
-what no single lobe says but every sample shows alike (interreflection filling crevices, a
-BSDF that is not ours, a smooth gain) is kept, while one sample's noise is averaged away.
-A narrow extra weight at distance 0 (:data:`EXACT_SCALE`) reproduces a captured sample.
+what the model misses as an additive residual, captured - model, kriged over every sample that
+sees the point (:func:`kriging_weights`: the Gaussian-process mean in configuration distance,
+the render its prior): what no single lobe says but every sample shows alike (interreflection
+filling crevices, a BSDF that is not ours, a smooth gain) is kept, one sample's noise is
+averaged away, and far from every sample the residual goes to 0 and the result to the render.
+A narrow bump at distance 0 (:data:`EXACT_SCALE`) reproduces a captured sample.
 Measured against the independent truth (BENCHMARKS.md, issue 18, with the clear coat and the
-bounce in the model): above the render on all 8 entries (+0.1 to +2.3 dB), where the
-nearest-sample transfer fell up to 9 dB below it.
+bounce in the model): above the render on all 8 entries, where the nearest-sample transfer
+fell up to 9 dB below it. btfsynth.method=hybrid is the mean of the two, the object captures' default:
+on the RTI captures their errors are partly independent (BENCHMARKS.md, "Kriged residuals").
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from typing import NamedTuple
 
 import torch
 
-from .geometry import config_directions
+from .geometry import config_directions, config_distance
 from .heightfield import bilinear
 from .render import RenderResult
 
@@ -54,17 +56,17 @@ FALLBACK_WEIGHT = 0.1
 #: e in the model's change, as a share of the model's mean radiance: keeps the change finite
 #: in shadow (measured on the RTI captures: 0.02 lets shadowed references blow up, 0.2 not).
 RATIO_FLOOR = 0.2
-#: The configuration distance over which :func:`residual` averages the samples' residuals
-#: (Gaussian, exp(-(d / scale)^2)); measured on the oracle entries and RTI item1: 0.6 (0.3
-#: keeps one sample's noise, 1.2 blurs what changes with the configuration).
-RESIDUAL_SCALE = 0.6
-#: The render's weight beside the samples' (in units of one sample at distance 0): where few
-#: samples see a point, the residual shrinks toward 0 and the result toward the render.
-RESIDUAL_SHRINK = 0.3
-#: The narrow weight that makes a captured configuration its own sample: EXACT_WEIGHT x
-#: exp(-(d / EXACT_SCALE)^2); too narrow to reach any other configuration of ubo81.
+#: The scale of :func:`residual`'s kernel, in units of the samples' spacing (the median
+#: distance from a sample to its nearest other): measured on the oracle entries and the RTI
+#: captures from 8 and 16 lights, where the best fixed scale halved with the spacing
+#: (BENCHMARKS.md, "Kriged residuals"; 1.5-2 there, 1 keeps one sample's noise).
+KRIGING_SPACINGS = 1.5
+#: The kriging's nugget (the samples' noise over the kernel's variance): 0.1 on both the
+#: path-traced oracle entries (0.3 best there) and the RTI captures (0.01-0.1 best).
+KRIGING_NOISE = 0.1
+#: The bump that makes a captured configuration its own sample: exp(-(d / EXACT_SCALE)^2),
+#: too narrow to reach any other configuration of ubo81.
 EXACT_SCALE = 0.02
-EXACT_WEIGHT = 1000.0
 
 
 def seen_at(hit: torch.Tensor, views: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,11 +110,13 @@ class Samples(NamedTuple):
     """What the registration reads of the captured samples, made once a job (:func:`samples`).
 
     fields (N, H, W, 2C + 3): captured value, model value, the sample's own (unwrapped) hit;
-    views (N, 3): the samples' view directions; floor: e of the model's change (radiance)."""
+    views (N, 3): the samples' view directions; floor: e of the model's change (radiance);
+    among (N, N): the samples' configuration distances to each other."""
 
     fields: torch.Tensor
     views: torch.Tensor
     floor: float
+    among: torch.Tensor
 
 
 def samples(images: torch.Tensor, model: RenderResult, sample_configs: torch.Tensor) -> Samples:
@@ -121,7 +125,8 @@ def samples(images: torch.Tensor, model: RenderResult, sample_configs: torch.Ten
     views = config_directions(sample_configs.to(torch.float64))[1].to(torch.float32)
     floor = RATIO_FLOOR * float(model.images.mean().clamp_min(1e-6))
     fields = torch.cat((images, model.images, model.hit), 1).permute(0, 2, 3, 1).contiguous()
-    return Samples(fields, views, floor)
+    configs = sample_configs.to(torch.float64)
+    return Samples(fields, views, floor, config_distance(configs, configs).to(torch.float32))
 
 
 def _lookups(known: Samples, point: torch.Tensor, refs: torch.Tensor, channels: int, *, periodic: bool):
@@ -206,6 +211,44 @@ def coverage_of(distance: torch.Tensor, max_distance: float) -> torch.Tensor:
     return torch.sin(x * math.pi / 2).square()
 
 
+def spacing(among: torch.Tensor) -> float:
+    """The samples' spacing: the median over samples of the distance to the nearest other,
+    from their distances among (N, N) (1 for a single sample).
+
+    >>> round(spacing(torch.tensor([[0.0, 0.2, 0.5], [0.2, 0.0, 0.4], [0.5, 0.4, 0.0]])), 6)
+    0.2
+    """
+    if among.shape[0] < 2:
+        return 1.0
+    others = among + torch.diag(torch.full((among.shape[0],), math.inf, dtype=among.dtype, device=among.device))
+    return float(others.min(1).values.median())
+
+
+def kriging_weights(
+    distance: torch.Tensor, among: torch.Tensor, *, scale: float, noise: float = KRIGING_NOISE
+) -> torch.Tensor:
+    """Weights (b, N) of N samples' values at b targets: simple kriging (the mean of a
+    Gaussian process of prior 0, kernel exp(-d^2 / (2 scale^2)), nugget `noise`), plus a
+    narrow bump (:data:`EXACT_SCALE`) that hands a captured configuration its own sample's
+    value. distance (b, N): the targets' to the samples; among (N, N): the samples' own.
+    Continuous in the targets; far from every sample all weights go to 0.
+
+    >>> among = torch.tensor([[0.0, 0.5], [0.5, 0.0]])
+    >>> [round(x, 3) for x in kriging_weights(torch.tensor([[0.0, 0.5]]), among, scale=0.5)[0].tolist()]
+    [1.0, 0.0]
+    >>> kriging_weights(torch.tensor([[9.0, 9.0]]), among, scale=0.5).abs().max().item() < 1e-12
+    True
+    """
+    gram = torch.exp(-among.double().square() / (2 * scale**2))
+    solve = gram + noise * torch.eye(len(gram), dtype=gram.dtype, device=gram.device)
+    near = torch.exp(-distance.double().square() / (2 * scale**2))
+    weights = torch.linalg.solve(solve, near.T).T
+    # The process's own estimate at each sample, replaced there by the sample: bump x (e_j - G_j).
+    at_samples = torch.linalg.solve(solve, gram).T
+    bump = torch.exp(-((distance.double() / EXACT_SCALE) ** 2))
+    return (weights + bump - bump @ at_samples).to(distance.dtype)
+
+
 def residual(
     target: RenderResult,
     distance: torch.Tensor,
@@ -214,9 +257,10 @@ def residual(
     periodic: bool = True,
 ) -> torch.Tensor:
     """Images (b, C, H, W) at b targets: the model at the targets plus the captured samples'
-    registered residuals (captured - model at the point each output pixel sees), averaged over
-    all N samples with weights visible x (exp(-(d / RESIDUAL_SCALE)^2) + EXACT_WEIGHT x
-    exp(-(d / EXACT_SCALE)^2)) and shrunk by RESIDUAL_SHRINK toward the render.
+    registered residuals (captured - model at the point each output pixel sees), kriged over
+    all N samples (:func:`kriging_weights`, scale :data:`KRIGING_SPACINGS` x the samples'
+    :func:`spacing`); a sample that does not see a point lends its weight there to the
+    visible samples' mean residual.
 
     target: the model at the targets (images, hits); distance (b, N): each target's
     configuration distance to every sample; known: the job's captured samples (:func:`samples`).
@@ -224,10 +268,12 @@ def residual(
     b, c, h, w = target.images.shape
     n = known.fields.shape[0]
     point = target.hit.reshape(b, 3, -1)
-    d = distance.to(torch.float32)
-    kernel = torch.exp(-((d / RESIDUAL_SCALE) ** 2)) + EXACT_WEIGHT * torch.exp(-((d / EXACT_SCALE) ** 2))
-    num = torch.zeros(b, c, h * w, device=d.device)
-    den = torch.full((b, h * w), RESIDUAL_SHRINK, device=d.device)
+    among = known.among.to(distance.device)
+    weights = kriging_weights(distance, among, scale=KRIGING_SPACINGS * spacing(among)).to(torch.float32)
+    seen = torch.zeros(b, c, h * w, device=distance.device)
+    local = torch.zeros(b, c, h * w, device=distance.device)
+    local_weight = torch.zeros(b, h * w, device=distance.device)
+    unseen = torch.zeros(b, h * w, device=distance.device)
     same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
     first = same.new_zeros(int(same.max()) + 1).scatter_(0, same, torch.arange(b, device=same.device))
     # Sample by sample (memory: one sample's lookups at a time), each distinct point set once.
@@ -236,7 +282,12 @@ def residual(
         captured, modelled, visible = _registered(
             known.fields, point[first], known.views[ref], ref, c, periodic=periodic
         )
-        weight = kernel[:, j, None] * visible[same]
-        num += weight[:, None] * (captured - modelled)[same]
-        den += weight
-    return (target.images.reshape(b, c, -1) + num / den[:, None]).reshape(b, c, h, w)
+        visible, difference = visible[same], (captured - modelled)[same]
+        seen += (weights[:, j, None] * visible)[:, None] * difference
+        local += (weights[:, j, None].abs() * visible)[:, None] * difference
+        local_weight += weights[:, j, None].abs() * visible
+        unseen += weights[:, j, None] * (1 - visible)
+    # A sample that does not see the point lends its weight to the mean residual of those that
+    # do: a residual all samples share arrives whole, whichever of them see the point.
+    estimate = seen + unseen[:, None] * local / local_weight.clamp_min(1e-6)[:, None]
+    return (target.images.reshape(b, c, -1) + estimate).reshape(b, c, h, w)

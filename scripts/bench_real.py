@@ -15,12 +15,13 @@ Parts (--part, default all):
   samples, every other light held out. PSNR (dB, linear, peak 1) and SSIM over all pixels of
   each held-out prediction after one least-squares gain per image (as bench_relight.py):
   least-squares Lambert relighting, PTM, the render of the default recovery (its height,
-  albedo, BRDF and surface normals, boundary clamp), and the default pipeline's BTF
+  albedo, BRDF and surface normals, boundary clamp), the registered methods on that recovery
+  (transfer, residual, hybrid), and the default pipeline's BTF
   (stages dataset, hfs, btfsynth with dataset.lights, configs = the held-out lights), and
   the blend of the nearest samples. Targets: the best per-pixel baseline + 1 dB for the
   render, + 2 dB for the pipeline (issue 17); the pipeline's BTF (auto) + 1 dB over the best
   of blend, render and PTM (issue 18). Writes rti.csv (rti_K.csv for K lights other than 8)
-  and rti_per_image_K.csv (each held-out image's PSNR for PTM and the transfer, its light's
+  and rti_per_image_K.csv (each held-out image's PSNR for PTM and the registered methods, its light's
   elevation and the distance to the nearest sample light). Where the error is, per method: the
   share of the squared error in the worst 1 % of (pixel, held-out image) pairs, the share of
   those the prediction is darker than the capture, and the PSNR were they exact.
@@ -340,25 +341,28 @@ def part_rti(args) -> list[dict]:
         row = dict(base, method="render", **score(predicted, captured), time_s=t_rec + t_render)
         row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method, light_distance=rec.light_distance)
         mine.append(judged(row, 1.0))
-        predicted, t_transfer = timed(
-            lambda: btfsynth_methods.synthesize_btf(
-                s.configs[held],
-                s.images[chosen],
-                s.configs[chosen],
-                height=rec.height,
-                albedo=rec.albedo,
-                brdf=rec.brdf,
-                normals=rec.normals,
-                light_distance=rec.light_distance,
-                method="transfer",
-                periodic=False,
-                rotate=False,
-            )[0]
-        )
-        row = dict(base, method="transfer", **score(predicted, captured), time_s=t_rec + t_transfer)
-        row.update(time_recover_s=t_rec, time_render_s=t_transfer, solver=rec.method, light_distance=rec.light_distance)
-        mine.append(judged(row, 1.0))
-        per_image.append(per_image_rows(item, "transfer", predicted, captured, lights[held], lights[chosen]))
+        for registered in btfsynth_methods.REGISTERED:
+            predicted, t_registered = timed(
+                lambda: btfsynth_methods.synthesize_btf(
+                    s.configs[held],
+                    s.images[chosen],
+                    s.configs[chosen],
+                    height=rec.height,
+                    albedo=rec.albedo,
+                    brdf=rec.brdf,
+                    normals=rec.normals,
+                    light_distance=rec.light_distance,
+                    method=registered,
+                    periodic=False,
+                    rotate=False,
+                )[0]
+            )
+            row = dict(base, method=registered, **score(predicted, captured), time_s=t_rec + t_registered)
+            row.update(
+                time_recover_s=t_rec, time_render_s=t_registered, solver=rec.method, light_distance=rec.light_distance
+            )
+            mine.append(judged(row, 1.0))
+            per_image.append(per_image_rows(item, registered, predicted, captured, lights[held], lights[chosen]))
         predicted, t_blend = timed(
             lambda: btfsynth_methods.synthesize_btf(
                 s.configs[held], s.images[chosen], s.configs[chosen], method="blend", periodic=False, rotate=False

@@ -220,7 +220,8 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
     )
     # Exact height and albedo: the render, and blocks shaded by its template, are exact.
     assert right[1] == "template" and scores["render/template"] > 60 and scores["blend/template"] < 40
-    # A flat height map cannot explain shadows and shading: with dense samples, copying them wins.
+    # A flat height map cannot explain shadows and shading: with dense samples, the samples win
+    # (copied, blended, or kriged over the flat render: every pixel registers exactly there).
     dense = torch.deg2rad(
         torch.tensor([[t, p, 0.0, 0.0] for t in (30, 35, 40) for p in range(0, 360, 20)], dtype=torch.float64)
     )
@@ -229,7 +230,7 @@ def test_auto_prefers_the_render_when_it_explains_the_samples_and_the_samples_wh
     wrong, scores = btfsynth.select_method(
         images[keep], dense[keep], images[held], dense[held], height=torch.zeros(48, 48), albedo=albedo, **options
     )
-    assert wrong[1] == "reference" or wrong[0] == "blend"
+    assert wrong[1] == "reference" or wrong[0] in ("blend", "residual")
     assert scores["render/template"] < max(scores.values()) - 3
     with pytest.raises(BtfInputError, match="holdout"):
         configsets.holdout_split(dense, 0)

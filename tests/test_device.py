@@ -93,7 +93,7 @@ def test_hfs_scores_on_its_inputs_device(material):
 
 @pytest.mark.parametrize(
     ("method", "mode"),
-    [(m, "reconstruct") for m in ("nearest", "blend", "render", "transfer", "residual", "blockcopy")]
+    [(m, "reconstruct") for m in ("nearest", "blend", "render", "transfer", "residual", "hybrid", "blockcopy")]
     + [("blockcopy", "synthesize"), ("render", "synthesize"), ("transfer", "near lights")],
 )
 def test_synthesize_btf_makes_every_tensor_on_its_inputs_device(material, targets, method, mode):

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from btftorch import btfsynth, btfsynth_methods, datasets
+from btftorch import btfsynth, btfsynth_methods, datasets, geometry, transfer
 from btftorch.brdf import Brdf
 from btftorch.errors import BtfInputError
 from btftorch.metrics import psnr
@@ -91,7 +91,7 @@ def test_the_transfer_needs_the_captured_surface():
         btfsynth_methods.synthesize_btf(SAMPLES[:1], images, SAMPLES, height=truth.height, method="transfer")
 
 
-def test_auto_scores_the_transfer_among_its_candidates():
+def test_auto_scores_the_hybrid_on_an_object():
     truth = _material()
     images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
     best, scores = btfsynth.select_method(
@@ -104,7 +104,11 @@ def test_auto_scores_the_transfer_among_its_candidates():
         albedo=truth.albedo,
         rotate=False,
     )
-    assert "transfer/template" in scores and all(math.isfinite(v) for v in scores.values())
+    assert (
+        "hybrid/template" in scores
+        and "transfer/template" not in scores
+        and all(math.isfinite(v) for v in scores.values())
+    )
     assert scores["/".join(best)] == max(scores.values())
 
 
@@ -121,21 +125,43 @@ def test_the_residual_reproduces_a_captured_sample_the_model_gets_wrong():
 
 def test_the_residual_carries_what_every_sample_shows_the_model_misses():
     # every capture is the model plus 0.05 (an ambient term no lobe has): a target between the
-    # samples gets it too, shrunk only by the render's weight beside the samples'
+    # samples gets 0.05 times the kriging's total weight there, wherever some sample sees the
+    # point, whichever samples those are
     truth = _material()
     model = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
     between = SAMPLES[[0, 2]] * 0.5 + SAMPLES[[3, 5]] * 0.5
     out = _residual(truth, model + 0.05, between)
     made = render(truth.height, truth.albedo, between.float(), brdf=truth.brdf)
+    among = geometry.config_distance(SAMPLES, SAMPLES)
+    scale = transfer.KRIGING_SPACINGS * transfer.spacing(among)
+    total = transfer.kriging_weights(geometry.config_distance(between, SAMPLES), among, scale=scale).sum(1)
+    assert (0.5 < total).all() and (total < 1.2).all(), total
     added = out - made.images
-    assert added.min() >= -1e-5 and added.max() <= 0.05 + 1e-5
-    # where the point is seen by the samples (not occluded in them), most of the offset arrives
-    assert added.median() > 0.025, added.median()
-    # far from every sample (a grazing view no sample is near), it is the render
+    torch.testing.assert_close(added.median(3).values.median(2).values[:, 0], 0.05 * total.float(), atol=1e-5, rtol=0)
+    assert (added - 0.05 * total.float()[:, None, None, None]).abs().quantile(0.9) < 1e-5
+    # farther from the samples (a grazing view none is near), less of it, by the same rule
     far = _configs([[85, 0, 85, 180]])
     lone = _residual(truth, model + 0.05, far)
     rendered = render(truth.height, truth.albedo, far.float(), brdf=truth.brdf).images
-    assert (lone - rendered).abs().mean() < 0.05 * 0.3
+    fading = transfer.kriging_weights(geometry.config_distance(far, SAMPLES), among, scale=scale).sum(1)
+    assert fading < 0.5 * total.min()
+    assert ((lone - rendered) - 0.05 * fading.float()).abs().quantile(0.9) < 1e-5
+
+
+def test_kriging_weights_interpolate_and_fade():
+    among = geometry.config_distance(SAMPLES, SAMPLES)
+    scale = transfer.KRIGING_SPACINGS * transfer.spacing(among)
+    # at a sample: that sample alone
+    at = transfer.kriging_weights(among[[2, 4]], among, scale=scale)
+    torch.testing.assert_close(at, torch.eye(6, dtype=at.dtype)[[2, 4]], atol=1e-6, rtol=0)
+    # between two samples the weights are continuous and favour the nearer; far away they vanish
+    a, b = SAMPLES[1], SAMPLES[5]
+    path = torch.stack([a + (b - a) * t for t in torch.linspace(0.1, 0.9, 81, dtype=torch.float64)])
+    w = transfer.kriging_weights(geometry.config_distance(path, SAMPLES), among, scale=scale)
+    assert (w[1:] - w[:-1]).abs().max() < 0.05
+    assert w[0, 1] > w[0, 5] and w[-1, 5] > w[-1, 1]
+    far = transfer.kriging_weights(torch.full((1, 6), 4 * scale, dtype=torch.float64), among, scale=scale)
+    assert far.abs().max() < 1e-2
 
 
 def test_the_residual_moves_continuously_between_two_samples():
@@ -153,3 +179,13 @@ def test_the_residual_moves_continuously_between_two_samples():
 
     coarse, fine = largest_step(21), largest_step(401)
     assert fine < coarse / 5, (coarse, fine)
+
+
+def test_the_hybrid_reproduces_a_captured_sample_and_lies_between_its_halves():
+    truth = _material(specular=0.3)
+    images = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    out = _transfer(truth, images, SAMPLES[[1, 4]], brdf=Brdf(), method="hybrid")  # no lobe in the recovery
+    torch.testing.assert_close(out, images[[1, 4]], atol=2e-3, rtol=0)
+    between = SAMPLES[[0, 2]] * 0.5 + SAMPLES[[3, 5]] * 0.5
+    halves = [_transfer(truth, images, between, brdf=Brdf(), method=m) for m in ("transfer", "residual")]
+    torch.testing.assert_close(_transfer(truth, images, between, brdf=Brdf(), method="hybrid"), sum(halves) / 2)
