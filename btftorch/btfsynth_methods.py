@@ -18,8 +18,9 @@ For each target configuration C1 (the paper's step 4, after Liu, Yu & Shum 2001)
 Baselines of the same group: ``nearest`` (the warped nearest sample), ``blend`` (the
 weighted warped references, no template) and ``render`` (the recovered height and albedo
 rendered with the fitted BRDF); and the methods that register the samples through the
-recovered geometry, ``transfer``, ``residual`` and their mean ``hybrid`` (:mod:`btftorch.transfer`). Which method a
-job uses is chosen in :mod:`btftorch.btfsynth` (the stage).
+recovered geometry, ``transfer``, ``residual`` and their mean ``hybrid``
+(:mod:`btftorch.transfer`). Which method a job uses is chosen in :mod:`btftorch.btfsynth`
+(the stage).
 """
 
 from __future__ import annotations

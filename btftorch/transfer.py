@@ -32,8 +32,10 @@ averaged away, and far from every sample the residual goes to 0 and the result t
 A narrow bump at distance 0 (:data:`EXACT_SCALE`) reproduces a captured sample.
 Measured against the independent truth (BENCHMARKS.md, issue 18, with the clear coat and the
 bounce in the model): above the render on all 8 entries, where the nearest-sample transfer
-fell up to 9 dB below it. btfsynth.method=hybrid is the mean of the two, the object captures' default:
-on the RTI captures their errors are partly independent (BENCHMARKS.md, "Kriged residuals").
+fell up to 9 dB below it.
+
+btfsynth.method=hybrid is the mean of the two, the object captures' default: on the RTI
+captures their errors are partly independent (BENCHMARKS.md, "Kriged residuals").
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ RATIO_FLOOR = 0.2
 #: The scale of :func:`residual`'s kernel, in units of the samples' spacing (the median
 #: distance from a sample to its nearest other): measured on the oracle entries and the RTI
 #: captures from 8 and 16 lights, where the best fixed scale halved with the spacing
-#: (BENCHMARKS.md, "Kriged residuals"; 1.5-2 there, 1 keeps one sample's noise).
+#: (BENCHMARKS.md, "Kriged residuals": 1-2.5 spacings within 0.4 dB of the best there).
 KRIGING_SPACINGS = 1.5
 #: The kriging's nugget (the samples' noise over the kernel's variance): 0.1 on both the
 #: path-traced oracle entries (0.3 best there) and the RTI captures (0.01-0.1 best).
