@@ -25,6 +25,7 @@ recovered geometry, ``transfer``, ``residual`` and their mean ``hybrid``
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Iterator
 
@@ -40,9 +41,11 @@ from .photometric import near_light_ratio
 from .progress import Progress
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
 from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
-from .transfer import coverage_of, residual, samples, transfer, transfer_weights
+from .transfer import KRIGING_NOISE, choose_nugget, coverage_of, residual, samples, transfer, transfer_weights
 
 __all__ = ["METHODS", "MODELLED", "MODES", "REGISTERED", "SHADINGS", "shade_by_template", "synthesize_btf"]
+
+log = logging.getLogger(__name__)
 
 METHODS = ("blockcopy", "nearest", "blend", "render", "transfer", "residual", "hybrid")
 #: The methods that register the captured samples through the recovered geometry.
@@ -297,6 +300,10 @@ def _batches(
     known = None
     if method in REGISTERED:  # the model at every sample and what is read of it, once
         known = samples(images, modelled(sample_configs.to(torch.float32)), sample_configs)
+    nugget = KRIGING_NOISE
+    if method in ("residual", "hybrid"):
+        nugget = choose_nugget(known, periodic=periodic)
+        log.info("btfsynth: the residual's kriging nugget %g, chosen by its samples' leave-one-out", nugget)
     # The targets' lights recur across batches (every view of ubo81 has the same 81): their
     # shadow fields are kept for the job, counted over all of its configurations.
     fields = None if height is None else ShadowFields(height, planned=planned.to(torch.float32), boundary=boundary)
@@ -322,7 +329,8 @@ def _batches(
                 if method in ("residual", "hybrid"):
                     # every sample is a reference: its distance in the order of the samples
                     order = refs.index[index].argsort(dim=1)
-                    parts.append(residual(made, refs.distance[index].gather(1, order), known, periodic=periodic))
+                    distance = refs.distance[index].gather(1, order)
+                    parts.append(residual(made, distance, known, periodic=periodic, noise=nugget))
                 # hybrid: the mean of the two, whose errors on real captures are partly independent
                 yield index, sum(parts) / len(parts)
             continue

@@ -41,6 +41,7 @@ captures their errors are partly independent (BENCHMARKS.md, "Kriged residuals")
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import torch
@@ -63,9 +64,15 @@ RATIO_FLOOR = 0.2
 #: captures from 8 and 16 lights, where the best fixed scale halved with the spacing
 #: (BENCHMARKS.md, "Kriged residuals": 1-2.5 spacings within 0.4 dB of the best there).
 KRIGING_SPACINGS = 1.5
-#: The kriging's nugget (the samples' noise over the kernel's variance): 0.1 on both the
-#: path-traced oracle entries (0.3 best there) and the RTI captures (0.01-0.1 best).
+#: The kriging's nugget (the samples' noise over the kernel's variance) where too few samples
+#: choose one (:func:`choose_nugget`): 0.1, good on both the path-traced oracle entries (0.3
+#: best there) and the RTI captures (0.01-0.1 best).
 KRIGING_NOISE = 0.1
+#: The nuggets :func:`choose_nugget` tries: from a real capture's consistent residual to the
+#: noise of samples whose model is exact (our own noisy synthetic tiles: 1 and more).
+KRIGING_NUGGETS = (0.03, 0.1, 0.3, 1.0, 3.0)
+#: Surface points per sample of :func:`choose_nugget`'s leave-one-out (a stride beyond).
+LEAVE_ONE_OUT_TEXELS = 32768
 #: The bump that makes a captured configuration its own sample: exp(-(d / EXACT_SCALE)^2),
 #: too narrow to reach any other configuration of ubo81.
 EXACT_SCALE = 0.02
@@ -251,18 +258,69 @@ def kriging_weights(
     return (weights + bump - bump @ at_samples).to(distance.dtype)
 
 
+def _kriged(weights: torch.Tensor, lookups: Iterator[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """The kriged residual (b, C, P) from weights (b, N) and, sample by sample (memory: one
+    sample's lookups at a time), its visibility (b, P) and residual (b, C, P) at the points.
+    A sample that does not see a point lends its weight to the mean residual of those that do:
+    a residual all samples share arrives whole, whichever of them see the point."""
+    seen = local = local_weight = unseen = 0.0
+    for j, (visible, difference) in enumerate(lookups):
+        weight = weights[:, j, None]
+        seen = seen + (weight * visible)[:, None] * difference
+        local = local + (weight.abs() * visible)[:, None] * difference
+        local_weight = local_weight + weight.abs() * visible
+        unseen = unseen + weight * (1 - visible)
+    return seen + unseen[:, None] * local / local_weight.clamp_min(1e-6)[:, None]
+
+
+def choose_nugget(known: Samples, *, periodic: bool = True) -> float:
+    """The nugget of :func:`residual`'s kriging (the samples' noise over the residual's
+    variance) among :data:`KRIGING_NUGGETS`: the one whose kriging predicts each sample's
+    residual best from the others (leave-one-out, every other sample registered to the
+    sample's own surface points, at most :data:`LEAVE_ONE_OUT_TEXELS` of them). Noisy samples
+    of an exact model want a large one, a real capture's consistent residual a small one
+    (BENCHMARKS.md, "Kriged residuals"). Fewer than 3 samples: :data:`KRIGING_NOISE`."""
+    n, h, w, width = known.fields.shape
+    if n < 3:
+        return KRIGING_NOISE
+    c = (width - 3) // 2
+    among = known.among.double()
+    scale = KRIGING_SPACINGS * spacing(among)
+    gram = torch.exp(-among.square() / (2 * scale**2))
+    stride = max(1, math.ceil(math.sqrt(h * w / LEAVE_ONE_OUT_TEXELS)))
+    errors = torch.zeros(len(KRIGING_NUGGETS), dtype=torch.float64, device=among.device)
+    for i in range(n):
+        own = known.fields[i, ::stride, ::stride].reshape(-1, width).T  # (2C + 3, P)
+        others = torch.tensor([j for j in range(n) if j != i], device=among.device)
+        sub, eye = gram[others][:, others], torch.eye(n - 1, dtype=gram.dtype, device=gram.device)
+        weights = torch.stack([torch.linalg.solve(sub + nugget * eye, gram[others, i]) for nugget in KRIGING_NUGGETS])
+
+        def lookups(point: torch.Tensor, others: torch.Tensor = others):
+            for j in others.tolist():
+                ref = torch.tensor([j], device=others.device)
+                captured, modelled, visible = _registered(
+                    known.fields, point, known.views[ref], ref, c, periodic=periodic
+                )
+                yield visible, captured - modelled
+
+        predicted = _kriged(weights.to(torch.float32), lookups(own[2 * c :][None]))
+        errors += (predicted - (own[:c] - own[c : 2 * c])[None]).double().square().sum((1, 2))
+    return KRIGING_NUGGETS[int(errors.argmin())]
+
+
 def residual(
     target: RenderResult,
     distance: torch.Tensor,
     known: Samples,
     *,
     periodic: bool = True,
+    noise: float = KRIGING_NOISE,
 ) -> torch.Tensor:
     """Images (b, C, H, W) at b targets: the model at the targets plus the captured samples'
     registered residuals (captured - model at the point each output pixel sees), kriged over
     all N samples (:func:`kriging_weights`, scale :data:`KRIGING_SPACINGS` x the samples'
-    :func:`spacing`); a sample that does not see a point lends its weight there to the
-    visible samples' mean residual.
+    :func:`spacing`, nugget `noise`: the job's :func:`choose_nugget`); a sample that does not
+    see a point lends its weight there to the visible samples' mean residual.
 
     target: the model at the targets (images, hits); distance (b, N): each target's
     configuration distance to every sample; known: the job's captured samples (:func:`samples`).
@@ -271,25 +329,17 @@ def residual(
     n = known.fields.shape[0]
     point = target.hit.reshape(b, 3, -1)
     among = known.among.to(distance.device)
-    weights = kriging_weights(distance, among, scale=KRIGING_SPACINGS * spacing(among)).to(torch.float32)
-    seen = torch.zeros(b, c, h * w, device=distance.device)
-    local = torch.zeros(b, c, h * w, device=distance.device)
-    local_weight = torch.zeros(b, h * w, device=distance.device)
-    unseen = torch.zeros(b, h * w, device=distance.device)
+    weights = kriging_weights(distance, among, scale=KRIGING_SPACINGS * spacing(among), noise=noise)
     same = torch.unique(point.reshape(b, -1), dim=0, return_inverse=True)[1]
     first = same.new_zeros(int(same.max()) + 1).scatter_(0, same, torch.arange(b, device=same.device))
-    # Sample by sample (memory: one sample's lookups at a time), each distinct point set once.
-    for j in range(n):
-        ref = torch.full_like(first, j)
-        captured, modelled, visible = _registered(
-            known.fields, point[first], known.views[ref], ref, c, periodic=periodic
-        )
-        visible, difference = visible[same], (captured - modelled)[same]
-        seen += (weights[:, j, None] * visible)[:, None] * difference
-        local += (weights[:, j, None].abs() * visible)[:, None] * difference
-        local_weight += weights[:, j, None].abs() * visible
-        unseen += weights[:, j, None] * (1 - visible)
-    # A sample that does not see the point lends its weight to the mean residual of those that
-    # do: a residual all samples share arrives whole, whichever of them see the point.
-    estimate = seen + unseen[:, None] * local / local_weight.clamp_min(1e-6)[:, None]
+
+    def lookups():  # each distinct point set once
+        for j in range(n):
+            ref = torch.full_like(first, j)
+            captured, modelled, visible = _registered(
+                known.fields, point[first], known.views[ref], ref, c, periodic=periodic
+            )
+            yield visible[same], (captured - modelled)[same]
+
+    estimate = _kriged(weights.to(torch.float32), lookups())
     return (target.images.reshape(b, c, -1) + estimate).reshape(b, c, h, w)

@@ -124,7 +124,7 @@ TARGETS = torch.deg2rad(
     [
         ("transfer", 5791.752476983275, [0.8117, 0.419392, 0.346489, 1.065374]),
         # the kriged residual's values (its weights replaced the averaged ones after the reuse)
-        ("residual", 6137.512641739653, [0.88683, 0.397815, 0.520202, 1.128827]),
+        ("residual", 5560.8418849520385, [0.794073, 0.447077, 0.389129, 0.832166]),
     ],
 )
 def test_the_registered_methods_give_the_values_before_the_reuse(method, total, pixel):

@@ -128,13 +128,17 @@ def test_the_residual_carries_what_every_sample_shows_the_model_misses():
     # samples gets 0.05 times the kriging's total weight there, wherever some sample sees the
     # point, whichever samples those are
     truth = _material()
-    model = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf).images
+    rendered = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf)
+    model = rendered.images
+    nugget = transfer.choose_nugget(transfer.samples(model + 0.05, rendered, SAMPLES))
+    assert nugget == min(transfer.KRIGING_NUGGETS)  # a residual every sample shares: trust them
     between = SAMPLES[[0, 2]] * 0.5 + SAMPLES[[3, 5]] * 0.5
     out = _residual(truth, model + 0.05, between)
     made = render(truth.height, truth.albedo, between.float(), brdf=truth.brdf)
     among = geometry.config_distance(SAMPLES, SAMPLES)
     scale = transfer.KRIGING_SPACINGS * transfer.spacing(among)
-    total = transfer.kriging_weights(geometry.config_distance(between, SAMPLES), among, scale=scale).sum(1)
+    weights = transfer.kriging_weights(geometry.config_distance(between, SAMPLES), among, scale=scale, noise=nugget)
+    total = weights.sum(1)
     assert (0.5 < total).all() and (total < 1.2).all(), total
     added = out - made.images
     torch.testing.assert_close(added.median(3).values.median(2).values[:, 0], 0.05 * total.float(), atol=1e-5, rtol=0)
@@ -143,7 +147,7 @@ def test_the_residual_carries_what_every_sample_shows_the_model_misses():
     far = _configs([[85, 0, 85, 180]])
     lone = _residual(truth, model + 0.05, far)
     rendered = render(truth.height, truth.albedo, far.float(), brdf=truth.brdf).images
-    fading = transfer.kriging_weights(geometry.config_distance(far, SAMPLES), among, scale=scale).sum(1)
+    fading = transfer.kriging_weights(geometry.config_distance(far, SAMPLES), among, scale=scale, noise=nugget).sum(1)
     assert fading < 0.5 * total.min()
     assert ((lone - rendered) - 0.05 * fading.float()).abs().quantile(0.9) < 1e-5
 
@@ -189,3 +193,18 @@ def test_the_hybrid_reproduces_a_captured_sample_and_lies_between_its_halves():
     between = SAMPLES[[0, 2]] * 0.5 + SAMPLES[[3, 5]] * 0.5
     halves = [_transfer(truth, images, between, brdf=Brdf(), method=m) for m in ("transfer", "residual")]
     torch.testing.assert_close(_transfer(truth, images, between, brdf=Brdf(), method="hybrid"), sum(halves) / 2)
+
+
+def test_the_nugget_follows_the_samples_noise():
+    # Each sample's residual its own noise, shared by none: the largest nugget (predict 0).
+    truth = _material()
+    rendered = render(truth.height, truth.albedo, SAMPLES.float(), brdf=truth.brdf)
+    noise = 0.05 * torch.randn(rendered.images.shape, generator=torch.Generator().manual_seed(0))
+    assert transfer.choose_nugget(transfer.samples(rendered.images + noise, rendered, SAMPLES)) == max(
+        transfer.KRIGING_NUGGETS
+    )
+    # Too few samples to leave one out: the default.
+    two = transfer.samples(
+        rendered.images[:2], rendered._replace(images=rendered.images[:2], hit=rendered.hit[:2]), SAMPLES[:2]
+    )
+    assert transfer.choose_nugget(two) == transfer.KRIGING_NOISE
