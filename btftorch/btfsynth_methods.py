@@ -300,8 +300,11 @@ def _batches(
     known = None
     if method in REGISTERED:  # the model at every sample and what is read of it, once
         known = samples(images, modelled(sample_configs.to(torch.float32)), sample_configs)
+    # The residual's nugget: chosen on a tile, whose samples' noise varies from none to the
+    # synthetic suite's; fixed on an object capture (not periodic), whose sparse dome makes the
+    # leave-one-out an extrapolation (RTI item1 from 8 lights: it chose 3, 1.6 dB below 0.1).
     nugget = KRIGING_NOISE
-    if method in ("residual", "hybrid"):
+    if method in ("residual", "hybrid") and periodic:
         nugget = choose_nugget(known, periodic=periodic)
         log.info("btfsynth: the residual's kriging nugget %g, chosen by its samples' leave-one-out", nugget)
     # The targets' lights recur across batches (every view of ubo81 has the same 81): their
