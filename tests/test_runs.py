@@ -221,10 +221,8 @@ def test_developers_still_get_the_traceback_with_hydra_full_error(tmp_path):
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
     log = tmp_path / "out.txt"
-    # The whole of ubo81: a job long enough (its BTF alone takes many seconds) that the signal
-    # lands inside it even when a loaded machine is slow to see the log line.
     proc = _start(
-        log, lambda: "stage dataset" in log.read_text(), *FAST, "configs=ubo81", f"hydra.run.dir={tmp_path / 'run'}"
+        log, lambda: "stage dataset" in log.read_text(), *FAST, "configs=ubo81:27", f"hydra.run.dir={tmp_path / 'run'}"
     )
     time.sleep(0.3)  # into the stage (its renders take a second)
     proc.send_signal(signal.SIGINT)
