@@ -47,7 +47,14 @@ def _cli(*args, **popen):
 def _start(log: Path, ready, *args) -> subprocess.Popen:
     """A run of the command, once `ready()` (or once it has ended); its output goes to `log`."""
     with log.open("w") as fh:
-        proc = _cli(*args, stdout=fh, stderr=subprocess.STDOUT)
+        # SIGINT as a terminal gives it: a suite started in the background (`cmd &`) ignores
+        # SIGINT, its children inherit that, and Python then installs no Ctrl-C handler.
+        proc = _cli(
+            *args,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
     while not ready() and proc.poll() is None:
         time.sleep(0.005)
     return proc
