@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from . import __version__, hfs, hfs_solver
-from .btfsynth_methods import MODELLED, REGISTERED, synthesize_btf
+from .btfsynth_methods import NEEDS_HEIGHT, REGISTERED, synthesize_btf
 from .config import BtfsynthConfig, SolverConfig
 from .configsets import auto_holdout, holdout_split, parse_configs
 from .conventions import to_device
@@ -333,9 +333,7 @@ def run(
     figures["method"], figures["shading"] = method, shading
     if todo.any():
         positions = todo.nonzero().squeeze(1)
-        pixels = (
-            math.prod(height.shape) if method == "blockcopy" or method in MODELLED else samples.images[0, 0].numel()
-        )
+        pixels = math.prod(height.shape) if method in NEEDS_HEIGHT else samples.images[0, 0].numel()
         disk = int(todo.sum()) * samples.images.shape[1] * pixels * (2 if bc.half else 4)  # bytes: half or float32
         log.info("btfsynth: %d images by %s/%s, about %.2f GB on disk", int(todo.sum()), method, shading, disk / 1e9)
 
@@ -360,7 +358,7 @@ def run(
     elapsed = time.perf_counter() - t0
     figures["time_synthesis_s"] = elapsed
     figures["time_per_image_s"] = elapsed / max(1, int(todo.sum()))
-    size = tuple(height.shape) if method == "blockcopy" or method in MODELLED else tuple(samples.images.shape[-2:])
+    size = tuple(height.shape) if method in NEEDS_HEIGHT else tuple(samples.images.shape[-2:])
     return BtfsynthOutputs(names, wanted, bc.mode, method, shading, options, (samples.images.shape[1], *size), figures)
 
 

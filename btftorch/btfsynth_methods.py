@@ -43,7 +43,16 @@ from .references import References, canonical_configs, check_coverage, check_tar
 from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
 from .transfer import KRIGING_NOISE, choose_nugget, coverage_of, residual, samples, transfer, transfer_weights
 
-__all__ = ["METHODS", "MODELLED", "MODES", "REGISTERED", "SHADINGS", "shade_by_template", "synthesize_btf"]
+__all__ = [
+    "METHODS",
+    "MODELLED",
+    "MODES",
+    "NEEDS_HEIGHT",
+    "REGISTERED",
+    "SHADINGS",
+    "shade_by_template",
+    "synthesize_btf",
+]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +62,9 @@ REGISTERED = ("transfer", "residual", "hybrid")
 #: The methods whose images are renders of the recovery (height, albedo, lobe), alone or with
 #: the registered samples.
 MODELLED = ("render", *REGISTERED)
+#: The methods that make the BTF at the height map's size: block copying (its template) and
+#: the modelled ones.
+NEEDS_HEIGHT = ("blockcopy", *MODELLED)
 MODES = ("reconstruct", "synthesize")
 SHADINGS = ("template", "reference")
 
@@ -166,7 +178,7 @@ def synthesize_btf(
         )
     check_targets(targets)
     n, c, h, w = images.shape
-    needs_height = method == "blockcopy" or method in MODELLED
+    needs_height = method in NEEDS_HEIGHT
     registered = method in REGISTERED
     if needs_height and height is None:
         raise BtfInputError(f"btfsynth.method={method} needs a height map (run the hfs stage first)")
