@@ -4,7 +4,6 @@ The numbered cases are those of issue 15: 1 another run's folder, 2 changed inpu
 3 a kill during a run; 6 and 7 the command's exit statuses and a multirun's failures.
 """
 
-import contextlib
 import json
 import logging
 import os
@@ -233,14 +232,8 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
         log, lambda: "stage dataset" in log.read_text(), *FAST, "configs=ubo81:27", f"hydra.run.dir={tmp_path / 'run'}"
     )
     time.sleep(0.3)  # into the stage (its renders take a second)
-    # A first SIGINT early in the dataset stage is sometimes lost (in CI, with another test
-    # process beside it: the job ran to the end): a user presses Ctrl-C again. Each press gets
-    # 3 s to end the job, more than the interrupted job's own clean-up takes.
-    for _ in range(40):
-        proc.send_signal(signal.SIGINT)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=3)
-            break
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
     rest = log.read_text()
     assert proc.returncode == 130, rest
     assert rest.strip().splitlines()[-1] == "btftorch: interrupted" and "Traceback" not in rest
