@@ -207,6 +207,7 @@ def choose_method(
         "normals": fit.normals,
         "interreflection": fit.interreflection,
         "light_distance": fit.light_distance,
+        "response": fit.response,
         "periodic": periodic,
     }
     candidates = OBJECT_CANDIDATES if capture == "object" else AUTO_CANDIDATES
@@ -288,6 +289,7 @@ def run(
         normals=recovered.normals if bc.mode == "reconstruct" else None,
         interreflection=recovered.interreflection,
         light_distance=recovered.light_distance if bc.mode == "reconstruct" else math.inf,
+        response=recovered.response,
         isotropic=inputs.isotropic,
         periodic=periodic,
         **synthesis_options(bc),

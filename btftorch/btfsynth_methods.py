@@ -120,6 +120,7 @@ def synthesize_btf(
     planned: torch.Tensor | None = None,
     interreflection: float = 0.0,
     light_distance: float = math.inf,
+    response: float = 1.0,
 ) -> tuple[torch.Tensor, References, list[str]]:
     """BTF images (M, C, H, W) at targets (M, 4) radians from rectified samples.
 
@@ -159,6 +160,9 @@ def synthesize_btf(
     recovery's, :func:`btftorch.hfs.with_interreflection`); 0: direct light only.
     light_distance: texels from the image centre to the lights of those renders (an object
     capture's, the recovery's; :func:`btftorch.photometric.near_light_ratio`); inf: distant.
+    response: the exponent of the values the recovery modelled (its albedo's space,
+    :func:`btftorch.photometric.choose_response`): every method works on the samples raised
+    to it, and what it makes is raised to 1 / response, back to the samples' values.
     Returns the images, the references chosen (for the canonical targets under the
     economy) and the warnings (e.g. targets far from every sample).
     """
@@ -196,7 +200,15 @@ def synthesize_btf(
         )
     if method in MODELLED and albedo is None:
         raise BtfInputError(f"btfsynth.method={method} needs the recovered albedo (run the hfs stage first)")
+    if not response > 0:
+        raise BtfInputError(f"response must be a positive exponent, got {response}")
     size = tuple(height.shape) if needs_height else (h, w)
+
+    def back(made: torch.Tensor) -> torch.Tensor:
+        return made if response == 1 else made.clamp_min(0) ** (1 / response)
+
+    if response != 1:
+        images = images.clamp_min(0) ** response
     if mode == "synthesize":
         search_radius = None  # a new surface's texels have no place in the samples: search them all
     made, planned = targets, targets if planned is None else planned
@@ -238,6 +250,8 @@ def synthesize_btf(
     keep = write is None or economy
     out = torch.empty(len(made) if keep else 0, c, *size, device=images.device)
     for index, result in batches:
+        if not economy:
+            result = back(result)
         if keep:
             out[index] = result
         else:
@@ -247,7 +261,7 @@ def synthesize_btf(
         full = torch.empty(0 if write else len(targets), c, *size, device=images.device)
         for start in range(0, len(targets), batch):
             index = torch.arange(start, min(start + batch, len(targets)), device=targets.device)
-            turned = warp_reference(out[inverse[index]], rotation[index], mirrored[index], periodic=periodic)
+            turned = back(warp_reference(out[inverse[index]], rotation[index], mirrored[index], periodic=periodic))
             if write:
                 write(index, turned)
             else:

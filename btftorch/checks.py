@@ -135,6 +135,17 @@ def _light_distance(key: str, value) -> list[str]:
     return [f"{key} must be auto, inf or a positive number of texels, got {value!r}"]
 
 
+def _response(key: str, value) -> list[str]:
+    """auto or an exponent in (0, 2] (a string from the config, or a number)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if value == "auto" or 0 < number <= 2:
+        return []
+    return [f"{key} must be auto or an exponent above 0 and at most 2, got {value!r}"]
+
+
 def _flag(key: str, value, *, optional: bool = False) -> list[str]:
     if isinstance(value, bool) or (optional and value is None):
         return []
@@ -163,6 +174,7 @@ def _ranges(cfg: Config) -> list[str]:
     p += _choice("solver.specular", sc.specular, schemas.SpecularMode)
     p += _number("solver.trim", sc.trim, 0, 0.5, high_open=True)
     p += _light_distance("solver.light_distance", sc.light_distance)
+    p += _response("solver.response", sc.response)
     for key in ("levels", "stages", "history", "line_search_evals"):
         p += _integer(f"solver.{key}", getattr(sc, key), 1)
     p += _integer("solver.max_iter", sc.max_iter, 0)

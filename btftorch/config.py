@@ -283,6 +283,11 @@ class SolverConfig(HfsOptions):
     btftorch.photometric.choose_light_distance, distant unless it clearly fits better; otherwise
     distant) | inf (distant, as the calibration file says) | a number. Height from shading
     models distant lights.
+    response: the exponent the per-pixel solver raises the decoded values to before modelling
+    them (the btfsynth stage maps what it makes back): auto (photometric on an object capture
+    whose files were display-encoded, JPEG or PNG decoded by the sRGB curve: the exponent its
+    samples say best, btftorch.photometric.choose_response, 1 unless it clearly fits better;
+    otherwise 1) | a number (1: the values as decoded).
     """
 
     init: HfsInit = HfsInit.baseline
@@ -292,6 +297,7 @@ class SolverConfig(HfsOptions):
     heldout: int = 16
     interreflection: bool = True
     light_distance: str = "auto"
+    response: str = "auto"
 
 
 @dataclass

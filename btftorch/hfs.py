@@ -42,7 +42,7 @@ from .io import (
     write_normal_maps,
 )
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
-from .photometric import choose_light_distance, light_matrix, photometric_stereo
+from .photometric import choose_light_distance, choose_response, light_matrix, photometric_stereo
 from .render import render
 from .samplesets import SampleSet
 from .viz import (
@@ -148,19 +148,22 @@ def solver_method(sc: SolverConfig, capture: str) -> str:
 
 
 def per_pixel(
-    samples: SampleSet, *, trim: float, periodic: bool, light_distance: float = math.inf
+    samples: SampleSet, *, trim: float, periodic: bool, light_distance: float = math.inf, response: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(height, albedo, normals) by per-pixel photometric stereo leaving out each pixel's
     `trim` share of darkest and of brightest samples, the normals integrated (Frankot-
     Chellappa on a tile, a free boundary inside the mask otherwise); height zero-mean (over
     the mask); outside the mask everything is zero. light_distance: texels from the image
-    centre to the lights (inf: distant; :func:`btftorch.geometry.light_vectors`)."""
+    centre to the lights (inf: distant; :func:`btftorch.geometry.light_vectors`); response:
+    the exponent the values are raised to first (the albedo is in that space)."""
     if (samples.configs[:, 2] > 0).any():
         log.warning("per-pixel photometric stereo treats every sample as seen from the normal (theta_v = 0)")
     lights = light_vectors(light_matrix(samples.configs), tuple(samples.images.shape[-2:]), light_distance)
-    normals, albedo = photometric_stereo(
-        samples.images, lights, samples.light_intensity, drop_dark=trim, drop_bright=trim
-    )
+    images, intensity = samples.images, samples.light_intensity
+    if response != 1:
+        images = images.clamp_min(0) ** response
+        intensity = None if intensity is None else intensity**response
+    normals, albedo = photometric_stereo(images, lights, intensity, drop_dark=trim, drop_bright=trim)
     if samples.mask is not None:
         # Not data: zero, as measured normal maps leave the background (DiLiGenT).
         normals, albedo = normals * samples.mask, albedo * samples.mask
@@ -186,6 +189,8 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
     periodic = capture != "object"
     if method == "hfs" and sc.light_distance not in ("auto", "inf"):
         log.warning("solver.light_distance=%s: height from shading models distant lights", sc.light_distance)
+    if method == "hfs" and sc.response != "auto" and float(sc.response) != 1:
+        log.warning("solver.response=%s: height from shading models the values as decoded", sc.response)
     if method == "hfs":
         result = solve(
             samples.images,
@@ -204,8 +209,15 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
         trim = sc.trim if method == "photometric" else 0.0
         # The baseline is plain least squares under the calibrated lights unless told otherwise.
         setting = "inf" if method == "baseline" and sc.light_distance == "auto" else sc.light_distance
-        distance = light_distance(samples, setting, capture=capture) if like is None else like.light_distance
-        height, albedo, normals = per_pixel(samples, trim=trim, periodic=periodic, light_distance=distance)
+        # The baseline takes the values as decoded, as a user's least squares would.
+        response = "1" if method == "baseline" else sc.response
+        if like is None:
+            distance, exponent = light_model(samples, setting, response, capture=capture)
+        else:
+            distance, exponent = like.light_distance, like.response
+        height, albedo, normals = per_pixel(
+            samples, trim=trim, periodic=periodic, light_distance=distance, response=exponent
+        )
         return HfsResult(
             height=height,
             albedo=albedo,
@@ -213,32 +225,56 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
             periodic=periodic,
             method=method,
             light_distance=distance,
+            response=exponent,
         )
     raise BtfInputError(f"solver.method must be auto, hfs, photometric or baseline; got '{sc.method}'")
 
 
-def light_distance(samples: SampleSet, setting: str, *, capture: str) -> float:
-    """The lights' distance (texels from the image centre; inf: distant) that
-    solver.light_distance (auto, inf or a number) gives the samples of a capture: under auto
-    an object capture's is chosen by its samples (:func:`btftorch.photometric.choose_light_distance`),
-    a tile's lights are distant."""
-    if setting == "auto":
-        if capture != "object":
-            return math.inf
-        images = samples.images
-        if samples.light_intensity is not None:
-            images = images / samples.light_intensity[:, :, None, None].to(images).clamp_min(1e-12)
-        distance, errors = choose_light_distance(images, light_matrix(samples.configs), mask=samples.mask)
+def light_model(samples: SampleSet, distance: str, response: str, *, capture: str) -> tuple[float, float]:
+    """The lights' distance (texels from the image centre; inf: distant) and the exponent of the
+    values (1: as decoded) that solver.light_distance (auto, inf or a number) and
+    solver.response (auto or a number) give the samples of a capture. Under auto an object
+    capture's distance is chosen by its samples (:func:`btftorch.photometric.choose_light_distance`),
+    and so is its exponent where its files were display-encoded (meta["display_encoded"] of
+    :func:`btftorch.samplesets.read_sampleset`; :func:`btftorch.photometric.choose_response`),
+    the two together; a tile's lights are distant and its values as decoded."""
+    fixed_distance = None  # chosen by the samples
+    if distance != "auto" or capture != "object":
+        fixed_distance = math.inf if distance == "auto" else float(distance)
+    chooses_response = response == "auto" and capture == "object" and bool(samples.meta.get("display_encoded"))
+    if fixed_distance is not None and not chooses_response:
+        return fixed_distance, 1.0 if response == "auto" else float(response)
+    images = samples.images
+    if samples.light_intensity is not None:
+        images = images / samples.light_intensity[:, :, None, None].to(images).clamp_min(1e-12)
+    lights, side = light_matrix(samples.configs), max(images.shape[-2:])
+    if chooses_response:
+        exponent, chosen, errors = choose_response(images, lights, mask=samples.mask, distance=fixed_distance)
         if errors:
-            side = max(images.shape[-2:])
             log.info(
-                "hfs: lights %s (solver.light_distance=auto: leave-one-out error %.3g, distant %.3g)",
-                "distant" if math.isinf(distance) else f"at {distance:.0f} texels ({distance / side:.1f} image sides)",
-                errors[distance],
-                errors[math.inf],
+                "hfs: values raised to %.2f (solver.response=auto, display-encoded files: leave-one-out error "
+                "%.3g, as decoded %.3g)",
+                exponent,
+                errors[exponent],
+                errors[1.0],
             )
-        return distance
-    return float(setting)
+        if fixed_distance is None:
+            log.info("hfs: lights %s (solver.light_distance=auto)", _distance_words(chosen, side))
+        return chosen, exponent
+    exponent = 1.0 if response == "auto" else float(response)
+    chosen, errors = choose_light_distance(images, lights, mask=samples.mask, response=exponent)
+    if errors:
+        log.info(
+            "hfs: lights %s (solver.light_distance=auto: leave-one-out error %.3g, distant %.3g)",
+            _distance_words(chosen, side),
+            errors[chosen],
+            errors[math.inf],
+        )
+    return chosen, exponent
+
+
+def _distance_words(distance: float, side: int) -> str:
+    return "distant" if math.isinf(distance) else f"at {distance:.0f} texels ({distance / side:.1f} image sides)"
 
 
 #: Above this side the log names the size-aware schedule (solver.fine_schedule_above_texels).
@@ -300,6 +336,7 @@ def run(
             "start": result.start,
             # JSON has no infinity: distant lights are null
             "light_distance": None if math.isinf(result.light_distance) else result.light_distance,
+            "response": result.response,
         },
     )
 
@@ -458,4 +495,5 @@ def load_outputs(run_dir: Path) -> HfsResult | None:
         interreflection=float(figures.get("interreflection", 0.0)),
         start=figures.get("start", ""),
         light_distance=math.inf if figures.get("light_distance") is None else float(figures["light_distance"]),
+        response=float(figures.get("response", 1.0)),
     )

@@ -95,7 +95,10 @@ class HfsResult:
     bounce of diffuse light the model includes (:func:`btftorch.hfs.with_interreflection`).
     start: the start the solve kept (baseline, robust or flat; "" where no solve made it).
     light_distance: texels from the image centre to the lights the recovery modelled (inf:
-    distant; :func:`btftorch.geometry.light_vectors`)."""
+    distant; :func:`btftorch.geometry.light_vectors`). response: the exponent the samples'
+    values were raised to before they were modelled (1: as decoded;
+    :func:`btftorch.photometric.choose_response`): the albedo is in that space, and so is
+    every render of the recovery until raised to 1 / response."""
 
     height: torch.Tensor
     albedo: torch.Tensor
@@ -111,6 +114,7 @@ class HfsResult:
     interreflection: float = 0.0
     start: str = ""
     light_distance: float = math.inf
+    response: float = 1.0
 
     def height_normals(self) -> torch.Tensor:
         """Unit normals (3, H, W) of the height (one-sided at a free border)."""

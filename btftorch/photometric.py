@@ -1,7 +1,8 @@
 """Per-pixel photometric stereo (Woodham 1980): normals and albedo from images under known
 lights, each pixel on its own, and the baseline height a user would pick from them (least
 squares, then Frankot-Chellappa integration); and the lights' distance an object capture's
-samples say (:func:`choose_light_distance`: a dome's lights are near).
+samples say (:func:`choose_light_distance`: a dome's lights are near), and the exponent its
+display-encoded files' tone curve asks for (:func:`choose_response`).
 """
 
 from __future__ import annotations
@@ -119,35 +120,40 @@ LIGHT_DISTANCE_TEXELS = 1 << 15
 LIGHT_DISTANCE_MIN_LIGHTS = 6
 
 
-def leave_one_out_error(images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None) -> float:
+def leave_one_out_error(
+    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None, response: float = 1.0
+) -> float:
     """The mean squared error of predicting each image (K, C, H, W) (channel mean) from the
     others by per-pixel least squares under lights (K, 3, H, W) (:func:`light_vectors`), after
     one least-squares gain per image (an exposure or a lamp's power is not the geometry), no
-    sample left out as an outlier; mask (H, W) bool: the pixels counted. Closed form: the
-    residual of the fit to all K, divided by 1 - its leverage."""
+    sample left out as an outlier; mask (H, W) bool: the pixels counted. response: the model
+    is fitted to the values raised to it, and its predictions raised to 1 / response are
+    compared with the values (:func:`choose_response`). Closed form: the residual of the fit
+    to all K, divided by 1 - its leverage."""
     k = images.shape[0]
     gray = images.mean(1).reshape(k, -1).double()
     a = lights.double().reshape(k, 3, -1)  # (K, 3, P)
     if mask is not None:
         a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
+    modelled = gray.clamp_min(0) ** response
     inverse = torch.linalg.inv(torch.einsum("kip,kjp->pij", a, a))  # (P, 3, 3)
-    fit = torch.einsum("pij,kjp,kp->ip", inverse, a, gray)  # (3, P)
-    residual = gray - torch.einsum("kip,ip->kp", a, fit)
+    fit = torch.einsum("pij,kjp,kp->ip", inverse, a, modelled)  # (3, P)
+    residual = modelled - torch.einsum("kip,ip->kp", a, fit)
     leverage = torch.einsum("kip,pij,kjp->kp", a, inverse, a)
-    predicted = gray - residual / (1 - leverage).clamp_min(1e-3)
+    predicted = (modelled - residual / (1 - leverage).clamp_min(1e-3)).clamp_min(0) ** (1 / response)
     gain = (predicted * gray).sum(1, keepdim=True) / predicted.square().sum(1, keepdim=True).clamp_min(1e-20)
     return float((gain * predicted - gray).square().mean())
 
 
 def choose_light_distance(
-    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None
+    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None, response: float = 1.0
 ) -> tuple[float, dict[float, float]]:
     """The distance (texels from the image centre) of an object capture's lights that its
     images (K, C, H, W) under unit lights (K, 3) say best: the one of LIGHT_DISTANCES (times the
     larger image side) of least :func:`leave_one_out_error`, where it beats distant lights by
     LIGHT_DISTANCE_GAIN and is not the nearest tried; inf (distant) otherwise or with fewer than
-    LIGHT_DISTANCE_MIN_LIGHTS.
-    Returns it and each tried distance's error."""
+    LIGHT_DISTANCE_MIN_LIGHTS; response: the exponent the model takes the values to
+    (:func:`leave_one_out_error`). Returns it and each tried distance's error."""
     k, _, h, w = images.shape
     if k < LIGHT_DISTANCE_MIN_LIGHTS:
         return math.inf, {}
@@ -159,7 +165,7 @@ def choose_light_distance(
     for factor in LIGHT_DISTANCES:
         field = light_vectors(lights, (h, w), factor * max(h, w))[every]
         errors[factor * max(h, w)] = leave_one_out_error(
-            images[every], field, mask=None if mask is None else mask[every]
+            images[every], field, mask=None if mask is None else mask[every], response=response
         )
     best = min(errors, key=errors.get)
     # An error still falling at the nearest distance tried locates no light: the lights' change
@@ -168,6 +174,56 @@ def choose_light_distance(
     located = best != LIGHT_DISTANCES[-1] * max(h, w)
     clearly = errors[best] < (1 - LIGHT_DISTANCE_GAIN) * errors[math.inf]
     return (best if located and clearly else math.inf), errors
+
+
+#: The exponents :func:`choose_response` tries. A display-encoded file (JPEG, an 8-bit PNG) is
+#: decoded by the sRGB curve, but the camera's tone curve is its own: the RTI domes' samples
+#: under their lights are most consistent (leave-one-out) at 0.4-0.65 (BENCHMARKS.md).
+RESPONSES = (1.0, 0.8, 0.65, 0.5, 0.4)
+#: An exponent other than 1 is taken only if it lowers the leave-one-out error by this share.
+RESPONSE_GAIN = 0.02
+
+
+def choose_response(
+    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None, distance: float | None = None
+) -> tuple[float, float, dict[float, float]]:
+    """The exponent p (one of RESPONSES) to which the decoded values of a display-encoded object
+    capture are raised before modelling them: the one under which per-pixel Lambertian least
+    squares predicts each sample from the others best, measured on the values themselves
+    (:func:`leave_one_out_error`, its predictions raised to 1 / p), where it beats 1 by
+    RESPONSE_GAIN. A radiometric self-calibration: a camera's tone curve is rarely the sRGB
+    curve its JPEGs are decoded by, and a power of the values absorbs the difference.
+    distance: the lights' (texels); None: chosen for each exponent (:func:`choose_light_distance`).
+    Returns (p, the lights' distance under it, each exponent's error); (1, the distance, {})
+    with fewer than LIGHT_DISTANCE_MIN_LIGHTS images.
+
+    >>> up = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8],
+    ...                    [0.0, -0.6, 0.8], [0.5, 0.5, 0.707]])
+    >>> normals = torch.nn.functional.normalize(torch.rand(3, 8, 8) * torch.tensor([0.6, 0.6, 1.0])[:, None, None]
+    ...                                         + torch.tensor([-0.3, -0.3, 1.0])[:, None, None], dim=0)
+    >>> lambert = torch.einsum("ki,ihw->khw", torch.nn.functional.normalize(up, dim=1), normals)[:, None]
+    >>> choose_response(lambert.clamp_min(0) ** 2, up, distance=math.inf)[0]  # a tone curve of 1/2
+    0.5
+    """
+    k, _, h, w = images.shape
+    if k < LIGHT_DISTANCE_MIN_LIGHTS:
+        return 1.0, math.inf if distance is None else distance, {}
+    stride = max(1, math.ceil(math.sqrt(h * w / LIGHT_DISTANCE_TEXELS)))
+    every = (..., slice(None, None, stride), slice(None, None, stride))
+    errors, distances = {}, {}
+    for response in RESPONSES:
+        if distance is None:
+            distances[response], tried = choose_light_distance(images, lights, mask=mask, response=response)
+            errors[response] = tried[distances[response]]
+        else:
+            field = light_vectors(lights, (h, w), distance)[every]
+            distances[response] = distance
+            errors[response] = leave_one_out_error(
+                images[every], field, mask=None if mask is None else mask[every], response=response
+            )
+    best = min(errors, key=errors.get)
+    chosen = best if errors[best] < (1 - RESPONSE_GAIN) * errors[1.0] else 1.0
+    return chosen, distances[chosen], errors
 
 
 def near_light_ratio(normals: torch.Tensor, lights: torch.Tensor, distance: float) -> torch.Tensor | None:

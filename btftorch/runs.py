@@ -301,6 +301,8 @@ def _hfs_line(solved: dict) -> str:
     parts = [f"{solved['method']}, {boundary} boundary, normals {normals}"]
     if solved.get("light_distance") is not None:
         parts[0] += f", lights {solved['light_distance']:.0f} texels away"
+    if solved.get("response", 1.0) != 1:
+        parts[0] += f", values raised to {solved['response']:g}"
     if "normal_mean_deg" in acc:
         parts.append(f"normal error mean {acc['normal_mean_deg']:.2f} deg, median {acc['normal_median_deg']:.2f} deg")
     if "height_normal_mean_deg" in acc:
@@ -359,8 +361,8 @@ def summary(metrics: dict, out: str | os.PathLike) -> list[str]:
     ...     "time_total_s": 2.0}, "run")[0]
     'hfs: photometric, free boundary, normals per pixel; normal error mean 15.20 deg, median 12.50 deg; 1.0 s'
     >>> summary({"stages": {"hfs": {"method": "photometric", "boundary": "free", "normals": "per pixel",
-    ...     "light_distance": 2776.0, "time_s": 0.9}}, "time_total_s": 2.0}, "run")[0]
-    'hfs: photometric, free boundary, normals per pixel, lights 2776 texels away; 0.9 s'
+    ...     "light_distance": 2776.0, "response": 0.5, "time_s": 0.9}}, "time_total_s": 2.0}, "run")[0]
+    'hfs: photometric, free boundary, normals per pixel, lights 2776 texels away, values raised to 0.5; 0.9 s'
     """
     out = Path(out)
     if "skipped" in metrics:

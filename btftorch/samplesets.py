@@ -51,6 +51,9 @@ from .io import (
 RESERVED_NAMES = (MASK_NAME, MANIFEST_NAME, HEIGHT_NAME, ALBEDO_NAME)
 SPACES = ("rectified", "camera")
 COLOR_SPACES = ("linear", "srgb")
+#: Files of these types hold display-encoded 8- or 16-bit values (decoded by the sRGB curve
+#: unless a manifest says linear): meta["display_encoded"] of :func:`read_sampleset`.
+DISPLAY_ENCODED_EXTS = (".jpg", ".jpeg", ".png")
 #: The largest pixel magnitude a sample set may hold (see the module docstring).
 PIXEL_MAX = HALF_MAX
 #: A light at most this far below the horizon (degrees) is taken as a calibration rounding.
@@ -445,7 +448,8 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
     Samples are in manifest order, otherwise sorted by relative path. PNG/JPEG/TIFF are
     decoded from sRGB unless the manifest says linear; EXR is linear. What is refused or
     clamped is in the module docstring; the warnings (lights clamped to the horizon) are
-    logged and listed in ``meta["read_warnings"]``.
+    logged and listed in ``meta["read_warnings"]``; ``meta["display_encoded"]`` is True where the
+    values were decoded by the sRGB curve (JPEG and PNG unless a manifest says linear).
     Returns a :class:`SampleSet`: images (N, C, H, W) float32, configs (N, 4) radians.
     """
     folder = Path(folder)
@@ -495,6 +499,10 @@ def read_sampleset(folder: str | os.PathLike, *, mask: str | os.PathLike | None 
             )
         images[i] = image
 
+    # Values decoded by the sRGB curve passed through a camera's tone curve, which is rarely
+    # that curve (btftorch.photometric.choose_response); linear files did not.
+    if srgb or (srgb is None and all(Path(e.file).suffix.lower() in DISPLAY_ENCODED_EXTS for e in entries)):
+        meta = {**meta, "display_encoded": True}
     lights = None
     if any(e.light is not None for e in entries):
         lights = torch.tensor([e.light or (1.0, 1.0, 1.0) for e in entries], dtype=torch.float32)

@@ -380,7 +380,10 @@ def run(
                 brdf=materials[which].brdf,
                 size=size,
             )
-            casts[key] = (geo.images, time.perf_counter() - t0)
+            # The truth is linear; a recovery's albedo is in its values' space (hfs response).
+            response = 1.0 if materials[which] is truth else recovered.response
+            images = geo.images if response == 1 else geo.images.clamp_min(0) ** (1 / response)
+            casts[key] = (images, time.perf_counter() - t0)
         return casts[key]
 
     # Today's BTF path traces the reference surface of the reference relief: kept as it was.
@@ -397,6 +400,7 @@ def run(
         shading=shading,
         isotropic=isotropic,
         periodic=True,
+        response=recovered.response,
         **btfsynth.synthesis_options(bc),
     )
 

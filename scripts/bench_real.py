@@ -87,6 +87,7 @@ RTI_FIELDS = [
     "pipeline_method",
     "solver",
     "light_distance",
+    "response",
     "samples_target_db",
     "samples_met",
     "worst_share",
@@ -335,11 +336,13 @@ def part_rti(args) -> list[dict]:
                 normals=rec.surface_normals(),
             ).images
             near = near_light_ratio(rec.surface_normals(), lights[held], rec.light_distance)
-            return images if near is None else images * near
+            images = images if near is None else images * near
+            return images.clamp_min(0) ** (1 / rec.response)
 
         predicted, t_render = timed(rendered)
         row = dict(base, method="render", **score(predicted, captured), time_s=t_rec + t_render)
         row.update(time_recover_s=t_rec, time_render_s=t_render, solver=rec.method, light_distance=rec.light_distance)
+        row.update(response=rec.response)
         mine.append(judged(row, 1.0))
         for registered in btfsynth_methods.REGISTERED:
             predicted, t_registered = timed(
@@ -352,6 +355,7 @@ def part_rti(args) -> list[dict]:
                     brdf=rec.brdf,
                     normals=rec.normals,
                     light_distance=rec.light_distance,
+                    response=rec.response,
                     method=registered,
                     periodic=False,
                     rotate=False,
@@ -359,7 +363,11 @@ def part_rti(args) -> list[dict]:
             )
             row = dict(base, method=registered, **score(predicted, captured), time_s=t_rec + t_registered)
             row.update(
-                time_recover_s=t_rec, time_render_s=t_registered, solver=rec.method, light_distance=rec.light_distance
+                time_recover_s=t_rec,
+                time_render_s=t_registered,
+                solver=rec.method,
+                light_distance=rec.light_distance,
+                response=rec.response,
             )
             mine.append(judged(row, 1.0))
             per_image.append(per_image_rows(item, registered, predicted, captured, lights[held], lights[chosen]))
@@ -384,6 +392,7 @@ def part_rti(args) -> list[dict]:
             ),
             solver=stages.get("hfs", {}).get("method"),
             light_distance=stages.get("hfs", {}).get("light_distance"),
+            response=stages.get("hfs", {}).get("response"),
         )
         mine.append(judged(row, 2.0))
         # Issue 18's target: the product's BTF (auto) 1 dB above the best of blend, render and PTM.

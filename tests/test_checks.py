@@ -127,6 +127,8 @@ def test_the_schema_module_loads_without_torch():
         (["solver.full_schedule_texels=4"], ["solver.full_schedule_texels", "4"]),
         (["solver.light_distance=near"], ["solver.light_distance", "near"]),
         (["solver.light_distance=-5"], ["solver.light_distance", "-5"]),
+        (["solver.response=0"], ["solver.response", "0"]),
+        (["solver.response=gamma"], ["solver.response", "gamma"]),
     ],
 )
 def test_bad_settings_are_refused_before_any_stage_naming_the_key(tmp_path, overrides, named):

@@ -94,8 +94,8 @@ def test_an_object_lit_by_a_dome_is_recovered_under_the_distance_its_samples_say
     assert distant.light_distance == math.inf and given.light_distance == 6.0 * SIDE
     errors = [angular_error(r.normals, _bumps()).mean() for r in (auto, distant, given)]
     assert errors[2] < 0.05 < errors[0] < 0.25 * errors[1]  # degrees; float32 acos rounds to 0.03
-    tile = hfs.light_distance(samples, "auto", capture="tile")
-    assert tile == math.inf  # a tile's lights are distant
+    tile = hfs.light_model(samples, "auto", "auto", capture="tile")
+    assert tile == (math.inf, 1.0)  # a tile's lights are distant, its values as decoded
 
 
 def test_the_render_of_a_near_lit_recovery_reproduces_its_samples():
