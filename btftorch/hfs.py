@@ -212,7 +212,7 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
         # The baseline takes the values as decoded, as a user's least squares would.
         response = "1" if method == "baseline" else sc.response
         if like is None:
-            distance, exponent = light_model(samples, setting, response, capture=capture)
+            distance, exponent = light_model(samples, setting, response, capture=capture, trim=trim)
         else:
             distance, exponent = like.light_distance, like.response
         height, albedo, normals = per_pixel(
@@ -230,14 +230,18 @@ def recover(samples: SampleSet, sc: SolverConfig, *, capture: str = "tile", like
     raise BtfInputError(f"solver.method must be auto, hfs, photometric or baseline; got '{sc.method}'")
 
 
-def light_model(samples: SampleSet, distance: str, response: str, *, capture: str) -> tuple[float, float]:
+def light_model(
+    samples: SampleSet, distance: str, response: str, *, capture: str, trim: float = 0.0
+) -> tuple[float, float]:
     """The lights' distance (texels from the image centre; inf: distant) and the exponent of the
     values (1: as decoded) that solver.light_distance (auto, inf or a number) and
     solver.response (auto or a number) give the samples of a capture. Under auto an object
     capture's distance is chosen by its samples (:func:`btftorch.photometric.choose_light_distance`),
     and so is its exponent where its files were display-encoded (meta["display_encoded"] of
     :func:`btftorch.samplesets.read_sampleset`; :func:`btftorch.photometric.choose_response`),
-    the two together; a tile's lights are distant and its values as decoded."""
+    the two together; a tile's lights are distant and its values as decoded. trim: the share of
+    each pixel's darkest and brightest samples the solver leaves out, left out of the exponent's
+    judgement too."""
     fixed_distance = None  # chosen by the samples
     if distance != "auto" or capture != "object":
         fixed_distance = math.inf if distance == "auto" else float(distance)
@@ -249,7 +253,9 @@ def light_model(samples: SampleSet, distance: str, response: str, *, capture: st
         images = images / samples.light_intensity[:, :, None, None].to(images).clamp_min(1e-12)
     lights, side = light_matrix(samples.configs), max(images.shape[-2:])
     if chooses_response:
-        exponent, chosen, errors = choose_response(images, lights, mask=samples.mask, distance=fixed_distance)
+        exponent, chosen, errors = choose_response(
+            images, lights, mask=samples.mask, distance=fixed_distance, trim=trim
+        )
         if errors:
             log.info(
                 "hfs: values raised to %.2f (solver.response=auto, display-encoded files: leave-one-out error "

@@ -121,28 +121,41 @@ LIGHT_DISTANCE_MIN_LIGHTS = 6
 
 
 def leave_one_out_error(
-    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None, response: float = 1.0
+    images: torch.Tensor,
+    lights: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    response: float = 1.0,
+    trim: float = 0.0,
 ) -> float:
     """The mean squared error of predicting each image (K, C, H, W) (channel mean) from the
     others by per-pixel least squares under lights (K, 3, H, W) (:func:`light_vectors`), after
-    one least-squares gain per image (an exposure or a lamp's power is not the geometry), no
-    sample left out as an outlier; mask (H, W) bool: the pixels counted. response: the model
-    is fitted to the values raised to it, and its predictions raised to 1 / response are
-    compared with the values (:func:`choose_response`). Closed form: the residual of the fit
-    to all K, divided by 1 - its leverage."""
+    one least-squares gain per image (an exposure or a lamp's power is not the geometry); mask
+    (H, W) bool: the pixels counted. response: the model is fitted to the values raised to it,
+    and its predictions raised to 1 / response are compared with the values
+    (:func:`choose_response`). trim: each pixel's share of darkest and of brightest samples left
+    out of the fit and of the error, as :func:`photometric_stereo`'s drop_dark / drop_bright
+    (at least 4 kept); 0: every sample counts. Closed form: the residual of the fit to the kept
+    samples, divided by 1 - its leverage."""
     k = images.shape[0]
     gray = images.mean(1).reshape(k, -1).double()
     a = lights.double().reshape(k, 3, -1)  # (K, 3, P)
     if mask is not None:
         a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
+    n_dark = min(int(trim * k), k - 4)
+    n_bright = min(int(trim * k), k - 4 - n_dark)
+    # A power keeps the order of the values: the kept samples are the same for every response.
+    rank = gray.argsort(0).argsort(0)
+    keep = ((rank >= n_dark) & (rank < k - n_bright)).double()  # (K, P)
     modelled = gray.clamp_min(0) ** response
-    inverse = torch.linalg.inv(torch.einsum("kip,kjp->pij", a, a))  # (P, 3, 3)
-    fit = torch.einsum("pij,kjp,kp->ip", inverse, a, modelled)  # (3, P)
+    inverse = torch.linalg.inv(torch.einsum("kp,kip,kjp->pij", keep, a, a))  # (P, 3, 3)
+    fit = torch.einsum("pij,kp,kjp,kp->ip", inverse, keep, a, modelled)  # (3, P)
     residual = modelled - torch.einsum("kip,ip->kp", a, fit)
-    leverage = torch.einsum("kip,pij,kjp->kp", a, inverse, a)
+    leverage = keep * torch.einsum("kip,pij,kjp->kp", a, inverse, a)
     predicted = (modelled - residual / (1 - leverage).clamp_min(1e-3)).clamp_min(0) ** (1 / response)
-    gain = (predicted * gray).sum(1, keepdim=True) / predicted.square().sum(1, keepdim=True).clamp_min(1e-20)
-    return float((gain * predicted - gray).square().mean())
+    kept = keep * predicted
+    gain = (kept * gray).sum(1, keepdim=True) / (kept * predicted).sum(1, keepdim=True).clamp_min(1e-20)
+    return float((keep * (gain * predicted - gray).square()).sum() / keep.sum())
 
 
 def choose_light_distance(
@@ -185,7 +198,12 @@ RESPONSE_GAIN = 0.02
 
 
 def choose_response(
-    images: torch.Tensor, lights: torch.Tensor, *, mask: torch.Tensor | None = None, distance: float | None = None
+    images: torch.Tensor,
+    lights: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    distance: float | None = None,
+    trim: float = 0.0,
 ) -> tuple[float, float, dict[float, float]]:
     """The exponent p (one of RESPONSES) to which the decoded values of a display-encoded object
     capture are raised before modelling them: the one under which per-pixel Lambertian least
@@ -193,16 +211,20 @@ def choose_response(
     (:func:`leave_one_out_error`, its predictions raised to 1 / p), where it beats 1 by
     RESPONSE_GAIN. A radiometric self-calibration: a camera's tone curve is rarely the sRGB
     curve its JPEGs are decoded by, and a power of the values absorbs the difference.
-    distance: the lights' (texels); None: chosen for each exponent (:func:`choose_light_distance`).
-    Returns (p, the lights' distance under it, each exponent's error); (1, the distance, {})
-    with fewer than LIGHT_DISTANCE_MIN_LIGHTS images.
+    trim: each pixel's share of darkest and brightest samples out of the judgement, as the
+    solver that takes p leaves them out: a power below 1 sharpens the Lambertian lobe, and
+    judged on the highlights it would mimic a gloss instead of undoing a tone curve (a capture
+    of a glossy object encoded by the exact sRGB curve chose 0.5 untrimmed; BENCHMARKS.md).
+    distance: the lights' (texels); None: chosen for each exponent (:func:`choose_light_distance`,
+    every sample counting). Returns (p, the lights' distance under it, each exponent's error);
+    (1, the distance, {}) with fewer than LIGHT_DISTANCE_MIN_LIGHTS images.
 
     >>> up = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8],
     ...                    [0.0, -0.6, 0.8], [0.5, 0.5, 0.707]])
     >>> normals = torch.nn.functional.normalize(torch.rand(3, 8, 8) * torch.tensor([0.6, 0.6, 1.0])[:, None, None]
     ...                                         + torch.tensor([-0.3, -0.3, 1.0])[:, None, None], dim=0)
     >>> lambert = torch.einsum("ki,ihw->khw", torch.nn.functional.normalize(up, dim=1), normals)[:, None]
-    >>> choose_response(lambert.clamp_min(0) ** 2, up, distance=math.inf)[0]  # a tone curve of 1/2
+    >>> choose_response(lambert.clamp_min(0) ** 2, up, distance=math.inf, trim=0.2)[0]  # a tone curve of 1/2
     0.5
     """
     k, _, h, w = images.shape
@@ -213,14 +235,13 @@ def choose_response(
     errors, distances = {}, {}
     for response in RESPONSES:
         if distance is None:
-            distances[response], tried = choose_light_distance(images, lights, mask=mask, response=response)
-            errors[response] = tried[distances[response]]
+            distances[response] = choose_light_distance(images, lights, mask=mask, response=response)[0]
         else:
-            field = light_vectors(lights, (h, w), distance)[every]
             distances[response] = distance
-            errors[response] = leave_one_out_error(
-                images[every], field, mask=None if mask is None else mask[every], response=response
-            )
+        field = light_vectors(lights, (h, w), distances[response])[every]
+        errors[response] = leave_one_out_error(
+            images[every], field, mask=None if mask is None else mask[every], response=response, trim=trim
+        )
     best = min(errors, key=errors.get)
     chosen = best if errors[best] < (1 - RESPONSE_GAIN) * errors[1.0] else 1.0
     return chosen, distances[chosen], errors

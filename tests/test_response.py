@@ -35,6 +35,30 @@ def test_the_exponent_and_the_lights_distance_are_chosen_together():
     assert photometric.choose_response(_toned(0.5)[:5], _lights()[:5]) == (1.0, math.inf, {})
 
 
+def test_glints_left_out_of_the_judgement_do_not_pass_for_a_tone_curve():
+    # Lambertian bumps with a sharp highlight (Blinn-Phong, exponent 200) and no tone curve:
+    # judged on every sample, a power below 1 sharpens the lobe toward the glints and wins;
+    # with each pixel's brightest (and darkest) sample out, as the solver leaves them, 1 wins.
+    lights, normals = _lights(), _bumps()
+    half = torch.nn.functional.normalize(lights + torch.tensor([0.0, 0.0, 1.0]), dim=1)
+    glints = torch.einsum("ki,ihw->khw", half, normals).clamp_min(0) ** 200
+    glossy = _lit(math.inf) + glints[:, None]
+    assert photometric.choose_response(glossy, lights, distance=math.inf)[0] < 1.0
+    chosen, _, errors = photometric.choose_response(glossy, lights, distance=math.inf, trim=0.2)
+    assert chosen == 1.0 and errors[1.0] < 0.5 * min(e for p, e in errors.items() if p != 1.0)
+
+
+def test_the_trimmed_leave_one_out_of_a_lambertian_capture_is_exact_and_the_untrimmed_is_unchanged():
+    field = photometric.light_vectors(_lights(), (SIDE, SIDE), math.inf)
+    lit = _lit(math.inf)
+    assert photometric.leave_one_out_error(lit, field, trim=0.2) < 1e-12
+    # One sample per pixel made a glint: trimmed, it is left out; untrimmed, it is an error.
+    glint = lit.clone()
+    glint[3] += 2.0
+    assert photometric.leave_one_out_error(glint, field, trim=0.2) < 1e-12
+    assert photometric.leave_one_out_error(glint, field) > 1e-3
+
+
 def _samples(images: torch.Tensor, *, display_encoded: bool) -> SampleSet:
     return SampleSet(images=images, configs=_configs(), meta={"display_encoded": True} if display_encoded else {})
 
