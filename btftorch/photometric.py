@@ -142,8 +142,8 @@ def leave_one_out_error(
     a = lights.double().reshape(k, 3, -1)  # (K, 3, P)
     if mask is not None:
         a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
-    n_dark = min(int(trim * k), k - 4)
-    n_bright = min(int(trim * k), k - 4 - n_dark)
+    n_dark = max(0, min(int(trim * k), k - 4))
+    n_bright = max(0, min(int(trim * k), k - 4 - n_dark))
     # A power keeps the order of the values: the kept samples are the same for every response.
     rank = gray.argsort(0).argsort(0)
     keep = ((rank >= n_dark) & (rank < k - n_bright)).double()  # (K, P)
