@@ -2,6 +2,7 @@
 cheaper path (a BTF or a direct cast)."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -196,6 +197,20 @@ def test_the_cast_path_pictures_the_recovered_material_against_the_true_relief()
     captured, *_ = _stage("cast", truth=False)
     for shape, (reference, picture) in captured.pictures.items():
         assert reference is picture and "psnr_db" not in captured.figures["shapes"][shape]
+
+
+def test_a_recovery_of_raised_values_is_cast_back_into_the_captures_values_and_the_truth_is_not():
+    samples, true, recovered = _material(3)
+    sc = SceneConfig(shapes=["plane", "sphere"], size=[16, 16], tolerance_deg=30.0, texels_per_unit=8.0, path="cast")
+    bc = BtfsynthConfig(method="render")
+    runs = [
+        scene.run(sc, bc, samples=samples, isotropic=True, recovered=replace(recovered, response=p), truth=true)
+        for p in (1.0, 0.5)
+    ]
+    for shape, (reference, picture) in runs[0].pictures.items():
+        raised_reference, raised_picture = runs[1].pictures[shape]
+        torch.testing.assert_close(raised_picture, picture.clamp_min(0) ** 2)
+        torch.testing.assert_close(raised_reference, reference, atol=0, rtol=0)
 
 
 def test_a_wrong_scene_path_is_refused_at_composition_with_exit_2(tmp_path, cli_refusal):
