@@ -257,11 +257,13 @@ def light_model(
             images, lights, mask=samples.mask, distance=fixed_distance, trim=trim
         )
         if errors:
+            best = min(errors, key=errors.get)
             log.info(
-                "hfs: values raised to %.2f (solver.response=auto, display-encoded files: leave-one-out error "
-                "%.3g, as decoded %.3g)",
-                exponent,
-                errors[exponent],
+                "hfs: values %s (solver.response=auto, display-encoded files: leave-one-out error at %.2f %.3g, "
+                "as decoded %.3g)",
+                f"raised to {exponent:.2f}" if exponent != 1 else "as decoded",
+                best,
+                errors[best],
                 errors[1.0],
             )
         if fixed_distance is None:
