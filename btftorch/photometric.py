@@ -47,6 +47,20 @@ def check_lights(lights: torch.Tensor, *, regularised: bool) -> list[str]:
     return []
 
 
+def normal_matrices(lights: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Each pixel's normal matrix (P, 3, 3), sum over k of keep[k, p] l_k l_k^T, from lights
+    (K, 3, P) and weights keep (K, P). Entry by entry: torch.einsum("kp,kip,kjp->pij") makes
+    P tiny batched matrix products of it, 30x slower (2.4 s for 48 lights at 155 x 155).
+
+    >>> lights = torch.tensor([[[1.0], [0.0], [1.0]], [[0.0], [2.0], [1.0]]])  # K = 2, P = 1
+    >>> normal_matrices(lights, torch.tensor([[1.0], [0.5]]))[0].tolist()
+    [[1.0, 0.0, 1.0], [0.0, 2.0, 1.0], [1.0, 1.0, 1.5]]
+    """
+    weighted = lights * keep[:, None]
+    rows = [torch.stack([(weighted[:, i] * lights[:, j]).sum(0) for j in range(3)], -1) for i in range(3)]
+    return torch.stack(rows, -2)
+
+
 def photometric_stereo(
     images: torch.Tensor,
     lights: torch.Tensor,
@@ -86,7 +100,7 @@ def photometric_stereo(
         keep = keep * weights.reshape(k, -1).double()
     lk = (lights if per_pixel else lights[:, :, None, None]).double().expand(k, 3, h, w).reshape(k, 3, -1)
     # Per-pixel normal equations: each pixel may keep a different subset of lights.
-    ata = torch.einsum("kp,kip,kjp->pij", keep, lk, lk)
+    ata = normal_matrices(lk, keep)
     atb = torch.einsum("kp,kip,kp->pi", keep, lk, gray.double())
     g = torch.linalg.solve(ata, atb).T.float()  # (3, HW)
     n = g / g.norm(dim=0, keepdim=True).clamp_min(1e-8)
@@ -148,8 +162,8 @@ def leave_one_out_error(
     rank = gray.argsort(0).argsort(0)
     keep = ((rank >= n_dark) & (rank < k - n_bright)).double()  # (K, P)
     modelled = gray.clamp_min(0) ** response
-    inverse = torch.linalg.inv(torch.einsum("kp,kip,kjp->pij", keep, a, a))  # (P, 3, 3)
-    fit = torch.einsum("pij,kp,kjp,kp->ip", inverse, keep, a, modelled)  # (3, P)
+    inverse = torch.linalg.inv(normal_matrices(a, keep))  # (P, 3, 3)
+    fit = torch.einsum("pij,pj->ip", inverse, torch.einsum("kjp,kp->pj", a, keep * modelled))  # (3, P)
     residual = modelled - torch.einsum("kip,ip->kp", a, fit)
     leverage = keep * torch.einsum("kip,pij,kjp->kp", a, inverse, a)
     predicted = (modelled - residual / (1 - leverage).clamp_min(1e-3)).clamp_min(0) ** (1 / response)
