@@ -144,13 +144,14 @@ def spread_subset(directions: torch.Tensor, count: int, *, seed: int = 0) -> tor
     return torch.tensor(chosen, device=directions.device)
 
 
-def light_vectors(lights: torch.Tensor, size: tuple[int, int], distance: float) -> torch.Tensor:
+def light_vectors(lights: torch.Tensor, size: tuple[int, int], distance: float, *, stride: int = 1) -> torch.Tensor:
     """Per-texel light vectors (K, 3, H, W) of lights (K, 3) unit, each at `distance` texels from
     the image centre along its direction: the unit direction from the texel (on z = 0; x right,
     y up, rows go down) toward the light, times the inverse-square falloff relative to the
     centre. distance inf: the distant lights themselves at every texel (an RTI dome's lights are
     not: its radius is a few image widths, so the light's direction and irradiance drift across
-    the field).
+    the field). stride: only every stride-th row and column of the image, as
+    ``light_vectors(...)[..., ::stride, ::stride]`` without making the rest.
 
     >>> up = torch.tensor([[0.0, 0.0, 1.0]])
     >>> torch.equal(light_vectors(up, (3, 3), math.inf)[0, :, 0, 0], up[0])
@@ -161,10 +162,11 @@ def light_vectors(lights: torch.Tensor, size: tuple[int, int], distance: float) 
     """
     k = lights.shape[0]
     h, w = size
+    x = torch.arange(0, w, stride, dtype=lights.dtype, device=lights.device) - (w - 1) / 2
+    y = (h - 1) / 2 - torch.arange(0, h, stride, dtype=lights.dtype, device=lights.device)
     if math.isinf(distance):
-        return lights[:, :, None, None].expand(k, 3, h, w)
-    x = torch.arange(w, dtype=lights.dtype, device=lights.device) - (w - 1) / 2
-    y = (h - 1) / 2 - torch.arange(h, dtype=lights.dtype, device=lights.device)
+        return lights[:, :, None, None].expand(k, 3, len(y), len(x))
+    h, w = len(y), len(x)
     texel = torch.stack((x[None].expand(h, w), y[:, None].expand(h, w), torch.zeros_like(x[None].expand(h, w))))
     to_light = distance * lights[:, :, None, None] - texel[None]
     reach = to_light.norm(dim=1, keepdim=True)

@@ -61,6 +61,23 @@ def normal_matrices(lights: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, -2)
 
 
+def quadratic_forms(lights: torch.Tensor, matrices: torch.Tensor) -> torch.Tensor:
+    """l_k^T M_p l_k (K, P) of lights (K, 3, P) and symmetric matrices (P, 3, 3), entry by entry
+    (2.3x faster than torch.einsum("kip,pij,kjp->kp"), for the reason of :func:`normal_matrices`).
+
+    >>> quadratic_forms(torch.tensor([[[1.0], [2.0], [0.0]]]), torch.eye(3)[None] * 2).tolist()
+    [[10.0]]
+    """
+    m = matrices.permute(1, 2, 0)  # (3, 3, P)
+    diagonal = sum(lights[:, i] * lights[:, i] * m[i, i] for i in range(3))
+    off = (
+        lights[:, 0] * lights[:, 1] * m[0, 1]
+        + lights[:, 0] * lights[:, 2] * m[0, 2]
+        + lights[:, 1] * lights[:, 2] * m[1, 2]
+    )
+    return diagonal + 2 * off
+
+
 def photometric_stereo(
     images: torch.Tensor,
     lights: torch.Tensor,
@@ -158,14 +175,16 @@ def leave_one_out_error(
         a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
     n_dark = max(0, min(int(trim * k), k - 4))
     n_bright = max(0, min(int(trim * k), k - 4 - n_dark))
-    # A power keeps the order of the values: the kept samples are the same for every response.
-    rank = gray.argsort(0).argsort(0)
-    keep = ((rank >= n_dark) & (rank < k - n_bright)).double()  # (K, P)
+    keep = torch.ones_like(gray)  # (K, P)
+    if n_dark or n_bright:
+        # A power keeps the order of the values: the kept samples are the same for every response.
+        rank = gray.argsort(0).argsort(0)
+        keep = ((rank >= n_dark) & (rank < k - n_bright)).double()
     modelled = gray.clamp_min(0) ** response
     inverse = torch.linalg.inv(normal_matrices(a, keep))  # (P, 3, 3)
     fit = torch.einsum("pij,pj->ip", inverse, torch.einsum("kjp,kp->pj", a, keep * modelled))  # (3, P)
     residual = modelled - torch.einsum("kip,ip->kp", a, fit)
-    leverage = keep * torch.einsum("kip,pij,kjp->kp", a, inverse, a)
+    leverage = keep * quadratic_forms(a, inverse)
     predicted = (modelled - residual / (1 - leverage).clamp_min(1e-3)).clamp_min(0) ** (1 / response)
     kept = keep * predicted
     gain = (kept * gray).sum(1, keepdim=True) / (kept * predicted).sum(1, keepdim=True).clamp_min(1e-20)
@@ -181,26 +200,42 @@ def choose_light_distance(
     LIGHT_DISTANCE_GAIN and is not the nearest tried; inf (distant) otherwise or with fewer than
     LIGHT_DISTANCE_MIN_LIGHTS; response: the exponent the model takes the values to
     (:func:`leave_one_out_error`). Returns it and each tried distance's error."""
-    k, _, h, w = images.shape
+    k = images.shape[0]
     if k < LIGHT_DISTANCE_MIN_LIGHTS:
         return math.inf, {}
-    # The light field is smooth: every stride-th texel judges it as well as all (and in a
-    # tenth of the time on a 487 x 439 capture).
+    return _distances(images, lights, mask, (response,))[response]
+
+
+def _judged(images: torch.Tensor, mask: torch.Tensor | None) -> tuple[int, torch.Tensor, torch.Tensor | None]:
+    """The stride, images and mask the lights' model is judged on: the light field is smooth, so
+    every stride-th texel judges it as well as all (and in a tenth of the time on a 487 x 439
+    capture)."""
+    h, w = images.shape[-2:]
     stride = max(1, math.ceil(math.sqrt(h * w / LIGHT_DISTANCE_TEXELS)))
-    every = (..., slice(None, None, stride), slice(None, None, stride))
-    errors = {}
+    return stride, images[..., ::stride, ::stride], None if mask is None else mask[::stride, ::stride]
+
+
+def _distances(
+    images: torch.Tensor, lights: torch.Tensor, mask: torch.Tensor | None, responses: tuple[float, ...]
+) -> dict[float, tuple[float, dict[float, float]]]:
+    """:func:`choose_light_distance` for each of `responses`, each distance's light field made once."""
+    h, w = images.shape[-2:]
+    stride, judged, kept = _judged(images, mask)
+    errors: dict[float, dict[float, float]] = {response: {} for response in responses}
     for factor in LIGHT_DISTANCES:
-        field = light_vectors(lights, (h, w), factor * max(h, w))[every]
-        errors[factor * max(h, w)] = leave_one_out_error(
-            images[every], field, mask=None if mask is None else mask[every], response=response
-        )
-    best = min(errors, key=errors.get)
-    # An error still falling at the nearest distance tried locates no light: the lights' change
-    # across the field explains something else there (DiLiGenT pot2, whose calibrated distant
-    # lights lost 1.2 deg of normal error at twice the side).
-    located = best != LIGHT_DISTANCES[-1] * max(h, w)
-    clearly = errors[best] < (1 - LIGHT_DISTANCE_GAIN) * errors[math.inf]
-    return (best if located and clearly else math.inf), errors
+        field = light_vectors(lights, (h, w), factor * max(h, w), stride=stride)
+        for response in responses:
+            errors[response][factor * max(h, w)] = leave_one_out_error(judged, field, mask=kept, response=response)
+    chosen = {}
+    for response, tried in errors.items():
+        best = min(tried, key=tried.get)
+        # An error still falling at the nearest distance tried locates no light: the lights' change
+        # across the field explains something else there (DiLiGenT pot2, whose calibrated distant
+        # lights lost 1.2 deg of normal error at twice the side).
+        located = best != LIGHT_DISTANCES[-1] * max(h, w)
+        clearly = tried[best] < (1 - LIGHT_DISTANCE_GAIN) * tried[math.inf]
+        chosen[response] = (best if located and clearly else math.inf), tried
+    return chosen
 
 
 #: The exponents :func:`choose_response` tries. A display-encoded file (JPEG, an 8-bit PNG) is
@@ -244,18 +279,15 @@ def choose_response(
     k, _, h, w = images.shape
     if k < LIGHT_DISTANCE_MIN_LIGHTS:
         return 1.0, math.inf if distance is None else distance, {}
-    stride = max(1, math.ceil(math.sqrt(h * w / LIGHT_DISTANCE_TEXELS)))
-    every = (..., slice(None, None, stride), slice(None, None, stride))
-    errors, distances = {}, {}
+    stride, judged, kept = _judged(images, mask)
+    if distance is None:
+        distances = {response: chosen for response, (chosen, _) in _distances(images, lights, mask, RESPONSES).items()}
+    else:
+        distances = dict.fromkeys(RESPONSES, distance)
+    errors = {}
     for response in RESPONSES:
-        if distance is None:
-            distances[response] = choose_light_distance(images, lights, mask=mask, response=response)[0]
-        else:
-            distances[response] = distance
-        field = light_vectors(lights, (h, w), distances[response])[every]
-        errors[response] = leave_one_out_error(
-            images[every], field, mask=None if mask is None else mask[every], response=response, trim=trim
-        )
+        field = light_vectors(lights, (h, w), distances[response], stride=stride)
+        errors[response] = leave_one_out_error(judged, field, mask=kept, response=response, trim=trim)
     best = min(errors, key=errors.get)
     chosen = best if errors[best] < (1 - RESPONSE_GAIN) * errors[1.0] else 1.0
     return chosen, distances[chosen], errors

@@ -129,3 +129,24 @@ def test_the_distance_is_recorded_and_a_later_job_reads_it_back(tmp_path, sides)
     (tmp_path / "metrics.json").write_text(json.dumps(recorded))
     hfs.write_outputs(tmp_path / "hfs", outputs.result, samples.configs_degrees(), contact_max=8)
     assert hfs.load_outputs(tmp_path).light_distance == outputs.result.light_distance
+
+
+@pytest.mark.parametrize("distance", [math.inf, 40.0])
+def test_light_vectors_at_a_stride_are_the_full_field_subsampled(distance):
+    full = light_vectors(_lights(), (31, 26), distance)
+    for stride in (1, 2, 3):
+        # equal to rounding: the norm's vectorised sum may take another order on another shape
+        torch.testing.assert_close(
+            light_vectors(_lights(), (31, 26), distance, stride=stride), full[..., ::stride, ::stride]
+        )
+
+
+def test_normal_matrices_and_quadratic_forms_are_the_sums_they_stand_for():
+    generator = torch.Generator().manual_seed(0)
+    lights = torch.randn(9, 3, 50, generator=generator, dtype=torch.float64)
+    keep = torch.rand(9, 50, generator=generator, dtype=torch.float64)
+    matrices = photometric.normal_matrices(lights, keep)
+    torch.testing.assert_close(matrices, torch.einsum("kp,kip,kjp->pij", keep, lights, lights))
+    torch.testing.assert_close(
+        photometric.quadratic_forms(lights, matrices), torch.einsum("kip,pij,kjp->kp", lights, matrices, lights)
+    )
