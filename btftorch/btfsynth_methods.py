@@ -37,7 +37,7 @@ from .errors import BtfInputError
 from .geometry import config_directions
 from .interreflection import Bounce
 from .metrics import normals_from_height
-from .photometric import near_light_ratio
+from .photometric import near_light_ratio, raised
 from .progress import Progress
 from .references import References, canonical_configs, check_coverage, check_targets, reference_set, warp_reference
 from .render import SHADOW_METHODS, RenderResult, ShadowFields, render
@@ -205,10 +205,9 @@ def synthesize_btf(
     size = tuple(height.shape) if needs_height else (h, w)
 
     def back(made: torch.Tensor) -> torch.Tensor:
-        return made if response == 1 else made.clamp_min(0) ** (1 / response)
+        return raised(made, 1 / response)
 
-    if response != 1:
-        images = images.clamp_min(0) ** response
+    images = raised(images, response)
     if mode == "synthesize":
         search_radius = None  # a new surface's texels have no place in the samples: search them all
     made, planned = targets, targets if planned is None else planned

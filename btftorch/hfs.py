@@ -42,7 +42,7 @@ from .io import (
     write_normal_maps,
 )
 from .metrics import height_rmse, normal_error_stats, normals_from_height, psnr
-from .photometric import choose_light_distance, choose_response, light_matrix, photometric_stereo
+from .photometric import choose_light_distance, choose_response, light_matrix, photometric_stereo, raised
 from .render import render
 from .samplesets import SampleSet
 from .viz import (
@@ -159,10 +159,8 @@ def per_pixel(
     if (samples.configs[:, 2] > 0).any():
         log.warning("per-pixel photometric stereo treats every sample as seen from the normal (theta_v = 0)")
     lights = light_vectors(light_matrix(samples.configs), tuple(samples.images.shape[-2:]), light_distance)
-    images, intensity = samples.images, samples.light_intensity
-    if response != 1:
-        images = images.clamp_min(0) ** response
-        intensity = None if intensity is None else intensity**response
+    images, intensity = raised(samples.images, response), samples.light_intensity
+    intensity = None if intensity is None else raised(intensity, response)
     normals, albedo = photometric_stereo(images, lights, intensity, drop_dark=trim, drop_bright=trim)
     if samples.mask is not None:
         # Not data: zero, as measured normal maps leave the background (DiLiGenT).

@@ -78,6 +78,31 @@ def quadratic_forms(lights: torch.Tensor, matrices: torch.Tensor) -> torch.Tenso
     return diagonal + 2 * off
 
 
+def kept_samples(values: torch.Tensor, dark: float, bright: float, *, fewest: int) -> torch.Tensor:
+    """(K, P) float64, 1 for the samples each pixel keeps of values (K, P): all but its `dark`
+    share of darkest and `bright` share of brightest, keeping at least `fewest`.
+
+    >>> kept_samples(torch.tensor([[3.0], [1.0], [2.0], [5.0], [4.0]]), 0.2, 0.2, fewest=3)[:, 0].tolist()
+    [1.0, 0.0, 1.0, 0.0, 1.0]
+    """
+    k = values.shape[0]
+    n_dark = max(0, min(int(dark * k), k - fewest))
+    n_bright = max(0, min(int(bright * k), k - fewest - n_dark))
+    if not (n_dark or n_bright):
+        return torch.ones_like(values, dtype=torch.float64)
+    rank = values.argsort(0).argsort(0)
+    return ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)
+
+
+def raised(values: torch.Tensor, exponent: float) -> torch.Tensor:
+    """values clamped at 0 and raised to `exponent` (:func:`choose_response`), or as they are at 1.
+
+    >>> raised(torch.tensor([-1.0, 4.0]), 0.5).tolist(), raised(torch.tensor([-1.0]), 1.0).tolist()
+    ([0.0, 2.0], [-1.0])
+    """
+    return values if exponent == 1 else values.clamp_min(0) ** exponent
+
+
 def photometric_stereo(
     images: torch.Tensor,
     lights: torch.Tensor,
@@ -109,10 +134,7 @@ def photometric_stereo(
     check_lights(lights[:, :, h // 2, w // 2] if per_pixel else lights, regularised=False)
     e = images.new_ones(k, c) if intensity is None else intensity
     gray = (images / e[:, :, None, None]).mean(1).reshape(k, -1)  # (K, HW)
-    n_dark = min(int(drop_dark * k), k - 3)
-    n_bright = min(int(drop_bright * k), k - 3 - n_dark)
-    rank = gray.argsort(0).argsort(0)
-    keep = ((rank >= n_dark) & (rank < k - n_bright)).to(torch.float64)  # (K, HW)
+    keep = kept_samples(gray, drop_dark, drop_bright, fewest=3)  # (K, HW)
     if weights is not None:
         keep = keep * weights.reshape(k, -1).double()
     lk = (lights if per_pixel else lights[:, :, None, None]).double().expand(k, 3, h, w).reshape(k, 3, -1)
@@ -173,13 +195,8 @@ def leave_one_out_error(
     a = lights.double().reshape(k, 3, -1)  # (K, 3, P)
     if mask is not None:
         a, gray = a[:, :, mask.reshape(-1)], gray[:, mask.reshape(-1)]
-    n_dark = max(0, min(int(trim * k), k - 4))
-    n_bright = max(0, min(int(trim * k), k - 4 - n_dark))
-    keep = torch.ones_like(gray)  # (K, P)
-    if n_dark or n_bright:
-        # A power keeps the order of the values: the kept samples are the same for every response.
-        rank = gray.argsort(0).argsort(0)
-        keep = ((rank >= n_dark) & (rank < k - n_bright)).double()
+    # A power keeps the order of the values: the kept samples are the same for every response.
+    keep = kept_samples(gray, trim, trim, fewest=4)  # (K, P)
     modelled = gray.clamp_min(0) ** response
     inverse = torch.linalg.inv(normal_matrices(a, keep))  # (P, 3, 3)
     fit = torch.einsum("pij,pj->ip", inverse, torch.einsum("kjp,kp->pj", a, keep * modelled))  # (3, P)

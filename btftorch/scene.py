@@ -43,6 +43,7 @@ from .conventions import to_device
 from .errors import BtfInputError
 from .heightfield import bilinear
 from .metrics import psnr, ssim
+from .photometric import raised
 from .samplesets import SampleSet
 from .surfaces import Camera, LodHeight, build_lod, cylinder, plane, render_geometric, sphere, trace_base
 from .viz import scene_panels
@@ -382,8 +383,7 @@ def run(
             )
             # The truth is linear; a recovery's albedo is in its values' space (hfs response).
             response = 1.0 if materials[which] is truth else recovered.response
-            images = geo.images if response == 1 else geo.images.clamp_min(0) ** (1 / response)
-            casts[key] = (images, time.perf_counter() - t0)
+            casts[key] = (raised(geo.images, 1 / response), time.perf_counter() - t0)
         return casts[key]
 
     # Today's BTF path traces the reference surface of the reference relief: kept as it was.

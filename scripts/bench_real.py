@@ -62,7 +62,7 @@ from btftorch.config import SolverConfig  # noqa: E402
 from btftorch.geometry import config_directions, spread_subset  # noqa: E402
 from btftorch.io import read_normal_map  # noqa: E402
 from btftorch.metrics import angular_error, psnr, ssim  # noqa: E402
-from btftorch.photometric import light_matrix, near_light_ratio, photometric_stereo  # noqa: E402
+from btftorch.photometric import light_matrix, near_light_ratio, photometric_stereo, raised  # noqa: E402
 from btftorch.render import render  # noqa: E402
 from btftorch.samplesets import read_sampleset  # noqa: E402
 
@@ -337,7 +337,7 @@ def part_rti(args) -> list[dict]:
             ).images
             near = near_light_ratio(rec.surface_normals(), lights[held], rec.light_distance)
             images = images if near is None else images * near
-            return images.clamp_min(0) ** (1 / rec.response)
+            return raised(images, 1 / rec.response)
 
         predicted, t_render = timed(rendered)
         row = dict(base, method="render", **score(predicted, captured), time_s=t_rec + t_render)
